@@ -1,0 +1,190 @@
+"""Similarity transforms (scale, rotation, translation) and their registration.
+
+A :class:`SimilarityTransform` maps model points ``x`` (mm, model frame) to
+world points ``s R x + t``. It is a value object in the style of
+:class:`scipy.spatial.transform.Rotation`: build it with ``from_*``, read it with
+``as_*``. Quaternions are scalar-last ``(x, y, z, w)`` as in scipy and ROS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from femtrack_core._checks import as_array, positive
+
+#: Euler convention of pose parameters: extrinsic rotations about x, then y, then z.
+EULER_SEQUENCE = "xyz"
+
+
+@dataclass(frozen=True)
+class SimilarityTransform:
+    """``x -> scale * rotation.apply(x) + translation``.
+
+    Attributes
+    ----------
+    rotation : scipy.spatial.transform.Rotation
+        A single rotation.
+    translation : (3,) float, mm
+    scale : float
+        Isotropic scale factor, > 0.
+    """
+
+    rotation: Rotation
+    translation: np.ndarray
+    scale: float = 1.0
+
+    def __post_init__(self):
+        if not isinstance(self.rotation, Rotation) or not self.rotation.single:
+            raise ValueError(f"rotation: expected a single scipy Rotation, got {self.rotation!r}")
+        object.__setattr__(self, "translation", as_array("translation", self.translation, (3,)))
+        object.__setattr__(self, "scale", positive("scale", self.scale))
+
+    # ----------------------------------------------------------------- builders
+    @classmethod
+    def identity(cls) -> "SimilarityTransform":
+        return cls(Rotation.identity(), np.zeros(3), 1.0)
+
+    @classmethod
+    def from_matrix(cls, matrix) -> "SimilarityTransform":
+        """From a (4, 4) homogeneous matrix ``[[s R, t], [0, 1]]``."""
+        matrix = as_array("matrix", matrix, (4, 4))
+        if not np.allclose(matrix[3], [0, 0, 0, 1], atol=1e-9):
+            raise ValueError(f"matrix: expected last row [0, 0, 0, 1], got {matrix[3].tolist()}")
+        linear = matrix[:3, :3]
+        determinant = np.linalg.det(linear)
+        if determinant <= 0:
+            raise ValueError(f"matrix: expected a positive-determinant linear part, got det {determinant:.3g}")
+        scale = determinant ** (1.0 / 3.0)
+        rotation_matrix = linear / scale
+        if not np.allclose(rotation_matrix @ rotation_matrix.T, np.eye(3), atol=1e-6):
+            raise ValueError("matrix: expected scale times a rotation, got a sheared or anisotropic linear part")
+        return cls(Rotation.from_matrix(rotation_matrix), matrix[:3, 3], scale)
+
+    @classmethod
+    def from_params(cls, params) -> "SimilarityTransform":
+        """From ``(rx, ry, rz, tx, ty, tz, s)``: Euler deg (:data:`EULER_SEQUENCE`), mm, scale."""
+        params = as_array("params", params, (7,))
+        return cls(Rotation.from_euler(EULER_SEQUENCE, params[:3], degrees=True), params[3:6], params[6])
+
+    # ------------------------------------------------------------------ readers
+    def as_matrix(self) -> np.ndarray:
+        """The (4, 4) homogeneous matrix ``[[s R, t], [0, 1]]``."""
+        matrix = np.eye(4)
+        matrix[:3, :3] = self.scale * self.rotation.as_matrix()
+        matrix[:3, 3] = self.translation
+        return matrix
+
+    def as_params(self) -> np.ndarray:
+        """``(rx, ry, rz, tx, ty, tz, s)``, the inverse of :meth:`from_params`."""
+        return np.concatenate([self.rotation.as_euler(EULER_SEQUENCE, degrees=True),
+                               self.translation, [self.scale]])
+
+    def as_quat(self) -> np.ndarray:
+        """Rotation as a unit quaternion ``(x, y, z, w)``, (4,)."""
+        return self.rotation.as_quat()
+
+    # --------------------------------------------------------------- operations
+    def apply(self, points) -> np.ndarray:
+        """Transform points (N, 3) mm (model frame) to (N, 3) mm (world)."""
+        points = as_array("points", points, (None, 3))
+        return self.scale * self.rotation.apply(points) + self.translation
+
+    def inverse(self) -> "SimilarityTransform":
+        inverse_rotation = self.rotation.inv()
+        return SimilarityTransform(inverse_rotation, -inverse_rotation.apply(self.translation) / self.scale,
+                                   1.0 / self.scale)
+
+    def __mul__(self, other: "SimilarityTransform") -> "SimilarityTransform":
+        """Composition: ``(a * b).apply(x) == a.apply(b.apply(x))``."""
+        if not isinstance(other, SimilarityTransform):
+            return NotImplemented
+        return SimilarityTransform(self.rotation * other.rotation,
+                                   self.apply(other.translation[None])[0], self.scale * other.scale)
+
+    def perturbed(self, delta) -> "SimilarityTransform":
+        """This pose moved by a local increment, as the optimisers search it.
+
+        Parameters
+        ----------
+        delta : (7,) float
+            ``(rx, ry, rz)`` deg: Euler rotation (:data:`EULER_SEQUENCE`) about
+            the *model* origin in model axes, applied before this rotation;
+            ``(tx, ty, tz)`` mm added to the world translation; ``ds`` added to
+            the scale. Rotating about the model origin (the mean shape's
+            centroid) keeps rotation and translation decoupled, and a local
+            increment never meets the Euler singularity of absolute angles.
+        """
+        delta = as_array("delta", delta, (7,))
+        return SimilarityTransform(self.rotation * Rotation.from_euler(EULER_SEQUENCE, delta[:3], degrees=True),
+                                   self.translation + delta[3:6], self.scale + delta[6])
+
+
+def register_similarity(source, target, *, with_scale: bool = True) -> SimilarityTransform:
+    """Least-squares similarity mapping ``source`` points onto ``target`` (Umeyama 1991).
+
+    Minimises ``sum_i || s R source_i + t - target_i ||^2`` in closed form.
+
+    Parameters
+    ----------
+    source : (N, 3) float, mm
+        Points in the model frame (e.g. the mean model's landmarks).
+    target : (N, 3) float, mm
+        Corresponding world points (e.g. triangulated landmarks).
+    with_scale : bool
+        Estimate the scale; if False, ``s = 1`` (rigid registration).
+
+    Returns
+    -------
+    SimilarityTransform
+
+    Raises
+    ------
+    ValueError
+        If fewer than 3 pairs are given or the source points are collinear.
+    """
+    source = as_array("source", source, (None, 3))
+    target = as_array("target", target, (len(source), 3))
+    if len(source) < 3:
+        raise ValueError(f"source: expected at least 3 point pairs, got {len(source)}")
+    mean_source, mean_target = source.mean(axis=0), target.mean(axis=0)
+    centred_source, centred_target = source - mean_source, target - mean_target
+    covariance = centred_target.T @ centred_source / len(source)
+    u, singular, vt = np.linalg.svd(covariance)
+    if singular[1] < 1e-9 * max(singular[0], 1e-300):
+        raise ValueError("source: expected at least 3 non-collinear points, got collinear ones")
+    reflection = np.eye(3)
+    if np.linalg.det(u) * np.linalg.det(vt) < 0:
+        reflection[2, 2] = -1.0
+    rotation_matrix = u @ reflection @ vt
+    variance = np.mean(np.sum(centred_source ** 2, axis=1))
+    scale = float(np.trace(np.diag(singular) @ reflection) / variance) if with_scale else 1.0
+    translation = mean_target - scale * rotation_matrix @ mean_source
+    return SimilarityTransform(Rotation.from_matrix(rotation_matrix), translation, scale)
+
+
+def refine_similarity_l1(source, target, initial: SimilarityTransform) -> SimilarityTransform:
+    """Refine a similarity on the paper's Eq. 3: the *sum of distances* (not squared).
+
+    Starting from ``initial`` (usually :func:`register_similarity`), minimises
+    ``sum_i || s R source_i + t - target_i ||`` with Nelder--Mead over the local
+    increment of :meth:`SimilarityTransform.perturbed`. The sum of distances is
+    less sensitive than least squares to one badly clicked landmark.
+    """
+    from scipy.optimize import minimize
+
+    source = as_array("source", source, (None, 3))
+    target = as_array("target", target, (len(source), 3))
+
+    def cost(delta):
+        if initial.scale + delta[6] <= 0:
+            return np.inf
+        moved = initial.perturbed(delta).apply(source)
+        return float(np.sum(np.linalg.norm(moved - target, axis=1)))
+
+    result = minimize(cost, np.zeros(7), method="Nelder-Mead",
+                      options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 4000,
+                               "initial_simplex": np.vstack([np.zeros(7), np.diag([1, 1, 1, 1, 1, 1, 0.01])])})
+    return initial.perturbed(result.x)
