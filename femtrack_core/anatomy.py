@@ -1,0 +1,353 @@
+"""Anatomical landmarks and the anatomical frame of a left distal femur.
+
+Landmarks
+---------
+The seven initialisation landmarks of the paper (section 2.2: points an
+operator can click on both fluoroscopic views) are defined on the mean model
+by geometric rules, in the axes of the femur (see :func:`find_landmarks`).
+"Distal region" is the part within :data:`DISTAL_REGION_MM` of the most distal
+vertex; the medial and lateral halves are split at the midpoint of the two
+epicondyles along the medio-lateral axis.
+
+``lateral_epicondyle``, ``medial_epicondyle``
+    Most lateral / most medial vertex of the distal region (the prominences
+    of the clinical transepicondylar axis).
+``lateral_condyle_distal``, ``medial_condyle_distal``
+    Most distal vertex (lowest along the long axis) of the lateral / medial half.
+``lateral_condyle_posterior``, ``medial_condyle_posterior``
+    Most posterior vertex of the distal region in the lateral / medial half.
+``trochlear_groove``
+    Deepest point of the trochlea: in the transverse slab within
+    :data:`TROCHLEA_SLAB_MM` of the epicondylar midpoint's height, among the
+    anterior-facing vertices (outward normal within 60 deg of anterior) no
+    farther than :data:`TROCHLEA_HALF_WIDTH_MM` from the medio-lateral midpoint,
+    the most posterior one (the floor of the sulcus between the facets).
+
+Anatomical frame
+----------------
+After Grood & Suntay (1983, J Biomech Eng 105:136), with the axis definitions
+of the ISB recommendation for the femur (Wu et al. 2002, J Biomech 35:543):
+
+* origin: midpoint of the two epicondyles;
+* ``Z``: the long (mechanical) axis, from the origin to the femoral-head
+  centre, pointing proximally;
+* ``X``: the transepicondylar axis made orthogonal to ``Z``, pointing to the
+  subject's right, which for this LEFT femur is lateral -> medial;
+* ``Y = Z x X``: anterior.
+
+The frame is right-handed (right, anterior, superior). A cropped distal femur
+has no head, so the long-axis direction is computed on the whole femurs at
+build time and stored in the model metadata (``metadata["anatomy"]``).
+
+Orientation of the LLP26 data (found by :func:`analyse_whole_femur`):
+``+x`` lateral, ``+y`` posterior, ``+z`` proximal, i.e. LPS.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from femtrack_core._checks import as_array, positive_int
+from femtrack_core.transform import SimilarityTransform
+
+#: The initialisation landmarks, in the order of :attr:`ShapeModel.landmark_names`.
+LANDMARK_NAMES = (
+    "lateral_epicondyle",
+    "medial_epicondyle",
+    "lateral_condyle_distal",
+    "medial_condyle_distal",
+    "lateral_condyle_posterior",
+    "medial_condyle_posterior",
+    "trochlear_groove",
+)
+
+#: The epicondyles and posterior condyles lie within this height (mm) above the most distal point.
+DISTAL_REGION_MM = 50.0
+#: Half-height (mm) of the transverse slab searched for the trochlear groove.
+TROCHLEA_SLAB_MM = 5.0
+#: Half-width (mm) about the medio-lateral midpoint searched for the trochlear groove.
+TROCHLEA_HALF_WIDTH_MM = 15.0
+#: Anterior-facing: outward normal within 60 deg of the anterior axis.
+_ANTERIOR_FACING_COSINE = 0.5
+
+# Vertices within this distance (mm) of a bone end are tested for a sphere (the femoral head).
+_END_CAP_MM = 30.0
+# Shaft axis: centroids of transverse slabs over this fraction range of the bone's length.
+_SHAFT_RANGE = (0.25, 0.75)
+_SHAFT_SLAB_MM = 10.0
+# Head vertices: within this distance (mm) of the fitted sphere.
+_HEAD_SHELL_MM = 2.0
+
+
+@dataclass(frozen=True)
+class WholeFemurAxes:
+    """Axes and femoral head of a whole femur, in the frame of its vertices.
+
+    Attributes
+    ----------
+    head_centre : (3,) float, mm
+        Centre of the sphere fitted to the femoral head.
+    head_radius : float, mm
+    shaft_axis : (3,) float, unit
+        Line fit through the centroids of the mid-shaft cross-sections, pointing proximally.
+    medial : (3,) float, unit
+        Perpendicular to ``shaft_axis``, towards the femoral head's offset from the shaft.
+    anterior : (3,) float, unit
+        ``shaft_axis x medial`` (a left femur); the condyles lie posterior.
+    """
+
+    head_centre: np.ndarray
+    head_radius: float
+    shaft_axis: np.ndarray
+    medial: np.ndarray
+    anterior: np.ndarray
+
+
+def analyse_whole_femur(vertices) -> WholeFemurAxes:
+    """Find the long axis, the femoral head and the medial/anterior directions.
+
+    Rules: (1) the bone's first principal axis gives its two ends; the end whose
+    tip region is best fitted by a sphere (smallest RMS residual relative to
+    the radius) is the femoral head, hence proximal. (2) The shaft axis is the
+    line through the centroids of 10 mm transverse slabs over the middle half
+    of the bone. (3) The head lies medial to the shaft (the femoral offset), so
+    ``medial`` is the head centre's offset from the shaft axis, made orthogonal
+    to it. (4) For a left femur ``anterior = shaft_axis x medial``; this is
+    checked against the posterior position of the condyles.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+        A whole left femur.
+
+    Returns
+    -------
+    WholeFemurAxes
+
+    Raises
+    ------
+    ValueError
+        If no end looks like a femoral head or the condyles are not posterior
+        (not a whole left femur).
+    """
+    vertices = as_array("vertices", vertices, (None, 3))
+    if len(vertices) < 100:
+        raise ValueError(f"vertices: expected a whole femur (>= 100 vertices), got {len(vertices)}")
+    centroid = vertices.mean(axis=0)
+    _, _, principal = np.linalg.svd(vertices - centroid, full_matrices=False)
+    axis = principal[0]
+
+    # (1) The spherical end is the head; orient the axis towards it.
+    fits = []
+    for tip in (vertices[np.argmax(vertices @ axis)], vertices[np.argmin(vertices @ axis)]):
+        cap = vertices[np.linalg.norm(vertices - tip, axis=1) < _END_CAP_MM]
+        centre, radius, rms = _fit_sphere(cap)
+        fits.append((rms / radius, centre, radius))
+    if fits[1][0] < fits[0][0]:
+        axis = -axis
+        fits.reverse()
+    # Refine the head on all the vertices lying on the first sphere.
+    _, head_centre, radius = fits[0]
+    shell = np.abs(np.linalg.norm(vertices - head_centre, axis=1) - radius) < _HEAD_SHELL_MM
+    if np.count_nonzero(shell) < 10:
+        raise ValueError("vertices: expected a whole femur with a spherical femoral head, found none")
+    head_centre, radius, _ = _fit_sphere(vertices[shell])
+
+    # (2) Shaft axis through the mid-shaft slab centroids.
+    height = (vertices - centroid) @ axis
+    low, high = height.min(), height.max()
+    starts = np.arange(low + _SHAFT_RANGE[0] * (high - low), low + _SHAFT_RANGE[1] * (high - low), _SHAFT_SLAB_MM)
+    centres = np.array([vertices[(height >= start) & (height < start + _SHAFT_SLAB_MM)].mean(axis=0)
+                        for start in starts if np.any((height >= start) & (height < start + _SHAFT_SLAB_MM))])
+    shaft_point = centres.mean(axis=0)
+    _, _, slab_axes = np.linalg.svd(centres - shaft_point, full_matrices=False)
+    shaft_axis = slab_axes[0] * np.sign(slab_axes[0] @ axis)
+
+    # (3) Medial: the head's offset from the shaft axis.
+    offset = head_centre - shaft_point
+    medial = offset - (offset @ shaft_axis) * shaft_axis
+    medial /= np.linalg.norm(medial)
+
+    # (4) Anterior by handedness of a left femur; the condyles must be posterior.
+    anterior = np.cross(shaft_axis, medial)
+    distal_height = (vertices - shaft_point) @ shaft_axis
+    condyles = vertices[distal_height < distal_height.min() + _END_CAP_MM].mean(axis=0)
+    if (condyles - shaft_point) @ anterior >= 0:
+        raise ValueError("vertices: expected a left femur (condyles posterior for anterior = long axis x medial), "
+                         "got condyles anterior to the shaft; is it a right femur?")
+    return WholeFemurAxes(head_centre=head_centre, head_radius=float(radius), shaft_axis=shaft_axis,
+                          medial=medial, anterior=anterior)
+
+
+def find_landmarks(vertices, faces, *, long_axis, medial) -> np.ndarray:
+    """Vertex index of each of the :data:`LANDMARK_NAMES` (rules in the module docstring).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+        A distal (or whole) left femur, e.g. the mean model.
+    faces : (F, 3) int
+        Its outward-oriented triangles (for the vertex normals).
+    long_axis : (3,) float
+        Long axis in the vertices' frame, pointing proximally.
+    medial : (3,) float
+        Medial direction; only its part orthogonal to ``long_axis`` is used.
+
+    Returns
+    -------
+    vertex_ids : (7,) int
+        In :data:`LANDMARK_NAMES` order.
+    """
+    vertices = as_array("vertices", vertices, (None, 3))
+    faces = as_array("faces", faces, (None, 3), dtype=np.int64)
+    if faces.min() < 0 or faces.max() >= len(vertices):
+        raise ValueError(f"faces: expected indices in [0, {len(vertices)}), got [{faces.min()}, {faces.max()}]")
+    z_axis, x_medial = _orthonormal_pair(long_axis, medial, "long_axis", "medial")
+    y_anterior = np.cross(z_axis, x_medial)
+    normals = trimesh.Trimesh(vertices, faces, process=False).vertex_normals
+
+    medial_coordinate = vertices @ x_medial
+    anterior_coordinate = vertices @ y_anterior
+    height = vertices @ z_axis
+    distal = height <= height.min() + DISTAL_REGION_MM
+
+    def extreme(values, candidates, largest):
+        masked = np.where(candidates, values, -np.inf if largest else np.inf)
+        return int(np.argmax(masked) if largest else np.argmin(masked))
+
+    medial_epicondyle = extreme(medial_coordinate, distal, largest=True)
+    lateral_epicondyle = extreme(medial_coordinate, distal, largest=False)
+    midline = 0.5 * (medial_coordinate[medial_epicondyle] + medial_coordinate[lateral_epicondyle])
+    medial_half = distal & (medial_coordinate > midline)
+    lateral_half = distal & (medial_coordinate <= midline)
+
+    epicondyle_height = 0.5 * (height[medial_epicondyle] + height[lateral_epicondyle])
+    trochlea = ((np.abs(height - epicondyle_height) <= TROCHLEA_SLAB_MM)
+                & (np.abs(medial_coordinate - midline) <= TROCHLEA_HALF_WIDTH_MM)
+                & (normals @ y_anterior >= _ANTERIOR_FACING_COSINE))
+    if not np.any(trochlea):
+        raise ValueError("vertices: expected an anterior trochlear surface at the epicondylar height, found none")
+
+    return np.array([
+        lateral_epicondyle,
+        medial_epicondyle,
+        extreme(height, lateral_half, largest=False),
+        extreme(height, medial_half, largest=False),
+        extreme(anterior_coordinate, lateral_half, largest=False),
+        extreme(anterior_coordinate, medial_half, largest=False),
+        extreme(anterior_coordinate, trochlea, largest=False),
+    ])
+
+
+def locate_landmarks(vertices, faces, *, head_centre, long_axis, medial, max_iterations: int = 20):
+    """Landmarks and long axis of a distal femur, refined to a self-consistent frame.
+
+    :func:`find_landmarks` depends on the axes and the axes on the landmarks,
+    so this alternates: landmarks in the current axes, then the long axis from
+    the epicondylar midpoint to ``head_centre`` (the mechanical axis of the
+    anatomical frame) and the medial axis along the transepicondylar axis,
+    until the landmark vertices no longer change.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+    faces : (F, 3) int
+    head_centre : (3,) float, mm
+        Femoral-head centre in the vertices' frame (from the whole femur).
+    long_axis, medial : (3,) float
+        Initial axes, e.g. :class:`WholeFemurAxes` ``shaft_axis`` and ``medial``.
+    max_iterations : int
+
+    Returns
+    -------
+    vertex_ids : (7,) int
+        In :data:`LANDMARK_NAMES` order.
+    long_axis : (3,) float, unit
+        Epicondylar midpoint -> head centre.
+    """
+    vertices = as_array("vertices", vertices, (None, 3))
+    head_centre = as_array("head_centre", head_centre, (3,))
+    max_iterations = positive_int("max_iterations", max_iterations)
+    lateral, medial_index = LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")
+    vertex_ids = None
+    for _ in range(max_iterations):
+        new_ids = find_landmarks(vertices, faces, long_axis=long_axis, medial=medial)
+        epicondyles = vertices[new_ids[[lateral, medial_index]]]
+        long_axis = head_centre - epicondyles.mean(axis=0)
+        long_axis = long_axis / np.linalg.norm(long_axis)
+        medial = epicondyles[1] - epicondyles[0]
+        if vertex_ids is not None and np.array_equal(new_ids, vertex_ids):
+            break
+        vertex_ids = new_ids
+    return new_ids, long_axis
+
+
+def anatomical_frame(landmarks, long_axis) -> SimilarityTransform:
+    """Rigid transform from the femur's anatomical frame to the landmarks' frame.
+
+    Parameters
+    ----------
+    landmarks : (7, 3) float, mm
+        Positions in :data:`LANDMARK_NAMES` order (model or world frame).
+    long_axis : (3,) float
+        Long axis in the same frame, pointing proximally (e.g.
+        ``metadata["anatomy"]["long_axis"]`` for the model frame).
+
+    Returns
+    -------
+    SimilarityTransform
+        Scale 1; maps anatomical coordinates (X right = lateral -> medial for a
+        left femur, Y anterior, Z proximal; origin mid-epicondylar) to the
+        landmarks' frame. Its rotation's columns are X, Y, Z.
+    """
+    landmarks = as_array("landmarks", landmarks, (len(LANDMARK_NAMES), 3))
+    lateral = landmarks[LANDMARK_NAMES.index("lateral_epicondyle")]
+    medial = landmarks[LANDMARK_NAMES.index("medial_epicondyle")]
+    z_axis, x_axis = _orthonormal_pair(long_axis, medial - lateral, "long_axis", "landmarks")
+    rotation_matrix = np.column_stack([x_axis, np.cross(z_axis, x_axis), z_axis])
+    return SimilarityTransform(Rotation.from_matrix(rotation_matrix), 0.5 * (lateral + medial), 1.0)
+
+
+def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
+    """:func:`anatomical_frame` of a :class:`~femtrack_core.ssm.ShapeModel` instance, in the model frame.
+
+    Uses the instance's landmarks and the long axis stored at build time.
+    """
+    if tuple(model.landmark_names) != LANDMARK_NAMES:
+        raise ValueError(f"model: expected landmarks {LANDMARK_NAMES}, got {tuple(model.landmark_names)}")
+    try:
+        long_axis = model.metadata["anatomy"]["long_axis"]
+    except (KeyError, TypeError):
+        raise ValueError("model: expected metadata['anatomy']['long_axis'] (built by femtrack_core.build_ssm)") \
+            from None
+    return anatomical_frame(model.landmarks(weights), long_axis)
+
+
+def _orthonormal_pair(primary, secondary, primary_name: str, secondary_name: str):
+    """Unit ``primary`` and the unit part of ``secondary`` orthogonal to it."""
+    primary = as_array(primary_name, primary, (3,))
+    secondary = as_array(secondary_name, secondary, (3,))
+    primary_norm = np.linalg.norm(primary)
+    if primary_norm < 1e-12:
+        raise ValueError(f"{primary_name}: expected a non-zero direction, got {primary.tolist()}")
+    primary = primary / primary_norm
+    orthogonal = secondary - (secondary @ primary) * primary
+    orthogonal_norm = np.linalg.norm(orthogonal)
+    if orthogonal_norm < 1e-6 * max(np.linalg.norm(secondary), 1e-300):
+        raise ValueError(f"{secondary_name}: expected a direction not parallel to {primary_name}, "
+                         f"got {np.asarray(secondary).tolist()}")
+    return primary, orthogonal / orthogonal_norm
+
+
+def _fit_sphere(points: np.ndarray):
+    """Algebraic least-squares sphere: centre (3,), radius, RMS radial residual (mm)."""
+    design = np.column_stack([2.0 * points, np.ones(len(points))])
+    solution, *_ = np.linalg.lstsq(design, np.sum(points ** 2, axis=1), rcond=None)
+    centre = solution[:3]
+    radius = float(np.sqrt(solution[3] + centre @ centre))
+    rms = float(np.sqrt(np.mean((np.linalg.norm(points - centre, axis=1) - radius) ** 2)))
+    return centre, radius, rms

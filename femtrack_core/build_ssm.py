@@ -1,0 +1,167 @@
+"""Reproducible build of the distal-femur SSM from the LLP26 femurs.
+
+Usage::
+
+    python -m femtrack_core.build_ssm [--data DIR] [--exclude S01 S02 ...] [--output PATH]
+
+Steps: (1) load every ``Sxx_femur.ply`` (vertex order kept: vertex i
+corresponds across subjects); (2) rigid GPA of the whole femurs, and on their
+mean the femoral head, shaft axis and medial/anterior directions
+(:func:`~femtrack_core.anatomy.analyse_whole_femur`); (3) the distal crop
+decided once on that mean (:func:`~femtrack_core.ssm.crop_distal`) and applied
+to every subject; (4) GPA + PCA of the cropped shapes
+(:meth:`~femtrack_core.ssm.ShapeModel.build`); (5) the whole-femur axes carried
+into the model frame, the seven landmarks and the long axis
+(:func:`~femtrack_core.anatomy.locate_landmarks`); (6) save. The build is
+deterministic: the same data and options give a byte-identical file.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import re
+import sys
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+from femtrack_core.anatomy import LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, locate_landmarks
+from femtrack_core.shared_data import lower_limb_dir
+from femtrack_core.ssm import DEFAULT_MODEL_PATH, DISTAL_LENGTH_MM, ShapeModel, crop_distal, procrustes_align
+from femtrack_core.transform import register_similarity
+
+_SUBJECT_FILE = re.compile(r"^(S\d+)_femur\.ply$")
+
+
+def load_femurs(data_dir, *, exclude=()):
+    """Whole femurs of the LLP26 subjects, in correspondence.
+
+    Parameters
+    ----------
+    data_dir : path
+        Folder holding ``Sxx_femur.ply``.
+    exclude : sequence of str
+        Subject ids to leave out (e.g. held-out test patients).
+
+    Returns
+    -------
+    subjects : tuple of str
+        Sorted ids.
+    shapes : (O, V, 3) float, mm
+    faces : (F, 3) int
+    """
+    data_dir = Path(data_dir)
+    if not data_dir.is_dir():
+        raise ValueError(f"data_dir: expected a folder of Sxx_femur.ply files, got {str(data_dir)!r}")
+    available = sorted(match.group(1) for path in data_dir.iterdir() if (match := _SUBJECT_FILE.match(path.name)))
+    unknown = sorted(set(exclude) - set(available))
+    if unknown:
+        raise ValueError(f"exclude: expected subject ids among {available}, got unknown {unknown}")
+    subjects = tuple(subject for subject in available if subject not in set(exclude))
+    if len(subjects) < 3:
+        raise ValueError(f"exclude: expected at least 3 subjects left to build from, got {len(subjects)}")
+    shapes, faces = [], None
+    for subject in subjects:
+        # process=False keeps the vertex order, which carries the correspondence.
+        mesh = trimesh.load(data_dir / f"{subject}_femur.ply", process=False)
+        if faces is None:
+            faces = np.asarray(mesh.faces)
+        elif not np.array_equal(mesh.faces, faces):
+            raise ValueError(f"data_dir: expected identical topology for all subjects, {subject} differs")
+        shapes.append(np.asarray(mesh.vertices, dtype=float))
+    return subjects, np.stack(shapes), faces
+
+
+def build_distal_femur_model(data_dir, *, exclude=(), length_mm: float = DISTAL_LENGTH_MM,
+                             n_modes: int | None = None) -> ShapeModel:
+    """Build the distal-femur SSM with landmarks and anatomical metadata (module steps 1--5)."""
+    # (1) Load.
+    subjects, whole_shapes, whole_faces = load_femurs(data_dir, exclude=exclude)
+
+    # (2) Whole-femur GPA; head, shaft axis and sides on the whole mean.
+    whole_aligned, _, whole_iterations = procrustes_align(whole_shapes)
+    whole_mean = whole_aligned.mean(axis=0)
+    whole_axes = analyse_whole_femur(whole_mean)
+
+    # (3) Crop rule decided once on the whole mean, same vertex ids for all.
+    kept_vertex_ids, faces = crop_distal(whole_mean, whole_faces, axis=whole_axes.shaft_axis, length_mm=length_mm)
+
+    # (4) GPA + PCA of the cropped shapes.
+    model = ShapeModel.build(whole_shapes[:, kept_vertex_ids], faces, n_modes=n_modes, subjects=subjects)
+
+    # (5) Carry the whole-femur axes into the model frame (rigid fit of the
+    # whole mean's distal part onto the cropped mean), then the landmarks.
+    whole_to_model = register_similarity(whole_mean[kept_vertex_ids], model.mean, with_scale=False)
+    head_centre = whole_to_model.apply(whole_axes.head_centre[None])[0]
+    shaft_axis = whole_to_model.rotation.apply(whole_axes.shaft_axis)
+    landmark_vertices, long_axis = locate_landmarks(
+        model.mean, faces, head_centre=head_centre, long_axis=shaft_axis,
+        medial=whole_to_model.rotation.apply(whole_axes.medial))
+    frame = anatomical_frame(model.mean[landmark_vertices], long_axis)
+    frame_axes = frame.rotation.as_matrix()
+
+    metadata = {
+        "description": "Statistical shape model of the left distal femur (rigid GPA + PCA, paper Eq. 1-2).",
+        "source": ("LLP26 lower-limb-and-pelvis principal component model, Auckland Bioengineering Institute; "
+                   "PyPI package musculoskeletal-models 0.2.4; subjects rebuilt from their PCA scores"),
+        "licence": "MPL-2.0 (see LICENSE-MPL-2.0 and NOTICE.md beside the model file)",
+        "units": "mm",
+        "model_frame": ("origin at the centroid of the mean shape; axes of the LLP26 data: "
+                        "+x lateral, +y posterior, +z proximal (LPS)"),
+        "build_command": "python -m femtrack_core.build_ssm" + (" --exclude " + " ".join(sorted(exclude)) if exclude else "")
+                         + ("" if length_mm == DISTAL_LENGTH_MM else f" --length-mm {length_mm:g}"),
+        "build": {"excluded_subjects": sorted(exclude), "n_modes": n_modes,
+                  "whole_femur_gpa_iterations": whole_iterations},
+        "crop": {
+            "rule": ("on the rigid-GPA mean of the whole femurs: keep vertices within length_mm of the most "
+                     "distal vertex along the shaft axis, faces with all three vertices kept, the largest "
+                     "connected component; the same vertex ids for every subject"),
+            "length_mm": length_mm,
+            "whole_femur_vertex_count": int(len(whole_mean)),
+            "kept_vertex_ids": kept_vertex_ids.tolist(),
+        },
+        "anatomy": {
+            "side": "left",
+            "convention": ("Grood & Suntay 1983 / ISB (Wu et al. 2002): origin mid-epicondylar, X lateral->medial "
+                           "(subject's right), Y = Z x X anterior, Z epicondylar midpoint -> femoral-head centre"),
+            "long_axis": long_axis.tolist(),
+            "shaft_axis": shaft_axis.tolist(),
+            "medial_axis": frame_axes[:, 0].tolist(),
+            "anterior_axis": frame_axes[:, 1].tolist(),
+            "femoral_head_centre_mm": head_centre.tolist(),
+            "femoral_head_radius_mm": whole_axes.head_radius,
+        },
+    }
+    return dataclasses.replace(model, landmark_names=LANDMARK_NAMES, landmark_vertices=landmark_vertices,
+                               metadata={**model.metadata, **metadata})
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m femtrack_core.build_ssm", description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, default=lower_limb_dir(),
+                        help="folder of the LLP26 Sxx_femur.ply files (default: ../shared/data/llp26-lower-limb)")
+    parser.add_argument("--exclude", nargs="*", default=[], metavar="SUBJECT",
+                        help="subject ids to hold out, e.g. S01 S02")
+    parser.add_argument("--output", type=Path, default=DEFAULT_MODEL_PATH, help="model file (.npz) to write")
+    parser.add_argument("--length-mm", type=float, default=DISTAL_LENGTH_MM,
+                        help="distal length kept along the shaft axis (mm)")
+    arguments = parser.parse_args(argv)
+    if arguments.data is None:
+        parser.error("--data: the LLP26 folder was not found; pass its path")
+
+    model = build_distal_femur_model(arguments.data, exclude=arguments.exclude, length_mm=arguments.length_mm)
+    path = model.save(arguments.output)
+    explained = np.cumsum(model.explained_variance_ratio)
+    print(f"subjects: {len(model.subjects)} (excluded: {' '.join(arguments.exclude) or 'none'})")
+    print(f"vertices: {model.n_vertices}, faces: {len(model.faces)}, modes: {model.n_modes}")
+    print("variance explained by modes 1-3: "
+          + ", ".join(f"{100 * value:.1f}%" for value in explained[:3]) + " (cumulative)")
+    print("sigma of modes 1-3: " + ", ".join(f"{value:.1f} mm" for value in model.standard_deviations[:3]))
+    print(f"wrote {path} ({path.stat().st_size / 1e6:.2f} MB)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,495 @@
+"""Statistical shape model (SSM) of the distal femur, after Valenti et al. section 2.1.
+
+A shape is an ordered set of ``V`` vertices in correspondence (vertex ``i`` is
+the same anatomical point on every shape) plus one shared triangle list. The
+model is the mean shape ``M_bar`` and the principal modes ``M_o`` of the
+aligned training shapes (paper Eq. 1), and an instance is (Eq. 2)::
+
+    M_SSM = M_bar + sum_o alpha_o * M_o
+
+Conventions
+-----------
+* Millimetres throughout. The *model frame* has its origin at the centroid of
+  the mean shape; its axes are those of the training data after alignment.
+* A mode ``M_o`` is a unit-norm eigenvector of the ``3V``-dimensional
+  covariance, stored reshaped to ``(V, 3)``; its weight ``alpha_o`` is
+  therefore in mm (the root of the summed squared vertex displacements) and
+  has standard deviation ``sigma_o`` over the training population.
+* Alignment is *rigid* (rotation and translation, no scaling), so the model
+  stays in mm and the size variation of the population lives in the modes.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
+import trimesh
+
+from femtrack_core._checks import as_array, positive, positive_int
+from femtrack_core.transform import SimilarityTransform, register_similarity
+
+#: Length (mm) of the distal femur kept by :func:`crop_distal`, measured along
+#: the shaft axis from the most distal point. The condyles and the trochlea
+#: span the distal ~60 mm of an adult femur and the epicondyles lie 20--35 mm
+#: above the distal condyles; 100 mm adds ~40 mm of metaphysis and distal shaft,
+#: which is what a knee fluoroscopy field of view shows above the joint and
+#: what the paper's MRI knee volumes contain, and it gives the silhouette a
+#: shaft direction to lock the flexion angle on.
+DISTAL_LENGTH_MM = 100.0
+
+#: File of the embedded default model, built by :mod:`femtrack_core.build_ssm`.
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "distal_femur_ssm.npz"
+
+#: Generalised Procrustes analysis stops when the mean moves less than this (mm RMS).
+GPA_TOLERANCE_MM = 1e-10
+GPA_MAX_ITERATIONS = 100
+
+#: Eigenvalues below this fraction of the largest are numerical zeros (rank <= O - 1).
+_RELATIVE_EIGENVALUE_FLOOR = 1e-12
+
+# A fixed zip timestamp makes two builds of the same model byte-identical.
+_ZIP_DATE_TIME = (1980, 1, 1, 0, 0, 0)
+
+
+@dataclass(frozen=True)
+class ShapeModel:
+    """Point distribution model: mean shape, unit modes and their variances.
+
+    Attributes
+    ----------
+    mean : (V, 3) float, mm
+        Mean shape in the model frame, centroid at the origin.
+    modes : (M, V, 3) float
+        Unit-norm eigenvectors (each flattened ``(3V,)`` vector has norm 1),
+        mutually orthogonal, in order of decreasing variance.
+    variances : (M,) float, mm^2
+        Eigenvalues ``sigma_o^2`` of the covariance (paper Eq. 1), descending, > 0.
+    faces : (F, 3) int
+        Triangles indexing ``mean``; the same for every instance.
+    landmark_names : tuple of str
+        Names of the initialisation landmarks (see :mod:`femtrack_core.anatomy`).
+    landmark_vertices : (L,) int
+        Vertex index of each named landmark.
+    subjects : tuple of str
+        Identifiers of the training shapes.
+    metadata : dict
+        JSON-serialisable provenance: source, licence, crop rule, build parameters.
+    """
+
+    mean: np.ndarray
+    modes: np.ndarray
+    variances: np.ndarray
+    faces: np.ndarray
+    landmark_names: tuple = ()
+    landmark_vertices: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    subjects: tuple = ()
+    metadata: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        mean = as_array("mean", self.mean, (None, 3))
+        n_vertices = len(mean)
+        if n_vertices < 3:
+            raise ValueError(f"mean: expected at least 3 vertices, got {n_vertices}")
+        modes = as_array("modes", self.modes, (None, n_vertices, 3))
+        variances = as_array("variances", self.variances, (len(modes),))
+        if np.any(variances <= 0) or np.any(np.diff(variances) > 0):
+            raise ValueError(f"variances: expected positive values in descending order, got {variances.tolist()}")
+        flat_modes = modes.reshape(len(modes), 3 * n_vertices)
+        if not np.allclose(flat_modes @ flat_modes.T, np.eye(len(modes)), atol=1e-6):
+            raise ValueError("modes: expected orthonormal eigenvectors (unit norm, mutually orthogonal)")
+        faces = _as_faces("faces", self.faces, n_vertices)
+        landmark_names = tuple(self.landmark_names)
+        if not all(isinstance(name, str) and name for name in landmark_names) \
+                or len(set(landmark_names)) != len(landmark_names):
+            raise ValueError(f"landmark_names: expected distinct non-empty strings, got {landmark_names}")
+        landmark_vertices = _as_vertex_ids("landmark_vertices", self.landmark_vertices, n_vertices)
+        if len(landmark_vertices) != len(landmark_names):
+            raise ValueError(f"landmark_vertices: expected one vertex per landmark name ({len(landmark_names)}), "
+                             f"got {len(landmark_vertices)}")
+        subjects = tuple(self.subjects)
+        if not all(isinstance(subject, str) for subject in subjects):
+            raise ValueError(f"subjects: expected strings, got {subjects}")
+        if not isinstance(self.metadata, dict):
+            raise ValueError(f"metadata: expected a dict, got {type(self.metadata).__name__}")
+        for name, value in (("mean", mean), ("modes", modes), ("variances", variances), ("faces", faces),
+                            ("landmark_names", landmark_names), ("landmark_vertices", landmark_vertices),
+                            ("subjects", subjects)):
+            object.__setattr__(self, name, value)
+
+    # ------------------------------------------------------------------ building
+    @classmethod
+    def build(cls, shapes, faces, *, landmark_vertices=(), landmark_names=(), n_modes=None,
+              variance_fraction=None, subjects=None, metadata=None) -> "ShapeModel":
+        """Build the model from training shapes in correspondence.
+
+        Steps: (1) rigid generalised Procrustes alignment (:func:`procrustes_align`);
+        (2) PCA of the aligned shapes by SVD of the centred data matrix, with the
+        ``1 / (O - 1)`` covariance of the paper's Eq. 1; (3) keep the significant
+        modes (non-zero eigenvalues, hence at most ``O - 1``), optionally fewer.
+
+        Parameters
+        ----------
+        shapes : (O, V, 3) float, mm
+            Training shapes, ``O >= 2``, in any rigid pose.
+        faces : (F, 3) int
+            Shared triangles.
+        landmark_vertices : (L,) int
+            Vertex index of each landmark.
+        landmark_names : sequence of str, length L
+        n_modes : int, optional
+            Keep at most this many modes.
+        variance_fraction : float in (0, 1], optional
+            Keep the fewest modes whose variances sum to at least this fraction
+            of the total.
+        subjects : sequence of str, length O, optional
+            Training identifiers; default ``"0", "1", ...``.
+        metadata : dict, optional
+            Provenance; the GPA iteration count is added under ``"gpa_iterations"``.
+
+        Returns
+        -------
+        ShapeModel
+        """
+        shapes = as_array("shapes", shapes, (None, None, 3))
+        n_shapes = len(shapes)
+        if n_shapes < 2:
+            raise ValueError(f"shapes: expected at least 2 training shapes, got {n_shapes}")
+        subjects = tuple(str(index) for index in range(n_shapes)) if subjects is None else tuple(subjects)
+        if len(subjects) != n_shapes:
+            raise ValueError(f"subjects: expected {n_shapes} identifiers (one per shape), got {len(subjects)}")
+        if n_modes is not None:
+            n_modes = positive_int("n_modes", n_modes)
+        if variance_fraction is not None:
+            variance_fraction = positive("variance_fraction", variance_fraction)
+            if variance_fraction > 1.0:
+                raise ValueError(f"variance_fraction: expected a number in (0, 1], got {variance_fraction!r}")
+
+        # (1) Rigid GPA: the mean is the model, its centroid the model origin.
+        aligned, _, iterations = procrustes_align(shapes)
+        mean = aligned.mean(axis=0)
+
+        # (2) PCA. With X the centred (O, 3V) data matrix, D = X^T X / (O - 1)
+        # has eigenvectors the right singular vectors of X and eigenvalues
+        # s^2 / (O - 1); the SVD never forms the 3V x 3V matrix.
+        centred = (aligned - mean).reshape(n_shapes, -1)
+        _, singular_values, right_vectors = np.linalg.svd(centred, full_matrices=False)
+        eigenvalues = singular_values ** 2 / (n_shapes - 1)
+
+        # (3) Significant modes: non-zero eigenvalues (the centring removes one
+        # degree of freedom, so at most O - 1), then the optional limits.
+        n_keep = int(np.count_nonzero(eigenvalues > _RELATIVE_EIGENVALUE_FLOOR * max(eigenvalues[0], 1e-300)))
+        n_keep = min(n_keep, n_shapes - 1)
+        if variance_fraction is not None and n_keep:
+            cumulative = np.cumsum(eigenvalues[:n_keep]) / np.sum(eigenvalues[:n_keep])
+            n_keep = int(np.searchsorted(cumulative, variance_fraction * (1 - 1e-12)) + 1)
+        if n_modes is not None:
+            n_keep = min(n_keep, n_modes)
+        modes = right_vectors[:n_keep]
+        # An eigenvector's sign is arbitrary; fix it (largest entry positive) so
+        # that rebuilding the same data gives the same file.
+        largest = np.argmax(np.abs(modes), axis=1)
+        modes = modes * np.sign(modes[np.arange(n_keep), largest])[:, None]
+
+        metadata = dict(metadata or {})
+        metadata["gpa_iterations"] = iterations
+        return cls(mean=mean, modes=modes.reshape(n_keep, shapes.shape[1], 3), variances=eigenvalues[:n_keep], faces=faces,
+                   landmark_names=tuple(landmark_names), landmark_vertices=np.asarray(landmark_vertices, dtype=int),
+                   subjects=subjects, metadata=metadata)
+
+    # ---------------------------------------------------------------- properties
+    @property
+    def n_vertices(self) -> int:
+        return len(self.mean)
+
+    @property
+    def n_modes(self) -> int:
+        return len(self.modes)
+
+    @property
+    def standard_deviations(self) -> np.ndarray:
+        """(M,) float, mm: ``sigma_o``, the spread of each mode weight in the training set."""
+        return np.sqrt(self.variances)
+
+    @property
+    def explained_variance_ratio(self) -> np.ndarray:
+        """(M,) float: each mode's share of the total variance kept in the model."""
+        return self.variances / np.sum(self.variances)
+
+    # ---------------------------------------------------------------- instances
+    def instance(self, weights=None) -> np.ndarray:
+        """Shape of Eq. 2: ``mean + sum_o weights[o] * modes[o]``.
+
+        Parameters
+        ----------
+        weights : (M',) float, mm, optional
+            ``alpha_o`` for the first ``M' <= M`` modes; the others are 0.
+            ``None`` gives the mean.
+
+        Returns
+        -------
+        vertices : (V, 3) float, mm, model frame
+        """
+        weights = self._weights(weights)
+        return self.mean + np.tensordot(weights, self.modes[:len(weights)], axes=1)
+
+    def landmarks(self, weights=None) -> np.ndarray:
+        """(L, 3) float, mm: the landmark vertices of :meth:`instance`, in ``landmark_names`` order."""
+        return self.instance(weights)[self.landmark_vertices]
+
+    def landmark(self, name: str, weights=None) -> np.ndarray:
+        """(3,) float, mm: one named landmark of :meth:`instance`."""
+        if name not in self.landmark_names:
+            raise ValueError(f"name: expected one of {self.landmark_names}, got {name!r}")
+        return self.instance(weights)[self.landmark_vertices[self.landmark_names.index(name)]]
+
+    def mesh(self, weights=None) -> trimesh.Trimesh:
+        """:meth:`instance` as a triangle mesh (vertex order kept)."""
+        return trimesh.Trimesh(self.instance(weights), self.faces, process=False)
+
+    def fit(self, shape, *, max_iterations: int = 50, tolerance_mm: float = 1e-9):
+        """Weights and rigid pose that best explain a shape in correspondence.
+
+        Alternates (a) the rigid least-squares pose of the current instance onto
+        ``shape`` and (b) the least-squares weights of the shape brought back to
+        the model frame, which for orthonormal modes is the projection
+        ``alpha = M^T (x - mean)``.
+
+        Parameters
+        ----------
+        shape : (V, 3) float, mm
+            Vertices in correspondence with the model, in any rigid pose.
+        max_iterations : int
+        tolerance_mm : float
+            Stop when the RMS vertex change of the model-frame shape is below this.
+
+        Returns
+        -------
+        weights : (M,) float, mm
+        pose : SimilarityTransform
+            Rigid (scale 1), so that ``pose.apply(self.instance(weights)) ~ shape``.
+        """
+        shape = as_array("shape", shape, (self.n_vertices, 3))
+        max_iterations = positive_int("max_iterations", max_iterations)
+        tolerance_mm = positive("tolerance_mm", tolerance_mm)
+        flat_modes = self.modes.reshape(self.n_modes, 3 * self.n_vertices)
+        weights = np.zeros(self.n_modes)
+        previous = None
+        for _ in range(max_iterations):
+            pose = register_similarity(self.instance(weights), shape, with_scale=False)
+            in_model_frame = pose.inverse().apply(shape)
+            weights = flat_modes @ (in_model_frame - self.mean).ravel()
+            if previous is not None and _rms(in_model_frame - previous) < tolerance_mm:
+                break
+            previous = in_model_frame
+        return weights, pose
+
+    def _weights(self, weights) -> np.ndarray:
+        if weights is None:
+            return np.zeros(0)
+        weights = as_array("weights", weights, (None,))
+        if len(weights) > self.n_modes:
+            raise ValueError(f"weights: expected at most {self.n_modes} mode weights, got {len(weights)}")
+        return weights
+
+    # ------------------------------------------------------------------ file I/O
+    def save(self, path) -> Path:
+        """Write the model to one ``.npz`` file (no pickles; metadata as JSON).
+
+        The archive is written with fixed timestamps, so the same model gives
+        the same bytes. Returns the path written.
+        """
+        path = Path(path)
+        if path.suffix != ".npz":
+            raise ValueError(f"path: expected a file name ending in .npz, got {str(path)!r}")
+        try:
+            metadata_json = json.dumps(self.metadata, sort_keys=True)
+        except TypeError as error:
+            raise ValueError(f"metadata: expected JSON-serialisable values ({error})") from None
+        entries = {
+            "mean": self.mean,
+            "modes": self.modes,
+            "variances": self.variances,
+            "faces": self.faces.astype(np.int32),
+            "landmark_vertices": self.landmark_vertices.astype(np.int32),
+            "landmark_names": np.array(self.landmark_names, dtype=str),
+            "subjects": np.array(self.subjects, dtype=str),
+            "metadata": np.array(metadata_json),
+        }
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+            for name, array in entries.items():
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE_TIME)
+                info.compress_type = zipfile.ZIP_DEFLATED
+                with archive.open(info, "w") as stream:
+                    np.lib.format.write_array(stream, np.ascontiguousarray(array), allow_pickle=False)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "ShapeModel":
+        """Read a model written by :meth:`save` (computations in float64)."""
+        path = Path(path)
+        if not path.is_file():
+            raise ValueError(f"path: expected an existing .npz model file, got {str(path)!r}")
+        with np.load(path, allow_pickle=False) as archive:
+            missing = {"mean", "modes", "variances", "faces", "landmark_vertices", "landmark_names",
+                       "subjects", "metadata"} - set(archive.files)
+            if missing:
+                raise ValueError(f"path: expected a shape model file, {str(path)!r} lacks {sorted(missing)}")
+            return cls(mean=archive["mean"].astype(np.float64),
+                       modes=archive["modes"].astype(np.float64),
+                       variances=archive["variances"].astype(np.float64),
+                       faces=archive["faces"].astype(np.int64),
+                       landmark_names=tuple(str(name) for name in archive["landmark_names"]),
+                       landmark_vertices=archive["landmark_vertices"].astype(np.int64),
+                       subjects=tuple(str(subject) for subject in archive["subjects"]),
+                       metadata=json.loads(archive["metadata"].item()))
+
+
+def default_model() -> ShapeModel:
+    """The embedded distal-femur SSM (23 LLP26 subjects; see ``data/NOTICE.md``)."""
+    return ShapeModel.load(DEFAULT_MODEL_PATH)
+
+
+def procrustes_align(shapes, *, tolerance_mm: float = GPA_TOLERANCE_MM, max_iterations: int = GPA_MAX_ITERATIONS):
+    """Rigid generalised Procrustes alignment of shapes in correspondence.
+
+    Each shape is rigidly registered (rotation and translation, no scale) onto
+    the current mean, the mean is recomputed, and this repeats until the mean
+    stops moving. The mean is then rotated, as a whole with the aligned shapes,
+    onto the plain average of the input shapes, so the model frame keeps the
+    axes of the training data (and does not depend on the order of the shapes),
+    and translated to put its centroid at the origin.
+
+    Parameters
+    ----------
+    shapes : (O, V, 3) float, mm
+        ``O >= 2`` shapes.
+    tolerance_mm : float
+        Convergence threshold on the RMS vertex change of the mean.
+    max_iterations : int
+
+    Returns
+    -------
+    aligned : (O, V, 3) float, mm
+        The shapes in the model frame; their mean has its centroid at the origin.
+    poses : list of SimilarityTransform
+        Rigid ``poses[o]`` with ``poses[o].apply(shapes[o]) == aligned[o]``.
+    iterations : int
+        Alignment passes until convergence.
+    """
+    shapes = as_array("shapes", shapes, (None, None, 3))
+    if len(shapes) < 2:
+        raise ValueError(f"shapes: expected at least 2 shapes, got {len(shapes)}")
+    tolerance_mm = positive("tolerance_mm", tolerance_mm)
+    max_iterations = positive_int("max_iterations", max_iterations)
+
+    # Initial reference: the first shape, centred (any shape would do; the
+    # final orientation step below removes the dependence).
+    reference = shapes[0] - shapes[0].mean(axis=0)
+    for iterations in range(1, max_iterations + 1):
+        poses = [register_similarity(shape, reference, with_scale=False) for shape in shapes]
+        mean = np.mean([pose.apply(shape) for pose, shape in zip(poses, shapes)], axis=0)
+        # Re-fix the mean's pose on the reference so only its shape evolves.
+        mean = register_similarity(mean, reference, with_scale=False).apply(mean)
+        converged = _rms(mean - reference) < tolerance_mm
+        reference = mean
+        if converged:
+            break
+
+    # Orient the converged mean like the input data, centroid at the origin.
+    orientation = register_similarity(reference, shapes.mean(axis=0), with_scale=False)
+    to_model = SimilarityTransform(orientation.rotation, -orientation.rotation.apply(reference.mean(axis=0)))
+    poses = [to_model * register_similarity(shape, reference, with_scale=False) for shape in shapes]
+    aligned = np.stack([pose.apply(shape) for pose, shape in zip(poses, shapes)])
+    return aligned, poses, iterations
+
+
+def crop_distal(vertices, faces, *, axis, length_mm: float = DISTAL_LENGTH_MM):
+    """Distal-femur crop rule that keeps correspondence.
+
+    Decided once, on the mean of the whole femurs; the returned vertex ids are
+    then taken from every subject, so the cropped shapes stay in correspondence.
+    Rule: keep the vertices whose coordinate along ``axis`` lies within
+    ``length_mm`` of the most distal vertex; keep the faces whose three vertices
+    are all kept; keep the largest connected component of those faces; reindex.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+        Whole-femur mean shape.
+    faces : (F, 3) int
+    axis : (3,) float
+        Long (shaft) axis, pointing proximally; normalised here.
+    length_mm : float
+        Length kept above the most distal point (default :data:`DISTAL_LENGTH_MM`).
+
+    Returns
+    -------
+    kept_vertex_ids : (V',) int
+        Indices into ``vertices``, ascending.
+    new_faces : (F', 3) int
+        Triangles indexing the kept vertices (``vertices[kept_vertex_ids]``).
+    """
+    vertices = as_array("vertices", vertices, (None, 3))
+    faces = _as_faces("faces", faces, len(vertices))
+    axis = _unit("axis", axis)
+    length_mm = positive("length_mm", length_mm)
+
+    # Step 1: vertices within length_mm of the most distal point.
+    height = vertices @ axis
+    inside = height <= height.min() + length_mm
+    # Step 2: faces entirely inside the slab.
+    kept_faces = faces[np.all(inside[faces], axis=1)]
+    if len(kept_faces) == 0:
+        raise ValueError(f"length_mm: expected a length keeping at least one face, got {length_mm!r}")
+    # Step 3: largest connected component (vertex graph of the kept faces).
+    edges = np.concatenate([kept_faces[:, [0, 1]], kept_faces[:, [1, 2]], kept_faces[:, [2, 0]]])
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
+                                    shape=(len(vertices), len(vertices)))
+    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    face_labels = labels[kept_faces[:, 0]]
+    largest = np.bincount(face_labels).argmax()
+    kept_faces = kept_faces[face_labels == largest]
+    # Step 4: reindex.
+    kept_vertex_ids = np.unique(kept_faces)
+    new_index = np.full(len(vertices), -1, dtype=np.int64)
+    new_index[kept_vertex_ids] = np.arange(len(kept_vertex_ids))
+    return kept_vertex_ids, new_index[kept_faces]
+
+
+def _as_faces(name: str, faces, n_vertices: int) -> np.ndarray:
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise ValueError(f"{name}: expected shape (F, 3) with F >= 1, got {faces.shape}")
+    if faces.dtype.kind not in "iu":
+        raise ValueError(f"{name}: expected integer vertex indices, got dtype {faces.dtype}")
+    if faces.min() < 0 or faces.max() >= n_vertices:
+        raise ValueError(f"{name}: expected indices in [0, {n_vertices}), got range [{faces.min()}, {faces.max()}]")
+    return faces.astype(np.int64)
+
+
+def _as_vertex_ids(name: str, ids, n_vertices: int) -> np.ndarray:
+    ids = np.asarray(ids)
+    if ids.ndim != 1:
+        raise ValueError(f"{name}: expected shape (L,), got {ids.shape}")
+    if len(ids) and (ids.dtype.kind not in "iu" or ids.min() < 0 or ids.max() >= n_vertices):
+        raise ValueError(f"{name}: expected integer indices in [0, {n_vertices}), got {ids.tolist()}")
+    return ids.astype(np.int64)
+
+
+def _unit(name: str, vector) -> np.ndarray:
+    vector = as_array(name, vector, (3,))
+    norm = np.linalg.norm(vector)
+    if norm < 1e-12:
+        raise ValueError(f"{name}: expected a non-zero direction, got {vector.tolist()}")
+    return vector / norm
+
+
+def _rms(differences: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum(differences ** 2, axis=-1))))

@@ -1,0 +1,126 @@
+"""Known-answer tests of the landmarks and anatomical frame (femtrack_core.anatomy)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from femtrack_core.anatomy import (LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, find_landmarks,
+                                   locate_landmarks, model_anatomical_frame)
+from femtrack_core.shared_data import lower_limb_dir
+from femtrack_core.ssm import default_model
+from femtrack_core.transform import SimilarityTransform
+
+needs_llp26 = pytest.mark.skipif(lower_limb_dir() is None, reason="../shared/data/llp26-lower-limb not present")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return default_model()
+
+
+@pytest.fixture(scope="module")
+def anatomical_landmarks(model):
+    """The mean model's landmarks in its anatomical frame, by name."""
+    frame = model_anatomical_frame(model)
+    return dict(zip(LANDMARK_NAMES, frame.inverse().apply(model.landmarks())))
+
+
+def test_default_model_has_the_seven_named_landmarks(model):
+    assert model.landmark_names == LANDMARK_NAMES
+    assert len(set(model.landmark_vertices.tolist())) == 7
+
+
+def test_landmarks_have_anatomical_geometry(anatomical_landmarks):
+    lm = anatomical_landmarks
+    # Origin mid-epicondylar, X along the transepicondylar axis: lateral -X, medial +X.
+    np.testing.assert_allclose(lm["lateral_epicondyle"] + lm["medial_epicondyle"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(lm["medial_epicondyle"][1], 0.0, atol=1e-9)
+    assert 60.0 < lm["medial_epicondyle"][0] - lm["lateral_epicondyle"][0] < 110.0
+    for side, sign in (("lateral", -1), ("medial", 1)):
+        # Condyle landmarks on their own side of the midline.
+        assert sign * lm[f"{side}_condyle_distal"][0] > 5.0
+        assert sign * lm[f"{side}_condyle_posterior"][0] > 5.0
+        # Distal points 15-40 mm below the epicondyles, posterior points behind them.
+        assert -40.0 < lm[f"{side}_condyle_distal"][2] < -15.0
+        assert lm[f"{side}_condyle_posterior"][1] < -15.0
+    # The trochlear groove is anterior, between the condyles, near the epicondylar height.
+    groove = lm["trochlear_groove"]
+    assert groove[1] > 20.0 and abs(groove[0]) < 15.0 and abs(groove[2]) < 10.0
+
+
+def test_model_frame_orientation_matches_the_data(model):
+    """LLP26 data (and the model frame): +x lateral, +y posterior, +z proximal."""
+    rotation = model_anatomical_frame(model).rotation.as_matrix()
+    assert np.linalg.det(rotation) == pytest.approx(1.0)
+    medial, anterior, proximal = rotation.T
+    assert medial[0] < -0.9 and anterior[1] < -0.9 and proximal[2] > 0.9
+    head = np.array(model.metadata["anatomy"]["femoral_head_centre_mm"])
+    head_in_frame = model_anatomical_frame(model).inverse().apply(head[None])[0]
+    np.testing.assert_allclose(head_in_frame[:2], 0.0, atol=1e-9)
+    assert 350.0 < head_in_frame[2] < 480.0
+
+
+def test_anatomical_frame_recovers_a_known_pose():
+    local = np.array([[-40, 0, 0], [40, 0, 0], [-22, 5, -28], [22, 5, -30],
+                      [-25, -25, -6], [24, -27, -6], [-3, 32, -4]], dtype=float)
+    truth = SimilarityTransform(Rotation.from_euler("xyz", [20, -35, 110], degrees=True), np.array([5., 80., -9.]))
+    frame = anatomical_frame(truth.apply(local), truth.rotation.apply([0.0, 0.0, 3.0]))
+    assert frame.scale == 1.0
+    np.testing.assert_allclose(frame.as_matrix(), truth.as_matrix(), atol=1e-12)
+
+
+def test_landmarks_are_invariant_to_a_rigid_motion(model):
+    axes = model.metadata["anatomy"]
+    motion = SimilarityTransform(Rotation.from_rotvec([0.3, -1.2, 0.7]), np.array([100.0, -40.0, 20.0]))
+    ids, long_axis = locate_landmarks(
+        motion.apply(model.mean), model.faces, head_centre=motion.apply([axes["femoral_head_centre_mm"]])[0],
+        long_axis=motion.rotation.apply(axes["shaft_axis"]), medial=motion.rotation.apply(axes["medial_axis"]))
+    np.testing.assert_array_equal(ids, model.landmark_vertices)
+    np.testing.assert_allclose(long_axis, motion.rotation.apply(axes["long_axis"]), atol=1e-12)
+
+
+def test_find_landmarks_in_the_models_own_axes_is_a_fixed_point(model):
+    axes = model.metadata["anatomy"]
+    ids = find_landmarks(model.mean, model.faces, long_axis=axes["long_axis"], medial=axes["medial_axis"])
+    np.testing.assert_array_equal(ids, model.landmark_vertices)
+
+
+@needs_llp26
+def test_whole_femur_axes_of_a_left_femur():
+    vertices = trimesh.load(lower_limb_dir() / "S01_femur.ply", process=False).vertices
+    axes = analyse_whole_femur(vertices)
+    assert 18.0 < axes.head_radius < 30.0
+    assert axes.head_centre[2] > vertices[:, 2].max() - 2 * axes.head_radius
+    assert axes.shaft_axis[2] > 0.95 and axes.medial[0] < -0.8 and axes.anterior[1] < -0.8
+    assert abs(axes.shaft_axis @ axes.medial) < 1e-12
+
+
+@needs_llp26
+def test_a_mirrored_right_femur_is_rejected():
+    vertices = trimesh.load(lower_limb_dir() / "S01_femur.ply", process=False).vertices * [-1.0, 1.0, 1.0]
+    with pytest.raises(ValueError, match="vertices: expected a left femur"):
+        analyse_whole_femur(vertices)
+
+
+def test_bad_input_raises_naming_the_argument(model):
+    landmarks = model.landmarks()
+    with pytest.raises(ValueError, match="landmarks"):
+        anatomical_frame(landmarks[:6], [0, 0, 1])
+    with pytest.raises(ValueError, match="long_axis"):
+        anatomical_frame(landmarks, [0, 0, 0])
+    with pytest.raises(ValueError, match="long_axis"):
+        anatomical_frame(landmarks, [np.nan, 0, 1])
+    transepicondylar = landmarks[1] - landmarks[0]
+    with pytest.raises(ValueError, match="landmarks: expected a direction not parallel"):
+        anatomical_frame(landmarks, transepicondylar)
+    with pytest.raises(ValueError, match="faces"):
+        find_landmarks(model.mean, model.faces + model.n_vertices, long_axis=[0, 0, 1], medial=[-1, 0, 0])
+    with pytest.raises(ValueError, match="medial"):
+        find_landmarks(model.mean, model.faces, long_axis=[0, 0, 1], medial=[0, 0, 2])
+    with pytest.raises(ValueError, match="vertices"):
+        analyse_whole_femur(np.zeros((10, 3)))
+    with pytest.raises(ValueError, match="model"):
+        model_anatomical_frame(dataclasses.replace(model, metadata={}))
