@@ -1,0 +1,133 @@
+"""Known answers for the cost, the GA and the tracker on silhouette-only scenes.
+
+The scenes are the default SSM's mesh rendered at a known pose in the paper's
+L0--F rig (:func:`femtrack_core.simulate.simulate_sequence`), so the exact
+answer is known and the contour has no edge-detection error.
+"""
+
+import numpy as np
+import pytest
+
+from femtrack_core.cost import ContourObservation, match_view, silhouette_cost
+from femtrack_core.ga import GAConfig, minimise_ga
+from femtrack_core.silhouette import MeshTopology
+from femtrack_core.simulate import pose_error, simulate_sequence
+from femtrack_core.ssm import default_model
+from femtrack_core.tracker import FemurTracker, TrackerConfig, posed_population
+
+
+@pytest.fixture(scope="module")
+def model():
+    return default_model()
+
+
+@pytest.fixture(scope="module")
+def sequence(model):
+    return simulate_sequence(model, n_frames=3, seed=7)
+
+
+def test_cost_is_small_at_truth_and_grows_away_from_it(model, sequence):
+    frame = sequence.frames[0]
+    topology = MeshTopology.from_faces(model.faces, len(model.mean))
+    observations = [ContourObservation(v, c) for v, c in zip(frame.views, frame.contours)]
+    truth = frame.true_pose.apply(sequence.true_vertices)
+    pixels = sum(len(o.contour) for o in observations)
+    at_truth = silhouette_cost(truth, topology, observations, silhouette="contour_edges") / pixels
+    assert at_truth < 0.15  # mm per contour pixel: rasterisation only
+    deltas = np.array([[0, 0, 0, 0, 0, 0, 0], [3, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 3, 0, 0]], float)
+    posed, _ = posed_population(sequence.true_vertices, frame.true_pose, deltas)
+    costs = silhouette_cost(posed, topology, observations)
+    assert costs[0] < costs[1] and costs[0] < costs[2]
+    # The batched cost equals the one-at-a-time cost.
+    assert costs[1] == pytest.approx(silhouette_cost(posed[1], topology, observations))
+
+
+def test_match_view_pairs_every_contour_pixel(model, sequence):
+    frame = sequence.frames[0]
+    topology = MeshTopology.from_faces(model.faces, len(model.mean))
+    observation = ContourObservation(frame.views[0], frame.contours[0])
+    match = match_view(frame.true_pose.apply(sequence.true_vertices), topology, observation,
+                       silhouette="contour_edges")
+    assert match.nearest.shape == (len(frame.contours[0]),)
+    np.testing.assert_allclose(match.vertex_weights.sum(axis=1), 1.0)
+    np.testing.assert_allclose(match.matched_points(frame.true_pose.apply(sequence.true_vertices)),
+                               match.silhouette_points[match.nearest], atol=1e-9)
+    with pytest.raises(ValueError, match="silhouette: expected one of"):
+        match_view(sequence.true_vertices, topology, observation, silhouette="nope")
+
+
+def test_ga_minimises_a_quadratic_and_is_deterministic():
+    target = np.array([3.0, -2.0, 1.0, 0.5])
+
+    def objective(population):
+        return np.sum((population - target) ** 2, axis=1)
+
+    results = [minimise_ga(objective, np.zeros(4), np.full(4, 5.0), np.random.default_rng(11))
+               for _ in range(2)]
+    assert results[0].best_cost < 0.05
+    np.testing.assert_array_equal(results[0].best, results[1].best)
+    assert results[0].evaluations == 40 + 100 * 38
+    assert np.all(np.diff(results[0].history) <= 0)  # elitism: the best never gets worse
+
+
+def test_ga_bad_input_raises():
+    with pytest.raises(ValueError, match="elite_count: expected 0 <= elite_count < population_size=4"):
+        GAConfig(population_size=4, elite_count=4)
+    with pytest.raises(ValueError, match="half_range: expected values > 0"):
+        minimise_ga(lambda p: p.sum(1), np.zeros(2), np.zeros(2), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="objective: returned NaN"):
+        minimise_ga(lambda p: np.full(len(p), np.nan), np.zeros(2), np.ones(2), np.random.default_rng(0))
+    with pytest.raises(ValueError, match="rng: expected numpy.random.Generator"):
+        minimise_ga(lambda p: p.sum(1), np.zeros(2), np.ones(2), 42)
+
+
+def known_shape_tracker(model, sequence, mode, start_delta):
+    tracker = FemurTracker(model, TrackerConfig(mode=mode, seed=3), shape_weights=sequence.true_weights)
+    tracker.initialise(sequence.frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
+    # Start from a known offset of the true pose instead of the landmark pose.
+    tracker._pose = sequence.frames[0].true_pose.perturbed(start_delta)
+    return tracker
+
+
+def test_paper_ga_recovers_known_pose(model, sequence):
+    """Paper mode: the published GA from a pose off by ~5 deg and ~5 mm."""
+    start = np.array([4.0, -3.0, 3.0, 3.0, -4.0, 2.0, 0.03])
+    tracker = known_shape_tracker(model, sequence, "paper", start)
+    result = tracker.track(sequence.frames[0].views, sequence.frames[0].contours)
+    rotation, translation = pose_error(result.pose, sequence.frames[0].true_pose, sequence.true_vertices)
+    # Stated tolerance: the GA ends within 2.5 deg, 1.5 mm and 3 % scale of the truth.
+    assert np.abs(rotation).max() < 2.5
+    assert np.abs(translation).max() < 1.5
+    assert abs(result.pose.scale - 1.0) < 0.03
+    assert result.generations == 100 and result.evaluations == 40 + 100 * 38
+
+
+def test_default_mode_tracks_known_shape_accurately(model, sequence):
+    tracker = known_shape_tracker(model, sequence, "default", np.array([4.0, -3.0, 3.0, 3.0, -4.0, 2.0, 0.03]))
+    for frame in sequence.frames:
+        result = tracker.track(frame.views, frame.contours)
+        rotation, translation = pose_error(result.pose, frame.true_pose, sequence.true_vertices)
+        assert np.abs(rotation).max() < 0.2 and np.abs(translation).max() < 0.2
+        assert not result.lost
+
+
+def test_tracker_requires_initialisation_and_checks_input(model, sequence):
+    tracker = FemurTracker(model)
+    frame = sequence.frames[0]
+    with pytest.raises(RuntimeError, match="not initialised"):
+        tracker.track(frame.views, frame.contours)
+    with pytest.raises(ValueError, match=r"landmarks_a: expected shape \(7, 2\)"):
+        tracker.initialise(frame.views, sequence.landmarks_a[:5], sequence.landmarks_b)
+    with pytest.raises(ValueError, match="views: expected two XRayView"):
+        tracker.initialise(frame.views[:1], sequence.landmarks_a, sequence.landmarks_b)
+    with pytest.raises(ValueError, match="mode: expected one of"):
+        TrackerConfig(mode="fast")
+
+
+def test_landmark_initialisation_is_close(model, sequence):
+    tracker = FemurTracker(model, shape_weights=sequence.true_weights)
+    initial = tracker.initialise(sequence.frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
+    rotation, translation = pose_error(initial.pose, sequence.frames[0].true_pose, sequence.true_vertices)
+    # 2 px click noise: a few degrees and millimetres, inside the GA's +-10 deg / +-10 mm.
+    assert np.abs(rotation).max() < 5.0 and np.abs(translation).max() < 5.0
+    assert initial.ray_gaps.shape == (7,) and np.all(initial.residuals < 5.0)
