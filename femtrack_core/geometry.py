@@ -195,7 +195,7 @@ class XRayView:
         projection = as_array("projection", projection, (3, 4))
         spacing_u = positive("pixel_spacing_u", pixel_spacing_u)
         left = projection[:, :3]
-        if abs(np.linalg.det(left)) < 1e-12 * np.linalg.norm(left) ** 3:
+        if abs(np.linalg.det(left)) <= 1e-12 * np.linalg.norm(left) ** 3:
             raise ValueError("projection: expected an invertible left 3x3 block, got a singular one")
         # P is defined up to scale; take the sign whose left block has det > 0
         # (x ~ K [R | t] with a positive-diagonal K), so that w > 0 in front.
