@@ -170,24 +170,31 @@ def _sample_segments(starts, ends, spacing_mm: float) -> np.ndarray:
     return np.repeat(starts, counts, axis=0) * (1 - fraction) + np.repeat(ends, counts, axis=0) * fraction
 
 
-def pose_error(estimate: SimilarityTransform, truth: SimilarityTransform, points) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation and translation error of a pose, in the model frame.
+def pose_error(estimate: SimilarityTransform, truth: SimilarityTransform,
+               frame: SimilarityTransform | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Rotation and translation error of a pose, expressed in a body frame.
+
+    The error is the motion taking the true body frame to where the
+    estimated pose puts it, ``E = (truth * frame)^-1 * (estimate * frame)``,
+    read in the true body frame's axes.
 
     Parameters
     ----------
     estimate, truth : SimilarityTransform
-    points : (N, 3) float, mm
-        Model-frame points whose displacement measures the translation error
-        (e.g. the centroid; the anatomical-frame errors are in the validation
-        module).
+        Model frame to world.
+    frame : SimilarityTransform, optional
+        Body frame to model frame, e.g. the femur's anatomical frame
+        (:func:`femtrack_core.anatomy.model_anatomical_frame`); default: the
+        model frame itself.
 
     Returns
     -------
     rotation_deg : (3,) float
-        Euler angles (x, y, z) of ``R_true^T R_est``.
+        Euler angles of ``E`` about the frame's x, y, z axes (extrinsic
+        ``"xyz"``; for errors of a few degrees the order hardly matters).
     translation_mm : (3,) float
-        Mean world displacement of ``points``.
+        Displacement of the frame's origin along its x, y, z axes.
     """
-    points = as_array("points", points, (None, 3))
-    rotation = (truth.rotation.inv() * estimate.rotation).as_euler("xyz", degrees=True)
-    return rotation, (estimate.apply(points) - truth.apply(points)).mean(axis=0)
+    frame = SimilarityTransform.identity() if frame is None else frame
+    error = (truth * frame).inverse() * (estimate * frame)
+    return error.rotation.as_euler("xyz", degrees=True), error.translation

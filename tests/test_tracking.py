@@ -94,7 +94,7 @@ def test_paper_ga_recovers_known_pose(model, sequence):
     start = np.array([4.0, -3.0, 3.0, 3.0, -4.0, 2.0, 0.03])
     tracker = known_shape_tracker(model, sequence, "paper", start)
     result = tracker.track(sequence.frames[0].views, sequence.frames[0].contours)
-    rotation, translation = pose_error(result.pose, sequence.frames[0].true_pose, sequence.true_vertices)
+    rotation, translation = pose_error(result.pose, sequence.frames[0].true_pose)
     # Stated tolerance: the GA ends within 2.5 deg, 1.5 mm and 3 % scale of the truth.
     assert np.abs(rotation).max() < 2.5
     assert np.abs(translation).max() < 1.5
@@ -106,7 +106,7 @@ def test_default_mode_tracks_known_shape_accurately(model, sequence):
     tracker = known_shape_tracker(model, sequence, "default", np.array([4.0, -3.0, 3.0, 3.0, -4.0, 2.0, 0.03]))
     for frame in sequence.frames:
         result = tracker.track(frame.views, frame.contours)
-        rotation, translation = pose_error(result.pose, frame.true_pose, sequence.true_vertices)
+        rotation, translation = pose_error(result.pose, frame.true_pose)
         assert np.abs(rotation).max() < 0.2 and np.abs(translation).max() < 0.2
         assert not result.lost
 
@@ -127,7 +127,7 @@ def test_tracker_requires_initialisation_and_checks_input(model, sequence):
 def test_landmark_initialisation_is_close(model, sequence):
     tracker = FemurTracker(model, shape_weights=sequence.true_weights)
     initial = tracker.initialise(sequence.frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
-    rotation, translation = pose_error(initial.pose, sequence.frames[0].true_pose, sequence.true_vertices)
+    rotation, translation = pose_error(initial.pose, sequence.frames[0].true_pose)
     # 2 px click noise: a few degrees and millimetres, inside the GA's +-10 deg / +-10 mm.
     assert np.abs(rotation).max() < 5.0 and np.abs(translation).max() < 5.0
     assert initial.ray_gaps.shape == (7,) and np.all(initial.residuals < 5.0)
