@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 from PIL import Image, ImageDraw
+from scipy import ndimage
 from skimage import feature, measure
 
 from femtrack_core._checks import as_array, positive, positive_int
@@ -45,12 +46,59 @@ def extract_edges(image, *, sigma: float = 2.0, low_threshold: float | None = No
     sigma = positive("sigma", sigma)
     span = float(image.max() - image.min())
     scaled = (image - image.min()) / span if span > 0 else np.zeros_like(image)
+    top, left = 0, 0
     if mask is not None:
         mask = _as_mask(mask, image.shape)
+        if not np.any(mask):
+            return np.zeros((0, 2))
+        # Edge detection only on the mask's bounding box (plus the smoothing
+        # kernel's reach): the result inside the mask is the same, much cheaper.
+        rows, cols = np.nonzero(mask)
+        pad = int(np.ceil(4 * sigma)) + 1
+        top, left = max(rows.min() - pad, 0), max(cols.min() - pad, 0)
+        bottom, right = min(rows.max() + pad + 1, image.shape[0]), min(cols.max() + pad + 1, image.shape[1])
+        scaled, mask = scaled[top:bottom, left:right], mask[top:bottom, left:right]
     edges = feature.canny(scaled, sigma=sigma, low_threshold=low_threshold,
                           high_threshold=high_threshold, mask=mask)
     rows, cols = np.nonzero(edges)
-    return np.column_stack([cols, rows]).astype(float)
+    return np.column_stack([cols + left, rows + top]).astype(float)
+
+
+def silhouette_band(silhouette_pixels, image_shape, band_px: float) -> np.ndarray:
+    """Region of interest: pixels within ``band_px`` of a predicted silhouette.
+
+    Restricting edge detection to this band keeps the edges of the
+    overlapping tibia, patella and soft tissue away from the cost, and makes
+    the edge detection cheaper (see :func:`extract_edges`).
+
+    Parameters
+    ----------
+    silhouette_pixels : (J, 2) float
+        Predicted silhouette ``(u, v)`` (e.g. the previous frame's pose).
+    image_shape : (2,) int
+        ``(H, W)`` of the image.
+    band_px : float, px
+        Half-width of the band.
+
+    Returns
+    -------
+    mask : (H, W) bool
+    """
+    silhouette_pixels = as_array("silhouette_pixels", silhouette_pixels, (None, 2))
+    band_px = positive("band_px", band_px)
+    height, width = (int(n) for n in image_shape)
+    mask = np.zeros((height, width), dtype=bool)
+    points = np.round(silhouette_pixels).astype(int)
+    inside = (points[:, 0] >= 0) & (points[:, 0] < width) & (points[:, 1] >= 0) & (points[:, 1] < height)
+    if not np.any(inside):
+        return mask
+    mask[points[inside, 1], points[inside, 0]] = True
+    # Only the bounding box of the band needs a distance transform.
+    top, left = np.maximum(points[inside].min(axis=0)[::-1] - int(np.ceil(band_px)) - 1, 0)
+    bottom, right = np.minimum(points[inside].max(axis=0)[::-1] + int(np.ceil(band_px)) + 2, (height, width))
+    window = mask[top:bottom, left:right]
+    mask[top:bottom, left:right] = ndimage.distance_transform_edt(~window) <= band_px
+    return mask
 
 
 def mask_outline(mask, *, spacing_px: float = 1.0) -> np.ndarray:

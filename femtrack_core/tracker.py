@@ -16,11 +16,14 @@ Two modes share every step but the optimiser:
   contour edges; each frame a genetic algorithm (40 x 100, initial spread
   +-10 deg, +-10 mm, +-0.1 scale).
 * ``"default"``: faster and more accurate. Silhouette points sampled every
-  0.5 mm along the contour edges (the outline between vertices too); each frame a robust Levenberg--Marquardt refinement of the same point-to-ray
+  0.5 mm along the contour edges (the outline between vertices too); each
+  frame a robust Levenberg--Marquardt refinement of the same point-to-ray
   distances, warm-started from the previous pose, with correspondences
   re-matched ICP-style; the paper's GA runs only at t = 0 (the landmark pose
   can be several mm and degrees off) and as a fallback when the mean residual
-  says the track is lost.
+  says the track is lost. A bone does not change size: the scale is fitted
+  with the shape at t = 0 and then fixed (a known shape keeps scale 1), so
+  frames are tracked with the 6 rigid degrees of freedom.
 """
 
 from __future__ import annotations
@@ -33,10 +36,11 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array, positive, positive_int
-from femtrack_core.cost import ContourObservation, Correspondences, match_view
+from femtrack_core.contours import extract_edges, silhouette_band
+from femtrack_core.cost import EDGE_SAMPLE_SPACING_MM, ContourObservation, Correspondences, match_view
 from femtrack_core.ga import GAConfig, minimise_ga
 from femtrack_core.geometry import XRayView, triangulate
-from femtrack_core.silhouette import MeshTopology
+from femtrack_core.silhouette import MeshTopology, sample_contour_edges
 from femtrack_core.transform import EULER_SEQUENCE, SimilarityTransform, refine_similarity_l1, register_similarity
 
 MODES = ("paper", "default")
@@ -72,6 +76,14 @@ class TrackerConfig:
     lost_residual_mm : float, mm
         Default mode: mean point-to-ray distance above which a frame is
         declared lost and re-searched by the GA.
+    edge_sigma_px : float, px
+        :meth:`FemurTracker.track_images`: Canny smoothing.
+    edge_low_threshold, edge_high_threshold : float or None
+        Canny hysteresis thresholds on the [0, 1]-scaled image (``None``:
+        scikit-image's defaults).
+    band_px : float, px
+        :meth:`FemurTracker.track_images`: edges are kept within this distance
+        of the silhouette predicted by the previous pose (both modes).
     seed : int
         Seed of the GA's random generator: a given seed gives identical tracks.
     """
@@ -85,6 +97,10 @@ class TrackerConfig:
     refine_iterations: int = 30
     robust_scale_mm: float = 1.0
     lost_residual_mm: float = 2.5
+    edge_sigma_px: float = 2.0
+    edge_low_threshold: float | None = 0.02
+    edge_high_threshold: float | None = 0.05
+    band_px: float = 25.0
     seed: int = 0
 
     def __post_init__(self):
@@ -101,6 +117,8 @@ class TrackerConfig:
         positive_int("refine_iterations", self.refine_iterations)
         positive("robust_scale_mm", self.robust_scale_mm)
         positive("lost_residual_mm", self.lost_residual_mm)
+        positive("edge_sigma_px", self.edge_sigma_px)
+        positive("band_px", self.band_px)
 
     @property
     def silhouette(self) -> str:
@@ -190,10 +208,11 @@ class FemurTracker:
         n_modes = len(model.variances)
         if shape_weights is None:
             self._weights = np.zeros(n_modes)
-            self._shape_fixed = not config.optimise_shape
+            self._shape_fixed = not config.optimise_shape or n_modes == 0
         else:
             self._weights = as_array("shape_weights", shape_weights, (n_modes,))
             self._shape_fixed = True
+        self._shape_known = self._shape_fixed
         self._vertices = model.instance(self._weights)
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
@@ -252,11 +271,59 @@ class FemurTracker:
         points, gaps = triangulate(view_a.back_project(pixels_a), view_b.back_project(pixels_b))
         model_landmarks = self._vertices[self._model.landmark_vertices]
         # Closed form (Umeyama) first, then the paper's sum-of-distances Eq. 3.
-        pose = refine_similarity_l1(model_landmarks, points, register_similarity(model_landmarks, points))
+        # Default mode keeps a known shape's scale at 1 (the paper always fits it).
+        with_scale = self._config.mode == "paper" or not self._shape_known
+        pose = refine_similarity_l1(model_landmarks, points,
+                                    register_similarity(model_landmarks, points, with_scale=with_scale),
+                                    with_scale=with_scale)
         self.reset()
         self._pose = pose
         residuals = np.linalg.norm(pose.apply(model_landmarks) - points, axis=1)
         return InitialPose(pose, points, gaps, residuals)
+
+    def predicted_silhouettes(self, views) -> tuple:
+        """Silhouette pixels ``(u, v)`` of the current pose in each view, ((J_a, 2), (J_b, 2))."""
+        if self._pose is None:
+            raise RuntimeError("predicted_silhouettes: the tracker is not initialised")
+        world = self._pose.apply(self._vertices)
+        silhouettes = []
+        for view in _check_views(views):
+            ends, along = sample_contour_edges(world, self._topology, view.source, EDGE_SAMPLE_SPACING_MM)
+            points = (1.0 - along[:, None]) * world[ends[:, 0]] + along[:, None] * world[ends[:, 1]]
+            silhouettes.append(view.project(points[view.in_front(points)]))
+        return tuple(silhouettes)
+
+    def extract_contours(self, views, images, masks=(None, None)) -> tuple:
+        """Edge pixels of each image within ``band_px`` of the predicted silhouette.
+
+        Parameters
+        ----------
+        views : (XRayView, XRayView)
+        images : ((H, W) array, (H, W) array)
+        masks : ((H, W) bool or None, (H, W) bool or None)
+            Optional extra regions of interest (e.g. the field of view).
+
+        Returns
+        -------
+        contours : ((K_a, 2) float, (K_b, 2) float)
+        """
+        contours = []
+        for view, image, mask, silhouette in zip(views, images, masks, self.predicted_silhouettes(views)):
+            image = np.asarray(image)
+            if image.shape != (view.image_size[1], view.image_size[0]):
+                raise ValueError(f"images: expected shape {(view.image_size[1], view.image_size[0])} "
+                                 f"(the calibration's height x width), got {image.shape}")
+            band = silhouette_band(silhouette, image.shape, self._config.band_px)
+            if mask is not None:
+                band &= np.asarray(mask, dtype=bool)
+            contours.append(extract_edges(image, sigma=self._config.edge_sigma_px,
+                                          low_threshold=self._config.edge_low_threshold,
+                                          high_threshold=self._config.edge_high_threshold, mask=band))
+        return tuple(contours)
+
+    def track_images(self, views, images, masks=(None, None)) -> FrameResult:
+        """Track one frame from its two images (contours by :meth:`extract_contours`)."""
+        return self.track(views, self.extract_contours(views, images, masks))
 
     def track(self, views, contours) -> FrameResult:
         """Track one frame from its two views' contour pixels.
@@ -316,24 +383,28 @@ class FemurTracker:
     def _optimise_pose(self, observations, start, counter, *, global_search: bool) -> SimilarityTransform:
         config = self._config
         if config.mode == "paper":
-            return self._ga_pose(observations, start, counter)
+            return self._ga_pose(observations, start, counter, fit_scale=True)
+        fit_scale = not self._shape_known and self._frame_index == 0
         if not global_search:
             pose = refine_pose(self._vertices, self._topology, observations, start,
                                iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
-                               counter=counter)
+                               fit_scale=fit_scale, counter=counter)
             if _mean_distance(pose, self._vertices, self._topology, observations,
                               config.silhouette) <= config.lost_residual_mm:
                 return pose
         # First frame, or the local optimiser lost the track: global search, then refine.
-        pose = self._ga_pose(observations, start, counter)
+        pose = self._ga_pose(observations, start, counter, fit_scale=fit_scale)
         return refine_pose(self._vertices, self._topology, observations, pose,
                            iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
-                           counter=counter)
+                           fit_scale=fit_scale, counter=counter)
 
-    def _ga_pose(self, observations, start, counter) -> SimilarityTransform:
+    def _ga_pose(self, observations, start, counter, *, fit_scale: bool) -> SimilarityTransform:
         vertices, topology, silhouette = self._vertices, self._topology, self._config.silhouette
+        # A fixed scale keeps its gene at 0 (the GA still draws it, harmlessly).
+        gene_mask = np.array([1, 1, 1, 1, 1, 1, 1 if fit_scale else 0], dtype=float)
 
         def objective(deltas):
+            deltas = deltas * gene_mask
             posed, valid = posed_population(vertices, start, deltas)
             costs = np.full(len(deltas), np.inf)
             for index in np.flatnonzero(valid):
@@ -346,7 +417,7 @@ class FemurTracker:
                              self._config.ga)
         counter.generations += result.generations
         counter.evaluations += result.evaluations
-        return start.perturbed(result.best)
+        return start.perturbed(result.best * gene_mask)
 
 
 def posed_population(vertices, start: SimilarityTransform, deltas) -> tuple[np.ndarray, np.ndarray]:
@@ -376,7 +447,7 @@ def posed_population(vertices, start: SimilarityTransform, deltas) -> tuple[np.n
 
 def refine_pose(vertices, topology: MeshTopology, observations, start: SimilarityTransform, *,
                 iterations: int = 30, robust_scale_mm: float = 1.0, silhouette: str = "contour_edges",
-                counter=None) -> SimilarityTransform:
+                fit_scale: bool = True, counter=None) -> SimilarityTransform:
     """Local pose refinement on the point-to-ray distances (default mode).
 
     ICP-style: match every contour pixel to its nearest projected silhouette
@@ -396,12 +467,15 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
         Maximum matching rounds.
     robust_scale_mm : float, mm
     silhouette : {"contour_vertices", "contour_edges"}
+    fit_scale : bool
+        Optimise the scale too (7 parameters) or keep ``start``'s (6).
 
     Returns
     -------
     SimilarityTransform
     """
     vertices = as_array("vertices", vertices, (topology.n_vertices, 3))
+    n_parameters = 7 if fit_scale else 6
     pose = start
     previous_cost = np.inf
     for _ in range(positive_int("iterations", iterations)):
@@ -413,16 +487,16 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
         directions = np.concatenate([o.rays.directions for o in observations])
 
         def residuals(delta):
-            moved = pose.perturbed(delta).apply(model_points) - origins
+            moved = pose.perturbed(np.append(delta, [0.0] * (7 - n_parameters))).apply(model_points) - origins
             along = np.einsum("ij,ij->i", moved, directions)
             return (moved - along[:, None] * directions).ravel()
 
-        solution = least_squares(residuals, np.zeros(7), loss="soft_l1", f_scale=robust_scale_mm,
-                                 x_scale=np.array([1, 1, 1, 1, 1, 1, 0.01]), method="trf")
+        solution = least_squares(residuals, np.zeros(n_parameters), loss="soft_l1", f_scale=robust_scale_mm,
+                                 x_scale=np.array([1, 1, 1, 1, 1, 1, 0.01])[:n_parameters], method="trf")
         if counter is not None:
             counter.generations += 1
             counter.evaluations += solution.nfev
-        pose = pose.perturbed(solution.x)
+        pose = pose.perturbed(np.append(solution.x, [0.0] * (7 - n_parameters)))
         # Converged when re-matching no longer lowers the robust cost noticeably.
         if solution.cost > previous_cost * (1.0 - 1e-4):
             break

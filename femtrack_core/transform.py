@@ -165,26 +165,33 @@ def register_similarity(source, target, *, with_scale: bool = True) -> Similarit
     return SimilarityTransform(Rotation.from_matrix(rotation_matrix), translation, scale)
 
 
-def refine_similarity_l1(source, target, initial: SimilarityTransform) -> SimilarityTransform:
+def refine_similarity_l1(source, target, initial: SimilarityTransform, *,
+                         with_scale: bool = True) -> SimilarityTransform:
     """Refine a similarity on the paper's Eq. 3: the *sum of distances* (not squared).
 
     Starting from ``initial`` (usually :func:`register_similarity`), minimises
     ``sum_i || s R source_i + t - target_i ||`` with Nelder--Mead over the local
     increment of :meth:`SimilarityTransform.perturbed`. The sum of distances is
     less sensitive than least squares to one badly clicked landmark.
+    ``with_scale=False`` keeps ``initial``'s scale.
     """
     from scipy.optimize import minimize
 
     source = as_array("source", source, (None, 3))
     target = as_array("target", target, (len(source), 3))
 
+    n_parameters = 7 if with_scale else 6
+
+    def increment(delta):
+        return np.append(delta, [0.0] * (7 - n_parameters))
+
     def cost(delta):
-        if initial.scale + delta[6] <= 0:
+        if initial.scale + increment(delta)[6] <= 0:
             return np.inf
-        moved = initial.perturbed(delta).apply(source)
+        moved = initial.perturbed(increment(delta)).apply(source)
         return float(np.sum(np.linalg.norm(moved - target, axis=1)))
 
-    result = minimize(cost, np.zeros(7), method="Nelder-Mead",
-                      options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 4000,
-                               "initial_simplex": np.vstack([np.zeros(7), np.diag([1, 1, 1, 1, 1, 1, 0.01])])})
-    return initial.perturbed(result.x)
+    simplex = np.vstack([np.zeros(n_parameters), np.diag([1, 1, 1, 1, 1, 1, 0.01][:n_parameters])])
+    result = minimize(cost, np.zeros(n_parameters), method="Nelder-Mead",
+                      options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 4000, "initial_simplex": simplex})
+    return initial.perturbed(increment(result.x))

@@ -103,7 +103,8 @@ def test_paper_ga_recovers_known_pose(model, sequence):
 
 
 def test_default_mode_tracks_known_shape_accurately(model, sequence):
-    tracker = known_shape_tracker(model, sequence, "default", np.array([4.0, -3.0, 3.0, 3.0, -4.0, 2.0, 0.03]))
+    # A known shape keeps scale 1 in default mode: the start is off in pose only.
+    tracker = known_shape_tracker(model, sequence, "default", np.array([4.0, -3.0, 3.0, 3.0, -4.0, 2.0, 0.0]))
     for frame in sequence.frames:
         result = tracker.track(frame.views, frame.contours)
         rotation, translation = pose_error(result.pose, frame.true_pose)

@@ -1,0 +1,375 @@
+"""``femtrack bag record|play|info``: a small stand-in for ``ros2 bag`` on rclpy.
+
+Bags are rosbag2-layout MCAP directories (see :mod:`femtrack_ros.bag`).
+
+* ``record -o OUT TOPIC... | --all``: subscribes raw (bytes stored as
+  received), with a QoS every publisher matches; with ``--all`` also topics
+  that appear later. Ctrl-C (SIGINT) or SIGTERM finishes the bag.
+* ``play BAG``: publishes each topic with its recorded QoS, keeping the
+  recorded spacing of log times (scaled by ``--rate``), optionally ``/clock``.
+* ``info BAG``: what ``ros2 bag info`` shows.
+
+Examples
+--------
+::
+
+    python -m femtrack_ros.bag_commands record -o run1 /tracker/state /xray/landmarks
+    python -m femtrack_ros.bag_commands play run1 --rate 2 --clock
+    python -m femtrack_ros.bag_commands info run1
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import functools
+import signal
+import sys
+import time
+
+import rclpy
+from builtin_interfaces.msg import Time
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import ReliabilityPolicy
+from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
+from rosgraph_msgs.msg import Clock
+
+from femtrack_ros.bag import (
+    BagError,
+    BagInfo,
+    BagReader,
+    BagWriter,
+    message_class,
+    playback_qos,
+    subscription_qos_for_publishers,
+)
+
+DISCOVERY_PERIOD_S = 0.1  # rosbag2's default topic polling interval
+DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock default
+DEFAULT_DISCOVERY_DELAY_S = 0.5  # without --wait-for-subscribers: time for subscribers to match
+ACK_TIMEOUT_S = 5.0  # at the end of play: how long reliable subscribers may take to acknowledge
+
+
+class RecorderNode(Node):
+    """Subscribes to topics as they appear and writes what arrives to a bag.
+
+    Parameters
+    ----------
+    writer : BagWriter
+        The open bag.
+    topics : list of str or None
+        Topics to record; None records every topic that is not hidden.
+    """
+
+    def __init__(self, writer: BagWriter, topics: list[str] | None):
+        super().__init__("femtrack_bag_recorder")
+        self._writer = writer
+        self._wanted = None if topics is None else set(topics)
+        self._topic_subscriptions: dict[str, object] = {}
+        self._rejected: set[str] = set()
+        self._discover()
+        self.create_timer(DISCOVERY_PERIOD_S, self._discover)
+
+    def _discover(self) -> None:
+        for name, types in self.get_topic_names_and_types():
+            if name in self._topic_subscriptions or name in self._rejected:
+                continue
+            if self._wanted is None and topic_or_service_is_hidden(name):
+                continue
+            if self._wanted is not None and name not in self._wanted:
+                continue
+            publishers = self.get_publishers_info_by_topic(name)
+            # Without publishers there is no offer to match the QoS to: wait for one.
+            if publishers:
+                self._subscribe(name, types, publishers)
+
+    def _subscribe(self, name: str, types: list[str], publishers) -> None:
+        type_name = types[0]
+        if len(types) > 1:
+            self.get_logger().warning(f"topic '{name}' has several types {types}; recording {type_name}")
+        type_hash = str(publishers[0].topic_type_hash)
+        try:
+            msg_type = message_class(type_name)
+            self._writer.add_topic(
+                name,
+                type_name,
+                [p.qos_profile for p in publishers],
+                type_hash=None if type_hash == "INVALID" else type_hash,
+            )
+        except BagError as error:
+            self._rejected.add(name)
+            self.get_logger().error(f"not recording topic '{name}': {error}")
+            return
+        self._topic_subscriptions[name] = self.create_subscription(
+            msg_type,
+            name,
+            functools.partial(self._on_message, name),
+            subscription_qos_for_publishers(publishers),
+            raw=True,
+        )
+        self.get_logger().info(f"Subscribed to topic '{name}'")
+
+    def _on_message(self, topic: str, data: bytes, message_info: dict) -> None:
+        received = message_info.get("received_timestamp") or self.get_clock().now().nanoseconds
+        self._writer.write(topic, data, received, publish_time_ns=message_info.get("source_timestamp") or received)
+
+
+class PlayerNode(Node):
+    """Publishes the messages of a bag with their recorded timing and QoS.
+
+    Parameters
+    ----------
+    reader : BagReader
+        The bag.
+    topics : list of str or None
+        Topics to play (default all).
+    rate : float
+        Playback speed factor (2 = twice as fast).
+    clock_hz : float or None
+        Publish ``/clock`` (bag time) at this rate; None: no clock.
+    start_offset_s : float
+        Skip the first seconds of the bag.
+    """
+
+    def __init__(
+        self,
+        reader: BagReader,
+        topics: list[str] | None,
+        rate: float,
+        clock_hz: float | None,
+        start_offset_s: float,
+    ):
+        super().__init__("femtrack_bag_player")
+        self._reader = reader
+        recorded = reader.topics()
+        unknown = sorted(set(topics or ()) - set(recorded))
+        if unknown:
+            raise BagError(f"{reader.path}: topic {unknown[0]!r} is not in the bag")
+        self._topics = sorted(recorded) if topics is None else list(topics)
+        self._rate = rate
+        self._start_offset_ns = int(start_offset_s * 1e9)
+        self._topic_publishers = {
+            name: self.create_publisher(
+                message_class(recorded[name].type_name), name, playback_qos(recorded[name].offered_qos)
+            )
+            for name in self._topics
+        }
+        self._clock_period = None if clock_hz is None else 1.0 / clock_hz
+        self._clock_publisher = None if clock_hz is None else self.create_publisher(Clock, "/clock", 1)
+        self.published = 0
+
+    def wait_for_subscribers(self, count: int | None, timeout_s: float) -> None:
+        """Wait until every publisher has ``count`` subscribers, or a short delay if None."""
+        if count is None:
+            self._sleep(DEFAULT_DISCOVERY_DELAY_S)
+            return
+        deadline = time.monotonic() + timeout_s
+        while True:
+            waiting = [n for n, p in self._topic_publishers.items() if p.get_subscription_count() < count]
+            if not waiting:
+                return
+            if time.monotonic() > deadline:
+                self.get_logger().warning(f"playing without {count} subscriber(s) on {', '.join(waiting)}")
+                return
+            self._sleep(0.05)
+
+    def play(self) -> None:
+        """Publish the bag once, in log-time order, paced by the recorded log times."""
+        start_ns = self._reader.info().start_ns
+        if start_ns is None:
+            return
+        first_ns = start_ns + self._start_offset_ns
+        wall_start = time.monotonic()
+        next_clock = wall_start
+        for message in self._reader.messages(self._topics):
+            if message.log_time_ns < first_ns:
+                continue
+            due = wall_start + (message.log_time_ns - first_ns) / 1e9 / self._rate
+            # Sleep in slices: /clock ticks meanwhile and a shutdown is noticed.
+            while True:
+                now = time.monotonic()
+                if self._clock_publisher is not None and now >= next_clock:
+                    self._publish_clock(first_ns + int((now - wall_start) * self._rate * 1e9))
+                    next_clock += self._clock_period
+                if now >= due:
+                    break
+                wake = due if self._clock_publisher is None else min(due, next_clock)
+                self._sleep(min(wake - now, 0.05))
+            self._topic_publishers[message.topic].publish(message.data)
+            self.published += 1
+
+    def wait_for_acknowledgements(self) -> None:
+        """Let reliable subscribers receive the last messages before the process exits."""
+        for publisher in self._topic_publishers.values():
+            if publisher.qos_profile.reliability == ReliabilityPolicy.RELIABLE:
+                publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
+
+    def _publish_clock(self, stamp_ns: int) -> None:
+        sec, nanosec = divmod(stamp_ns, 10**9)
+        self._clock_publisher.publish(Clock(clock=Time(sec=sec, nanosec=nanosec)))
+
+    def _sleep(self, seconds: float) -> None:
+        if not self.context.ok():
+            raise ExternalShutdownException()
+        time.sleep(max(seconds, 0.0))
+
+
+def _ignore_termination_signals() -> None:
+    """A second Ctrl-C while the bag is being finished would leave only its .partial file."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+
+
+def _record(args: argparse.Namespace) -> int:
+    if not args.all and not args.topics:
+        raise BagError("record: name topics to record, or --all")
+    writer = BagWriter(args.output)
+    # rclpy installs SIGINT and SIGTERM handlers that shut the context down: spin
+    # then raises ExternalShutdownException and the bag is finished below.
+    rclpy.init()
+    node = None
+    try:
+        node = RecorderNode(writer, None if args.all else args.topics)
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        _ignore_termination_signals()
+        if node is not None:
+            node.destroy_node()
+        writer.close()
+        rclpy.try_shutdown()
+    counts = writer.message_counts
+    print(f"Recorded {sum(counts.values())} messages to {args.output}")
+    for topic, count in counts.items():
+        print(f"  {topic}: {count}")
+    return 0
+
+
+def _play(args: argparse.Namespace) -> int:
+    if args.rate <= 0:
+        raise BagError(f"play: --rate must be > 0, not {args.rate}")
+    if args.clock is not None and args.clock <= 0:
+        raise BagError(f"play: --clock rate must be > 0 Hz, not {args.clock}")
+    reader = BagReader(args.bag)
+    rclpy.init()
+    node = None
+    try:
+        node = PlayerNode(reader, args.topics, args.rate, args.clock, args.start_offset)
+        node.wait_for_subscribers(args.wait_for_subscribers, args.wait_timeout)
+        while True:
+            node.play()
+            if not args.loop:
+                break
+        node.wait_for_acknowledgements()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            print(f"Published {node.published} messages from {args.bag}")
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def _format_size(size: int) -> str:
+    value = float(size)
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if value < 1024 or unit == "GiB":
+            return f"{value:.0f} {unit}" if unit == "B" else f"{value:.1f} {unit}"
+        value /= 1024
+    raise AssertionError("unreachable")
+
+
+def _format_time(stamp_ns: int | None) -> str:
+    if stamp_ns is None:
+        return "-"
+    seconds, nanoseconds = divmod(stamp_ns, 10**9)
+    local = datetime.datetime.fromtimestamp(seconds)
+    return f"{local.strftime('%b %e %Y %H:%M:%S')}.{nanoseconds:09d} ({seconds}.{nanoseconds:09d})"
+
+
+def format_info(info: BagInfo) -> str:
+    """The bag summary laid out as ``ros2 bag info`` lays it out."""
+    indent = " " * 19
+    lines = [""]
+    lines.append("Files:             " + f"\n{indent}".join(p.name for p in info.files))
+    lines.append(f"Bag size:          {_format_size(info.size_bytes)}")
+    lines.append(f"Storage id:        {info.storage_identifier}")
+    lines.append(f"ROS Distro:        {info.ros_distro or 'unknown'}")
+    seconds, nanoseconds = divmod(info.duration_ns, 10**9)
+    lines.append(f"Duration:          {seconds}.{nanoseconds:09d}s")
+    lines.append(f"Start:             {_format_time(info.start_ns)}")
+    lines.append(f"End:               {_format_time(info.end_ns)}")
+    lines.append(f"Messages:          {info.message_count}")
+    topic_lines = [
+        f"Topic: {t.name} | Type: {t.type_name} | Count: {t.message_count} | "
+        f"Serialization Format: {t.serialization_format}"
+        for t in info.topics
+    ]
+    lines.append("Topic information: " + f"\n{indent}".join(topic_lines))
+    if not info.complete:
+        lines.append("Recovered:         file has no footer; messages up to its last complete chunk")
+    return "\n".join(lines) + "\n"
+
+
+def _info(args: argparse.Namespace) -> int:
+    print(format_info(BagReader(args.bag, recover=args.recover).info()), end="")
+    return 0
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="femtrack bag", description="Record, play and inspect MCAP bags.")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    record = commands.add_parser("record", help="record live topics to a bag")
+    record.add_argument("-o", "--output", required=True, help="bag directory to create")
+    record.add_argument("topics", nargs="*", help="topics to record")
+    record.add_argument("-a", "--all", action="store_true", help="record all (non-hidden) topics, also later ones")
+    record.set_defaults(run=_record)
+
+    play = commands.add_parser("play", help="publish the messages of a bag")
+    play.add_argument("bag", help="bag directory or .mcap file")
+    play.add_argument("-r", "--rate", type=float, default=1.0, help="playback speed factor (default 1)")
+    play.add_argument("-l", "--loop", action="store_true", help="play again and again until interrupted")
+    play.add_argument(
+        "--clock",
+        type=float,
+        nargs="?",
+        const=DEFAULT_CLOCK_HZ,
+        default=None,
+        metavar="HZ",
+        help=f"publish /clock at HZ (default {DEFAULT_CLOCK_HZ:g})",
+    )
+    play.add_argument("--topics", nargs="+", help="play only these topics")
+    play.add_argument("--start-offset", type=float, default=0.0, metavar="S", help="skip the first S seconds")
+    play.add_argument(
+        "--wait-for-subscribers",
+        type=int,
+        metavar="N",
+        help=f"wait for N subscribers on every topic before playing (default: wait {DEFAULT_DISCOVERY_DELAY_S} s)",
+    )
+    play.add_argument("--wait-timeout", type=float, default=10.0, metavar="S", help="give up waiting after S seconds")
+    play.set_defaults(run=_play)
+
+    info = commands.add_parser("info", help="summarise a bag")
+    info.add_argument("bag", help="bag directory or .mcap file")
+    info.add_argument("--recover", action="store_true", help="read an unfinished (.partial) file")
+    info.set_defaults(run=_info)
+    return parser
+
+
+def main(argv: list[str]) -> int:
+    """Run ``femtrack bag``; returns the exit status (1 with a one-line reason on bad input)."""
+    args = _parser().parse_args(argv)
+    try:
+        return args.run(args)
+    except BagError as error:
+        print(f"femtrack bag {args.command}: error: {error}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))

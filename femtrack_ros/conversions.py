@@ -1,0 +1,276 @@
+"""Conversions between ROS messages and the core's arrays and value objects.
+
+The one place where units and conventions change: metres on ROS topics,
+millimetres in :mod:`femtrack_core`; quaternions ``(x, y, z, w)`` on both
+sides; pixels ``(u, v)`` = (column, row) on both sides. Every failure raises
+:class:`ConversionError` (a ``ValueError``) naming the message field and the
+offending value, like cv_bridge's ``CvBridgeError``.
+
+``sensor_msgs/CameraInfo`` as a calibration
+--------------------------------------------
+A CameraInfo carries a pinhole model. Here ``p`` (3x4, row-major) is the
+full projection matrix from the **world frame** (``header.frame_id``; points
+in metres) to pixels ``(u, v)``: ``p = K [R | t]`` with ``K`` the X-ray view's
+intrinsics (``fx = source-to-detector distance / pixel pitch``, principal point
+= foot of the perpendicular from the source on the detector) and ``R, t`` the
+world-to-source pose; ``k`` repeats ``K``, ``r`` is the identity, ``d`` is
+empty (no distortion model). Rays only depend on ``p``; the physical pixel
+pitch, which a CameraInfo cannot hold, only places the detector plane along
+the rays and is given separately (:func:`camera_info_to_view`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Point, Pose, Quaternion, Vector3
+from scipy.spatial.transform import Rotation
+from sensor_msgs.msg import CameraInfo, Image
+from std_msgs.msg import Header
+from visualization_msgs.msg import Marker
+
+from femtrack.msg import Landmark, Landmarks, Silhouette, XRayCalibration
+from femtrack_core.geometry import XRayView
+from femtrack_core.transform import SimilarityTransform
+
+MM_PER_M = 1000.0
+
+#: Image encodings accepted on input, with their numpy dtype and channel count.
+IMAGE_ENCODINGS = {"mono8": np.dtype(np.uint8), "mono16": np.dtype(np.uint16), "32FC1": np.dtype(np.float32)}
+
+#: Largest image accepted (pixels), to refuse absurd sizes before allocating.
+MAX_IMAGE_PIXELS = 8192 * 8192
+
+
+class ConversionError(ValueError):
+    """A message could not be converted; the text names the field and value."""
+
+
+# ------------------------------------------------------------------- stamps
+def stamp_to_ns(stamp: Time) -> int:
+    """``builtin_interfaces/Time`` to integer nanoseconds."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+def ns_to_stamp(nanoseconds: int) -> Time:
+    """Integer nanoseconds to ``builtin_interfaces/Time``."""
+    if nanoseconds < 0:
+        raise ConversionError(f"stamp: expected a time >= 0 ns, got {nanoseconds}")
+    return Time(sec=int(nanoseconds // 1_000_000_000), nanosec=int(nanoseconds % 1_000_000_000))
+
+
+# ------------------------------------------------------------------- images
+def image_to_array(message: Image, *, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
+    """``sensor_msgs/Image`` (mono8, mono16, 32FC1) to a (H, W) array (a copy).
+
+    Raises
+    ------
+    ConversionError
+        For an unsupported encoding, zero or huge size, a ``step`` shorter than
+        a row, data of the wrong length, or non-finite float pixels.
+    """
+    if message.encoding not in IMAGE_ENCODINGS:
+        raise ConversionError(f"encoding: expected one of {sorted(IMAGE_ENCODINGS)}, got {message.encoding!r}")
+    dtype = IMAGE_ENCODINGS[message.encoding]
+    height, width, step = int(message.height), int(message.width), int(message.step)
+    if height < 1 or width < 1:
+        raise ConversionError(f"height, width: expected a non-empty image, got {height} x {width}")
+    if height * width > max_pixels:
+        raise ConversionError(f"height, width: expected at most {max_pixels} pixels, got {height} x {width}")
+    row_bytes = width * dtype.itemsize
+    if step < row_bytes:
+        raise ConversionError(f"step: expected >= {row_bytes} bytes for width {width} {message.encoding}, got {step}")
+    data = message.data
+    if len(data) != step * height:
+        raise ConversionError(f"data: expected step * height = {step * height} bytes, got {len(data)}")
+    buffer = np.frombuffer(bytes(data) if not isinstance(data, (bytes, bytearray)) else data, dtype=np.uint8)
+    rows = buffer.reshape(height, step)[:, :row_bytes]
+    array = rows.copy().view(dtype.newbyteorder(">" if message.is_bigendian else "<")).reshape(height, width)
+    array = array.astype(dtype.newbyteorder("="))
+    if dtype.kind == "f" and not np.all(np.isfinite(array)):
+        raise ConversionError("data: expected finite 32FC1 pixels, got NaN or infinite values")
+    return array
+
+
+def array_to_image(array, encoding: str, header: Header) -> Image:
+    """A (H, W) array to ``sensor_msgs/Image`` with the given encoding (little-endian, packed rows)."""
+    if encoding not in IMAGE_ENCODINGS and encoding != "rgb8":
+        raise ConversionError(f"encoding: expected one of {sorted(IMAGE_ENCODINGS) + ['rgb8']}, got {encoding!r}")
+    dtype = np.dtype(np.uint8) if encoding == "rgb8" else IMAGE_ENCODINGS[encoding]
+    array = np.ascontiguousarray(array, dtype=dtype.newbyteorder("<"))
+    channels = 3 if encoding == "rgb8" else 1
+    if array.ndim != (3 if channels == 3 else 2) or (channels == 3 and array.shape[2] != 3):
+        raise ConversionError(f"array: expected shape (H, W{', 3' if channels == 3 else ''}) for {encoding}, "
+                              f"got {array.shape}")
+    message = Image(header=header, height=array.shape[0], width=array.shape[1], encoding=encoding,
+                    is_bigendian=0, step=array.shape[1] * channels * dtype.itemsize)
+    message.data = array.tobytes()
+    return message
+
+
+# -------------------------------------------------------------- calibration
+def calibration_to_view(message: XRayCalibration) -> XRayView:
+    """``femtrack/XRayCalibration`` (m) to an :class:`XRayView` (mm)."""
+    try:
+        return XRayView.from_detector(
+            _point_mm(message.source), _point_mm(message.detector_origin),
+            _vector(message.detector_u), _vector(message.detector_v),
+            (message.pixel_spacing_u * MM_PER_M, message.pixel_spacing_v * MM_PER_M),
+            (int(message.width), int(message.height)))
+    except ValueError as error:
+        raise ConversionError(f"calibration: {error}") from None
+
+
+def view_to_calibration(view: XRayView, header: Header) -> XRayCalibration:
+    """An :class:`XRayView` (mm) to ``femtrack/XRayCalibration`` (m)."""
+    return XRayCalibration(
+        header=header, source=_point_m(view.source), detector_origin=_point_m(view.detector_origin),
+        detector_u=Vector3(x=float(view.detector_u[0]), y=float(view.detector_u[1]), z=float(view.detector_u[2])),
+        detector_v=Vector3(x=float(view.detector_v[0]), y=float(view.detector_v[1]), z=float(view.detector_v[2])),
+        pixel_spacing_u=float(view.pixel_spacing[0] / MM_PER_M),
+        pixel_spacing_v=float(view.pixel_spacing[1] / MM_PER_M),
+        width=int(view.image_size[0]), height=int(view.image_size[1]))
+
+
+def view_to_camera_info(view: XRayView, header: Header) -> CameraInfo:
+    """An :class:`XRayView` to ``sensor_msgs/CameraInfo`` (see the module docstring)."""
+    intrinsic, rotation, translation = view.as_pinhole()
+    projection = intrinsic @ np.column_stack([rotation, translation / MM_PER_M])
+    return CameraInfo(header=header, width=int(view.image_size[0]), height=int(view.image_size[1]),
+                      distortion_model="", d=[], k=intrinsic.ravel().tolist(), r=np.eye(3).ravel().tolist(),
+                      p=projection.ravel().tolist())
+
+
+def camera_info_to_view(message: CameraInfo, pixel_spacing_m: float) -> XRayView:
+    """``sensor_msgs/CameraInfo`` (``p`` in the world frame, m) to an :class:`XRayView`.
+
+    Parameters
+    ----------
+    message : CameraInfo
+    pixel_spacing_m : float, m
+        Detector pitch along ``u``: places the detector plane along the rays.
+    """
+    projection = np.asarray(message.p, dtype=float).reshape(3, 4).copy()
+    if not np.all(np.isfinite(projection)):
+        raise ConversionError("p: expected finite values, got NaN or infinite entries")
+    projection[:, 3] *= MM_PER_M  # translation column: metres to mm
+    try:
+        return XRayView.from_projection_matrix(projection, (int(message.width), int(message.height)),
+                                               pixel_spacing_m * MM_PER_M)
+    except ValueError as error:
+        raise ConversionError(f"camera_info: {error}") from None
+
+
+# ---------------------------------------------------------------- landmarks
+def landmarks_to_arrays(message: Landmarks, names) -> tuple[np.ndarray, np.ndarray]:
+    """``femtrack/Landmarks`` to pixel arrays in the order of ``names``.
+
+    Returns
+    -------
+    pixels_a, pixels_b : (L, 2) float
+        ``(u, v)`` in view a and view b.
+
+    Raises
+    ------
+    ConversionError
+        For a duplicated, unknown or missing landmark name, or NaN coordinates.
+    """
+    by_name = {}
+    for index, landmark in enumerate(message.landmarks):
+        if landmark.name in by_name:
+            raise ConversionError(f"landmarks[{index}].name: duplicated landmark {landmark.name!r}")
+        values = (landmark.u_a, landmark.v_a, landmark.u_b, landmark.v_b)
+        if not all(math.isfinite(v) for v in values):
+            raise ConversionError(f"landmarks[{index}] ({landmark.name!r}): expected finite u_a, v_a, u_b, v_b, "
+                                  f"got {values}")
+        by_name[landmark.name] = values
+    unknown = sorted(set(by_name) - set(names))
+    if unknown:
+        raise ConversionError(f"landmarks: unknown landmark names {unknown}; expected names from {list(names)}")
+    missing = [name for name in names if name not in by_name]
+    if missing:
+        raise ConversionError(f"landmarks: expected all {len(names)} model landmarks, missing {missing}")
+    values = np.array([by_name[name] for name in names], dtype=float)
+    return values[:, :2], values[:, 2:]
+
+
+def arrays_to_landmarks(names, pixels_a, pixels_b, header: Header) -> Landmarks:
+    """Pixel arrays (L, 2) per view to ``femtrack/Landmarks``."""
+    pixels_a, pixels_b = np.asarray(pixels_a, dtype=float), np.asarray(pixels_b, dtype=float)
+    if pixels_a.shape != (len(names), 2) or pixels_b.shape != (len(names), 2):
+        raise ConversionError(f"pixels_a, pixels_b: expected shape ({len(names)}, 2), "
+                              f"got {pixels_a.shape} and {pixels_b.shape}")
+    return Landmarks(header=header, landmarks=[
+        Landmark(name=name, u_a=float(a[0]), v_a=float(a[1]), u_b=float(b[0]), v_b=float(b[1]))
+        for name, a, b in zip(names, pixels_a, pixels_b)])
+
+
+# -------------------------------------------------------------------- poses
+def pose_to_msg(pose: SimilarityTransform) -> Pose:
+    """Model-to-world pose (mm) to ``geometry_msgs/Pose`` (m, quaternion x, y, z, w); scale is not carried."""
+    x, y, z, w = pose.as_quat()
+    return Pose(position=_point_m(pose.translation), orientation=Quaternion(x=float(x), y=float(y), z=float(z),
+                                                                              w=float(w)))
+
+
+def msg_to_pose(message: Pose, scale: float = 1.0) -> SimilarityTransform:
+    """``geometry_msgs/Pose`` (m) plus a scale to a :class:`SimilarityTransform` (mm)."""
+    quaternion = [message.orientation.x, message.orientation.y, message.orientation.z, message.orientation.w]
+    norm = float(np.linalg.norm(quaternion))
+    if not math.isfinite(norm) or abs(norm - 1.0) > 1e-3:
+        raise ConversionError(f"orientation: expected a unit quaternion, got norm {norm:.6g}")
+    try:
+        return SimilarityTransform(Rotation.from_quat(quaternion), _point_mm(message.position), scale)
+    except ValueError as error:
+        raise ConversionError(f"pose: {error}") from None
+
+
+# ---------------------------------------------------------- display outputs
+def silhouette_to_msg(view_name: str, silhouette_pixels, contour_pixels, header: Header) -> Silhouette:
+    """Projected silhouette and contour pixels ``(u, v)`` to ``femtrack/Silhouette``."""
+    silhouette_pixels = np.asarray(silhouette_pixels, dtype=np.float32).reshape(-1, 2)
+    contour_pixels = np.asarray(contour_pixels, dtype=np.float32).reshape(-1, 2)
+    return Silhouette(header=header, view=view_name,
+                      silhouette_u=silhouette_pixels[:, 0].tolist(), silhouette_v=silhouette_pixels[:, 1].tolist(),
+                      contour_u=contour_pixels[:, 0].tolist(), contour_v=contour_pixels[:, 1].tolist())
+
+
+def mesh_to_marker(vertices_mm, faces, header: Header, *, namespace: str = "femur",
+                   rgba=(0.9, 0.85, 0.7, 1.0)) -> Marker:
+    """World vertices (V, 3) mm and faces to a ``visualization_msgs/Marker`` TRIANGLE_LIST (m)."""
+    corners = np.asarray(vertices_mm, dtype=float)[np.asarray(faces)].reshape(-1, 3) / MM_PER_M
+    marker = Marker(header=header, ns=namespace, id=0, type=Marker.TRIANGLE_LIST, action=Marker.ADD)
+    marker.pose.orientation.w = 1.0
+    marker.scale.x = marker.scale.y = marker.scale.z = 1.0
+    marker.color.r, marker.color.g, marker.color.b, marker.color.a = (float(c) for c in rgba)
+    marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in corners]
+    return marker
+
+
+def overlay_image(image, silhouette_pixels, contour_pixels) -> np.ndarray:
+    """An (H, W, 3) uint8 picture: the X-ray in grey, contour green, silhouette red."""
+    image = np.asarray(image, dtype=float)
+    span = float(image.max() - image.min())
+    grey = ((image - image.min()) / span * 255.0 if span > 0 else np.zeros_like(image)).astype(np.uint8)
+    picture = np.repeat(grey[:, :, None], 3, axis=2)
+    for pixels, colour in ((contour_pixels, (0, 255, 0)), (silhouette_pixels, (255, 0, 0))):
+        points = np.round(np.asarray(pixels, dtype=float).reshape(-1, 2)).astype(int)
+        inside = ((points[:, 0] >= 0) & (points[:, 0] < image.shape[1])
+                  & (points[:, 1] >= 0) & (points[:, 1] < image.shape[0]))
+        picture[points[inside, 1], points[inside, 0]] = colour
+    return picture
+
+
+# ------------------------------------------------------------------ helpers
+def _point_mm(point) -> np.ndarray:
+    return np.array([point.x, point.y, point.z], dtype=float) * MM_PER_M
+
+
+def _point_m(values) -> Point:
+    return Point(x=float(values[0] / MM_PER_M), y=float(values[1] / MM_PER_M), z=float(values[2] / MM_PER_M))
+
+
+def _vector(vector) -> np.ndarray:
+    return np.array([vector.x, vector.y, vector.z], dtype=float)

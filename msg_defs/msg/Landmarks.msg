@@ -1,0 +1,2 @@
+std_msgs/Header header            # stamp: the frame (image pair) the clicks belong to
+Landmark[] landmarks
