@@ -38,7 +38,11 @@ if(FEMTRACK_INSTALL_PYTHON_PACKAGES)
   set(_femtrack_cli "${CMAKE_CURRENT_BINARY_DIR}/femtrack_cli/femtrack")
   file(WRITE "${_femtrack_cli}"
     "#!/usr/bin/env python3\nimport sys\n\nfrom femtrack_ros.cli import main\n\nsys.exit(main())\n")
-  install(PROGRAMS "${_femtrack_cli}" DESTINATION lib/${PROJECT_NAME})
+  # `ros2 run femtrack femtrack_node` (the lifecycle node, as `femtrack node`).
+  set(_femtrack_node "${CMAKE_CURRENT_BINARY_DIR}/femtrack_cli/femtrack_node")
+  file(WRITE "${_femtrack_node}"
+    "#!/usr/bin/env python3\nimport sys\n\nfrom femtrack_ros.node import main\n\nsys.exit(main(sys.argv))\n")
+  install(PROGRAMS "${_femtrack_cli}" "${_femtrack_node}" DESTINATION lib/${PROJECT_NAME})
 endif()
 
 if(BUILD_TESTING)

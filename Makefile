@@ -1,4 +1,4 @@
-# make demo | make test | make ssm | make clean   (see README.md)
+# make demo | make test | make ssm | make benchmark | make clean   (see README.md)
 # The first target run creates .venv (tools/setup_venv.sh); later runs skip the
 # setup while requirements.lock, package.xml, CMakeLists.txt, pyproject.toml,
 # tools/setup_venv.sh and msg_defs/ are unchanged (the stamp is named by their hash).
@@ -17,7 +17,10 @@ ROS_DOMAIN_ID := $(shell echo $$(( RANDOM % 100 + 1 )))
 endif
 export ROS_DOMAIN_ID
 
-.PHONY: venv test demo ssm clean distclean
+# The demo uses a fixed domain so that a second terminal can watch it (see README).
+DEMO_DOMAIN_ID ?= 42
+
+.PHONY: venv test demo ssm benchmark clean distclean
 
 venv: $(STAMP)
 
@@ -29,10 +32,16 @@ test: $(STAMP)
 	$(PY) -m pytest tests -q
 
 demo: $(STAMP)
-	$(PY) -m femtrack_core.demo
+	ROS_DOMAIN_ID=$(DEMO_DOMAIN_ID) $(PY) -m femtrack_ros.demo
 
 ssm: $(STAMP)
 	$(PY) -m femtrack_core.build_ssm
+
+# The paper's DRR protocol, both modes, both variants (hours on 2 cores); the
+# report goes to docs/benchmark/. BENCHMARK_ARGS narrows it, e.g.
+# make benchmark BENCHMARK_ARGS="--patients S05 --frames 3 --modes default"
+benchmark: $(STAMP)
+	$(PY) -m femtrack_core.benchmark $(BENCHMARK_ARGS)
 
 # Build products and caches; the venv stays (distclean removes it too).
 clean:

@@ -329,14 +329,28 @@ class XRayView:
         return ((pixels[:, 0] >= -0.5 + margin) & (pixels[:, 0] <= width - 0.5 - margin)
                 & (pixels[:, 1] >= -0.5 + margin) & (pixels[:, 1] <= height - 0.5 - margin))
 
-    def transformed(self, rotation, centre=(0.0, 0.0, 0.0)) -> "XRayView":
-        """This view rotated rigidly by ``rotation`` (3, 3) about ``centre`` (3,) mm."""
+    def transformed(self, rotation, centre=(0.0, 0.0, 0.0), translation=(0.0, 0.0, 0.0)) -> "XRayView":
+        """This view moved rigidly: ``x -> centre + rotation (x - centre) + translation``.
+
+        Parameters
+        ----------
+        rotation : (3, 3) float
+        centre : (3,) float, mm
+            Fixed point of the rotation.
+        translation : (3,) float, mm
+            Applied after the rotation.
+        """
         rotation = as_array("rotation", rotation, (3, 3))
         centre = as_array("centre", centre, (3,))
-        return XRayView(centre + rotation @ (self.source - centre),
-                        centre + rotation @ (self.detector_origin - centre),
-                        rotation @ self.detector_u, rotation @ self.detector_v,
-                        self.pixel_spacing, self.image_size)
+        translation = as_array("translation", translation, (3,))
+        if not np.allclose(rotation @ rotation.T, np.eye(3), atol=1e-6) or np.linalg.det(rotation) < 0:
+            raise ValueError("rotation: expected a proper rotation matrix (R R^T = I, det +1)")
+
+        def move(point):
+            return centre + rotation @ (point - centre) + translation
+
+        return XRayView(move(self.source), move(self.detector_origin), rotation @ self.detector_u,
+                        rotation @ self.detector_v, self.pixel_spacing, self.image_size)
 
 
 def triangulate(rays_a: Rays, rays_b: Rays) -> tuple[np.ndarray, np.ndarray]:

@@ -36,7 +36,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array, positive, positive_int
-from femtrack_core.contours import extract_edges, silhouette_band
+from femtrack_core.contours import extract_edges, polarity_reference, silhouette_band
 from femtrack_core.cost import EDGE_SAMPLE_SPACING_MM, ContourObservation, Correspondences, match_view
 from femtrack_core.ga import GAConfig, minimise_ga
 from femtrack_core.geometry import XRayView, triangulate
@@ -74,8 +74,8 @@ class TrackerConfig:
         Default mode: soft-L1 loss scale: residuals beyond it (edges of other
         bones, noise) count linearly, not quadratically.
     lost_residual_mm : float, mm
-        Default mode: mean point-to-ray distance above which a frame is
-        declared lost and re-searched by the GA.
+        Default mode: median point-to-ray distance (robust to clutter edges)
+        above which a frame is declared lost and re-searched by the GA.
     edge_sigma_px : float, px
         :meth:`FemurTracker.track_images`: Canny smoothing.
     edge_low_threshold, edge_high_threshold : float or None
@@ -84,6 +84,13 @@ class TrackerConfig:
     band_px : float, px
         :meth:`FemurTracker.track_images`: edges are kept within this distance
         of the silhouette predicted by the previous pose (both modes).
+    edge_polarity_min_cosine : float or None
+        Default mode, :meth:`FemurTracker.track_images`: keep only edges whose
+        image gradient agrees in direction and sign (cosine above this) with
+        that of the predicted bone's blurred coverage, i.e. dark outside,
+        bright inside (bones-bright images); drops the inner cortical edge and
+        crossing edges of other bones. ``None``: no test (paper mode never
+        tests: the published pipeline takes every Canny edge in the band).
     seed : int
         Seed of the GA's random generator: a given seed gives identical tracks.
     """
@@ -96,11 +103,12 @@ class TrackerConfig:
     shape_noise_mm: float = 1.0
     refine_iterations: int = 30
     robust_scale_mm: float = 1.0
-    lost_residual_mm: float = 2.5
+    lost_residual_mm: float = 1.5
     edge_sigma_px: float = 2.0
     edge_low_threshold: float | None = 0.02
     edge_high_threshold: float | None = 0.05
     band_px: float = 25.0
+    edge_polarity_min_cosine: float | None = 0.5
     seed: int = 0
 
     def __post_init__(self):
@@ -119,6 +127,9 @@ class TrackerConfig:
         positive("lost_residual_mm", self.lost_residual_mm)
         positive("edge_sigma_px", self.edge_sigma_px)
         positive("band_px", self.band_px)
+        if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:
+            raise ValueError(f"edge_polarity_min_cosine: expected None or a number in (-1, 1), "
+                             f"got {self.edge_polarity_min_cosine!r}")
 
     @property
     def silhouette(self) -> str:
@@ -163,11 +174,14 @@ class FrameResult:
     mean_distance : float, mm
         ``F`` divided by the number of contour pixels.
     lost : bool
-        Default mode: the mean distance stayed above ``lost_residual_mm``.
+        No silhouette in a view, or (default mode) the median distance stayed
+        above ``lost_residual_mm`` after the global search.
     generations : int
         GA generations plus local-optimiser rounds run for this frame.
     evaluations : int
         Cost (or residual vector) evaluations.
+    contours : tuple of (K, 2) float
+        Contour pixels ``(u, v)`` used in each view.
     correspondences : tuple of Correspondences
         Final silhouette/contour matches per view (for display).
     elapsed : float, s
@@ -182,6 +196,7 @@ class FrameResult:
     lost: bool
     generations: int
     evaluations: int
+    contours: tuple
     correspondences: tuple
     elapsed: float
 
@@ -307,18 +322,25 @@ class FemurTracker:
         -------
         contours : ((K_a, 2) float, (K_b, 2) float)
         """
+        config = self._config
+        test_polarity = config.mode == "default" and config.edge_polarity_min_cosine is not None
         contours = []
         for view, image, mask, silhouette in zip(views, images, masks, self.predicted_silhouettes(views)):
             image = np.asarray(image)
             if image.shape != (view.image_size[1], view.image_size[0]):
                 raise ValueError(f"images: expected shape {(view.image_size[1], view.image_size[0])} "
                                  f"(the calibration's height x width), got {image.shape}")
-            band = silhouette_band(silhouette, image.shape, self._config.band_px)
+            band = silhouette_band(silhouette, image.shape, config.band_px)
             if mask is not None:
                 band &= np.asarray(mask, dtype=bool)
-            contours.append(extract_edges(image, sigma=self._config.edge_sigma_px,
-                                          low_threshold=self._config.edge_low_threshold,
-                                          high_threshold=self._config.edge_high_threshold, mask=band))
+            # Blurred over half the band, the predicted coverage still gives the
+            # outline's direction where the true outline is up to ~band_px away.
+            reference = (polarity_reference(self._pose.apply(self._vertices), self._model.faces, view,
+                                            config.band_px / 2.0, window=band) if test_polarity else None)
+            contours.append(extract_edges(image, sigma=config.edge_sigma_px, low_threshold=config.edge_low_threshold,
+                                          high_threshold=config.edge_high_threshold, mask=band,
+                                          expected_direction=reference,
+                                          min_cosine=config.edge_polarity_min_cosine or 0.0))
         return tuple(contours)
 
     def track_images(self, views, images, masks=(None, None)) -> FrameResult:
@@ -367,9 +389,12 @@ class FemurTracker:
         cost = float(sum(m.distances.sum() for m in matches)) if matches else np.inf
         pixels = sum(len(o.contour) for o in observations)
         mean_distance = cost / pixels
-        lost = self._config.mode == "default" and not mean_distance <= self._config.lost_residual_mm
+        median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
+        lost = not np.isfinite(median_distance) or (self._config.mode == "default"
+                                                     and median_distance > self._config.lost_residual_mm)
         result = FrameResult(self._frame_index, pose, self._weights.copy(), cost, mean_distance, lost,
-                             counter.generations, counter.evaluations, tuple(matches or ()),
+                             counter.generations, counter.evaluations,
+                             tuple(o.contour for o in observations), tuple(matches or ()),
                              time.perf_counter() - started)
         self._pose = pose
         self._frame_index += 1
@@ -389,8 +414,8 @@ class FemurTracker:
             pose = refine_pose(self._vertices, self._topology, observations, start,
                                iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
                                fit_scale=fit_scale, counter=counter)
-            if _mean_distance(pose, self._vertices, self._topology, observations,
-                              config.silhouette) <= config.lost_residual_mm:
+            if _median_distance(pose, self._vertices, self._topology, observations,
+                                config.silhouette) <= config.lost_residual_mm:
                 return pose
         # First frame, or the local optimiser lost the track: global search, then refine.
         pose = self._ga_pose(observations, start, counter, fit_scale=fit_scale)
@@ -582,11 +607,12 @@ def _match_all(world_vertices, topology, observations, silhouette) -> list[Corre
     return None if any(m is None for m in matches) else matches
 
 
-def _mean_distance(pose, vertices, topology, observations, silhouette) -> float:
+def _median_distance(pose, vertices, topology, observations, silhouette) -> float:
+    """Median point-to-ray distance over both views: robust to edges of other bones."""
     matches = _match_all(pose.apply(vertices), topology, observations, silhouette)
     if matches is None:
         return np.inf
-    return float(sum(m.distances.sum() for m in matches) / sum(len(o.contour) for o in observations))
+    return float(np.median(np.concatenate([m.distances for m in matches])))
 
 
 def _check_views(views) -> tuple[XRayView, XRayView]:

@@ -110,6 +110,11 @@ class BagError(ValueError):
     """A bag cannot be written or read; the message is one line naming the file or topic."""
 
 
+def _reason(error: BaseException) -> str:
+    """A library's error as one line (YAML and struct errors span several)."""
+    return " ".join(str(error).split()) or type(error).__name__
+
+
 class BagMessage(NamedTuple):
     """One stored message, still serialized."""
 
@@ -306,7 +311,7 @@ def message_class(type_name: str):
         package, namespace, name = _split_type_name(normalized)
         return getattr(importlib.import_module(f"{package}.{namespace}"), name)
     except (ImportError, AttributeError, ValueError) as error:
-        raise BagError(f"unknown message type {normalized!r}: {error}") from None
+        raise BagError(f"unknown message type {normalized!r}: {_reason(error)}") from None
 
 
 # --- QoS as rosbag2 serializes it ---------------------------------------------------
@@ -374,7 +379,7 @@ def qos_profiles_from_yaml(text: str | list | None) -> tuple[QoSProfile, ...]:
         entries = yaml.safe_load(text) if isinstance(text, str) else text
         return tuple(_qos_from_dict(entry) for entry in entries or ())
     except (yaml.YAMLError, TypeError, KeyError, ValueError, AttributeError) as error:
-        raise BagError(f"offered_qos_profiles is not a list of QoS profiles: {error}") from None
+        raise BagError(f"offered_qos_profiles is not a list of QoS profiles: {_reason(error)}") from None
 
 
 def playback_qos(offered: Sequence[QoSProfile]) -> QoSProfile:
@@ -705,7 +710,7 @@ def _read_complete(path: Path) -> _McapFile:
         try:
             summary = make_reader(handle, validate_crcs=True).get_summary()
         except (McapError, ValueError, EOFError, OSError, KeyError, UnicodeDecodeError) as error:
-            raise BagError(f"{path}: corrupt MCAP summary: {error or type(error).__name__}") from None
+            raise BagError(f"{path}: corrupt MCAP summary: {_reason(error)}") from None
     if summary is None or summary.statistics is None:
         raise BagError(f"{path}: MCAP file without summary statistics (not written by rosbag2 or femtrack)")
     statistics = summary.statistics
@@ -802,7 +807,7 @@ class BagReader:
                 storage = self._metadata.get("storage_identifier", "")
                 relative_paths = list(self._metadata["relative_file_paths"])
             except (yaml.YAMLError, OSError, UnicodeDecodeError, TypeError, KeyError) as error:
-                raise BagError(f"{metadata_path}: not rosbag2 metadata: {error}") from None
+                raise BagError(f"{metadata_path}: not rosbag2 metadata: {_reason(error)}") from None
             if storage != STORAGE_IDENTIFIER:
                 raise BagError(f"{metadata_path}: storage {storage!r} is not supported, only mcap")
             paths = [self.path / p for p in relative_paths]
@@ -874,7 +879,7 @@ class BagReader:
                     for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
                         yield self._bag_message(channel, message)
                 except (McapError, ValueError, EOFError, KeyError) as error:
-                    raise BagError(f"{mcap_file.path}: corrupt MCAP data: {error or type(error).__name__}") from None
+                    raise BagError(f"{mcap_file.path}: corrupt MCAP data: {_reason(error)}") from None
 
     def _bag_message(self, channel: Channel, message: Message) -> BagMessage:
         return BagMessage(
@@ -898,7 +903,7 @@ class BagReader:
             return deserialize_message(bag_message.data, cls)
         except Exception as error:  # rclpy raises its own C-level error types here
             raise BagError(
-                f"topic {bag_message.topic!r}: cannot deserialize a {bag_message.type_name}: {error}"
+                f"topic {bag_message.topic!r}: cannot deserialize a {bag_message.type_name}: {_reason(error)}"
             ) from None
 
     def info(self) -> BagInfo:

@@ -19,6 +19,7 @@ import argparse
 import array
 import math
 import os
+import re
 import sys
 import time
 
@@ -48,8 +49,8 @@ def message_to_ordered_data(message, no_arr: bool = False):
     ----------
     message : rclpy message
     no_arr : bool
-        Replace arrays and sequences by ``<sequence type: T, length: N>``, as
-        ``ros2 topic echo --no-arr`` does.
+        Replace arrays and sequences by ``<array type: T[N]>`` and
+        ``<sequence type: T, length: N>``, as ``ros2 topic echo --no-arr`` does.
     """
     data = {}
     for field, field_type in message.get_fields_and_field_types().items():
@@ -58,14 +59,35 @@ def message_to_ordered_data(message, no_arr: bool = False):
     return data
 
 
+_SEQUENCE_TYPE = re.compile(r"sequence<([^,>]+)(?:, ?(\d+))?>")
+_ARRAY_TYPE = re.compile(r"(.+)\[(\d+)\]")
+
+
+def _element_type(field_type: str) -> str:
+    """``sequence<double, 5>`` or ``double[36]`` -> ``double``."""
+    for pattern in (_SEQUENCE_TYPE, _ARRAY_TYPE):
+        match = pattern.fullmatch(field_type)
+        if match:
+            return match.group(1)
+    return field_type
+
+
+def _abbreviated(value, field_type: str) -> str:
+    """What rosidl_runtime_py prints for an array with ``no_arr``."""
+    sequence = _SEQUENCE_TYPE.fullmatch(field_type)
+    if sequence is None:
+        return f"<array type: {field_type}>"
+    element, bound = sequence.groups()
+    return f"<sequence type: {element}{f'[{bound}]' if bound else ''}, length: {len(value)}>"
+
+
 def _field_to_data(value, field_type: str, no_arr: bool):
     if hasattr(value, "get_fields_and_field_types"):
         return message_to_ordered_data(value, no_arr)
     if isinstance(value, (list, tuple, array.array, numpy.ndarray)):
         if no_arr:
-            return f"<sequence type: {field_type}, length: {len(value)}>"
-        element_type = field_type.split("<")[-1].rstrip(">").split("[")[0]
-        return [_field_to_data(v, element_type, no_arr) for v in value]
+            return _abbreviated(value, field_type)
+        return [_field_to_data(v, _element_type(field_type), no_arr) for v in value]
     if isinstance(value, numpy.generic):
         return value.item()
     if isinstance(value, bytes):

@@ -1,0 +1,137 @@
+"""``femtrack track INPUT -o OUTPUT``: track a bag offline, without DDS.
+
+Reads the node's input topics from INPUT in log-time order, pairs and tracks
+them exactly as the live node does (:class:`~femtrack_ros.processing.InputAssembler`
+and :class:`~femtrack_ros.processing.FrameProcessor`, same parameters, same
+seed), and writes the node's output topics to the new bag OUTPUT, each at its
+frame's stamp. Topics other than the inputs (e.g. the ground truth) are
+copied unchanged, so OUTPUT holds everything needed to evaluate the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+from femtrack_core.ssm import ShapeModel, default_model
+from femtrack_ros import topics
+from femtrack_ros.bag import BagError, BagReader, BagWriter
+from femtrack_ros.conversions import ConversionError
+from femtrack_ros.node import PARAMETERS, NodeConfig
+from femtrack_ros.processing import FrameOutputs, FrameProcessor, InputAssembler
+
+_IMAGES = {topics.IMAGE_A: 0, topics.IMAGE_B: 1}
+_CALIBRATIONS = {topics.CALIBRATION_A: 0, topics.CALIBRATION_B: 1}
+_OUTPUTS = {
+    "pose": (topics.POSE, "geometry_msgs/msg/PoseStamped"),
+    "state": (topics.STATE, "femtrack/msg/TrackerState"),
+    "silhouette_a": (topics.SILHOUETTE_A, "femtrack/msg/Silhouette"),
+    "silhouette_b": (topics.SILHOUETTE_B, "femtrack/msg/Silhouette"),
+    "overlay_a": (topics.OVERLAY_A, "sensor_msgs/msg/Image"),
+    "overlay_b": (topics.OVERLAY_B, "sensor_msgs/msg/Image"),
+    "mesh": (topics.MESH, "visualization_msgs/msg/Marker"),
+}
+
+
+def track_bag(input_path, output_path, config: NodeConfig, *, progress=None) -> dict:
+    """Track INPUT into OUTPUT; returns counts of frames by status.
+
+    Raises
+    ------
+    BagError
+        If INPUT cannot be read or lacks the image or calibration topics.
+    """
+    reader = BagReader(input_path)
+    available = reader.topics()
+    missing = [name for name in (*_IMAGES, *_CALIBRATIONS) if name not in available]
+    if missing:
+        raise BagError(f"{input_path}: missing input topic(s) {', '.join(missing)}")
+    model = ShapeModel.load(config.model_path) if config.model_path else default_model()
+    processor = FrameProcessor(model, config.tracker_config(), world_frame=config.world_frame,
+                               publish_overlays=config.publish_overlays)
+    inputs = InputAssembler(int(round(config.sync_slop * 1e9)), config.sync_queue_size,
+                            config.camera_info_pixel_spacing)
+    inputs_topics = {*_IMAGES, *_CALIBRATIONS, topics.LANDMARKS}
+    with BagWriter(output_path) as bag:
+        for topic, type_name in _OUTPUTS.values():
+            bag.add_topic(topic, type_name, topics.OUTPUT_QOS)
+        for name, info in available.items():
+            if name not in inputs_topics:
+                bag.add_topic(name, info.type_name, info.offered_qos)
+        for message in reader.messages():
+            if message.topic not in inputs_topics:
+                bag.write(message.topic, message.data, message.log_time_ns)
+                continue
+            decoded = reader.deserialize(message)
+            if message.topic in _CALIBRATIONS:
+                try:
+                    inputs.add_calibration(_CALIBRATIONS[message.topic], decoded)
+                except ConversionError as error:
+                    print(f"femtrack track: {message.topic}: {error}", file=sys.stderr)
+            elif message.topic == topics.LANDMARKS:
+                processor.set_landmarks(decoded)
+            else:
+                for frame in inputs.add_image(_IMAGES[message.topic], decoded, time.monotonic()):
+                    _write(bag, processor.process(frame), frame.stamp_ns)
+                    if progress is not None:
+                        progress(processor.counters)
+    counters = processor.counters
+    return {"frames": counters.frames, "ok": counters.ok, "initialising": counters.initialising,
+            "lost": counters.lost, "bad_input": counters.bad_input, "waiting": counters.waiting,
+            "unpaired_a": inputs.synchroniser.counters.dropped_a,
+            "unpaired_b": inputs.synchroniser.counters.dropped_b}
+
+
+def _write(bag: BagWriter, outputs: FrameOutputs, stamp_ns: int) -> None:
+    if outputs.pose is not None:
+        bag.write(topics.POSE, outputs.pose, stamp_ns)
+    for topic, message in zip((topics.SILHOUETTE_A, topics.SILHOUETTE_B), outputs.silhouettes):
+        bag.write(topic, message, stamp_ns)
+    for topic, message in zip((topics.OVERLAY_A, topics.OVERLAY_B), outputs.overlays):
+        bag.write(topic, message, stamp_ns)
+    if outputs.mesh is not None:
+        bag.write(topics.MESH, outputs.mesh, stamp_ns)
+    bag.write(topics.STATE, outputs.state, stamp_ns)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="femtrack track", description=__doc__.splitlines()[0])
+    parser.add_argument("input", help="input bag (directory or .mcap)")
+    parser.add_argument("-o", "--output", required=True, help="output bag directory (must not exist)")
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="node parameter, as with --ros-args -p (repeatable)")
+    arguments = parser.parse_args(argv)
+    try:
+        config = config_from_overrides(arguments.param)
+        counts = track_bag(arguments.input, arguments.output, config,
+                           progress=lambda c: print(f"\rframes: {c.frames}", end="", file=sys.stderr))
+    except (BagError, ValueError) as error:
+        print(f"\nfemtrack track: {error}", file=sys.stderr)
+        return 1
+    print("\n" + ", ".join(f"{key} {value}" for key, value in counts.items()))
+    return 0
+
+
+def config_from_overrides(overrides) -> NodeConfig:
+    """The node's default parameters with ``NAME:=VALUE`` overrides (typed like the defaults)."""
+    values = {name: default for name, (default, _, _) in PARAMETERS.items() if name != "autostart"}
+    for override in overrides:
+        name, separator, text = override.partition(":=")
+        if not separator or name not in values:
+            raise ValueError(f"--param: expected NAME:=VALUE with NAME one of {sorted(values)}, got {override!r}")
+        default = values[name]
+        if isinstance(default, bool):
+            if text.lower() not in ("true", "false"):
+                raise ValueError(f"--param {name}: expected true or false, got {text!r}")
+            values[name] = text.lower() == "true"
+        else:
+            try:
+                values[name] = type(default)(text)
+            except ValueError:
+                raise ValueError(f"--param {name}: expected a {type(default).__name__}, got {text!r}") from None
+    return NodeConfig(**values)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

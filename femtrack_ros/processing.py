@@ -1,0 +1,250 @@
+"""One paired frame in, one set of output messages out: shared by the live node and ``femtrack track``.
+
+:class:`FrameProcessor` owns the tracker and turns decoded input messages
+into the node's output messages, without any rclpy executor, so the live node
+and the offline bag tracker produce the same outputs for the same frames.
+
+Every frame yields exactly one ``femtrack/TrackerState`` (status OK,
+INITIALISING, LOST, BAD_INPUT or WAITING_FOR_LANDMARKS); a pose is published
+only when the status is OK or INITIALISING.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import Image
+from std_msgs.msg import Header
+
+from femtrack.msg import Landmarks, TrackerState, XRayCalibration
+from femtrack_core.ssm import ShapeModel
+from femtrack_core.tracker import FemurTracker, TrackerConfig
+from femtrack_ros.conversions import (MM_PER_M, ConversionError, array_to_image, calibration_to_view,
+                                      camera_info_to_view, image_to_array, landmarks_to_arrays, mesh_to_marker,
+                                      ns_to_stamp, overlay_image, pose_to_msg, silhouette_to_msg, stamp_to_ns)
+from femtrack_ros.sync import CalibrationBuffer, PairSynchroniser
+
+VIEW_NAMES = ("view_a", "view_b")
+
+
+@dataclass(frozen=True)
+class PairedFrame:
+    """A paired frame ready for the tracker: what :meth:`InputAssembler.add_image` emits."""
+
+    stamp_ns: int
+    images: tuple
+    views: tuple
+    received: float
+
+
+class InputAssembler:
+    """Pairs images by stamp and attaches the calibrations valid at the pair's stamp.
+
+    The live node and ``femtrack track`` feed it the same messages in the
+    same order, so they see the same frames.
+
+    Parameters
+    ----------
+    slop_ns : int
+        Largest stamp difference of a pair, ns.
+    queue_size : int
+        Unpaired images kept per view.
+    camera_info_pixel_spacing_m : float, m
+        Detector pitch used for ``sensor_msgs/CameraInfo`` calibrations.
+    """
+
+    def __init__(self, slop_ns: int, queue_size: int, camera_info_pixel_spacing_m: float = 0.0003):
+        self.synchroniser = PairSynchroniser(slop_ns, queue_size)
+        self._calibrations = (CalibrationBuffer(), CalibrationBuffer())
+        self._pixel_spacing = camera_info_pixel_spacing_m
+
+    def add_calibration(self, view: int, message) -> None:
+        """Store a calibration (XRayCalibration or CameraInfo); raises ConversionError if unusable."""
+        if isinstance(message, XRayCalibration):
+            geometry = calibration_to_view(message)
+        else:
+            geometry = camera_info_to_view(message, self._pixel_spacing)
+        self._calibrations[view].add(stamp_to_ns(message.header.stamp), geometry)
+
+    def add_image(self, view: int, message: Image, received: float) -> list[PairedFrame]:
+        """Add one view's image; returns the frames it completes."""
+        pairs = self.synchroniser.add(view, stamp_to_ns(message.header.stamp), message)
+        return [PairedFrame(stamp, (image_a, image_b), tuple(b.lookup(stamp) for b in self._calibrations), received)
+                for stamp, image_a, image_b in pairs]
+
+    def clear(self) -> None:
+        """Forget waiting images (calibrations stay: a static rig publishes them once)."""
+        self.synchroniser.clear()
+
+
+@dataclass
+class FrameOutputs:
+    """The messages one frame produces (``None``: not published for this frame)."""
+
+    state: TrackerState
+    pose: PoseStamped | None = None
+    silhouettes: tuple = ()
+    overlays: tuple = ()
+    mesh: object | None = None
+
+
+@dataclass
+class ProcessorCounters:
+    """Frames seen by the processor, by outcome."""
+
+    frames: int = 0
+    ok: int = 0
+    initialising: int = 0
+    lost: int = 0
+    bad_input: int = 0
+    waiting: int = 0
+    latencies: list = field(default_factory=list)
+
+
+class FrameProcessor:
+    """Tracks paired frames and builds the output messages.
+
+    Parameters
+    ----------
+    model : ShapeModel
+    config : TrackerConfig
+    world_frame : str
+        ``frame_id`` of the poses and the mesh.
+    publish_overlays : bool
+        Build the overlay images (costs a copy of each image per frame).
+    """
+
+    def __init__(self, model: ShapeModel, config: TrackerConfig, *, world_frame: str = "world",
+                 publish_overlays: bool = True):
+        self._model = model
+        self._tracker = FemurTracker(model, config)
+        self._world_frame = world_frame
+        self._publish_overlays = publish_overlays
+        self._landmarks: Landmarks | None = None
+        self._landmarks_used_ns: int | None = None
+        self._frame_index = 0
+        self.counters = ProcessorCounters()
+
+    @property
+    def tracker(self) -> FemurTracker:
+        return self._tracker
+
+    def set_landmarks(self, message: Landmarks) -> None:
+        """Store landmark clicks; a newer set re-initialises at the next frame at or after its stamp."""
+        self._landmarks = message
+
+    def reset(self) -> None:
+        """Forget the pose and the fitted shape: re-initialise from the next landmarks."""
+        self._tracker.reset()
+        self._landmarks_used_ns = None
+
+    def process(self, frame: PairedFrame) -> FrameOutputs:
+        """Track one paired frame (calibrations ``None`` where none was received)."""
+        stamp_ns, images, views, received = frame.stamp_ns, frame.images, frame.views, frame.received
+        index = self._frame_index
+        self._frame_index += 1
+        self.counters.frames += 1
+        header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=self._world_frame)
+        try:
+            arrays = self._check_inputs(images, views)
+            initialising = self._maybe_initialise(stamp_ns, views, arrays)
+            if self._tracker.pose is None:
+                self.counters.waiting += 1
+                return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS,
+                                                "waiting for landmarks on the landmarks topic", received))
+            result = self._tracker.track_images(views, arrays)
+        except (ConversionError, ValueError) as error:
+            self.counters.bad_input += 1
+            return FrameOutputs(self._state(header, index, TrackerState.STATUS_BAD_INPUT, str(error), received))
+        if result.lost:
+            status, text = TrackerState.STATUS_LOST, ("silhouette and contour disagree after a global search "
+                                                      f"(mean distance {result.mean_distance:.2f} mm): track lost")
+            self.counters.lost += 1
+        elif initialising:
+            status, text = TrackerState.STATUS_INITIALISING, "initialised from landmarks"
+            self.counters.initialising += 1
+        else:
+            status, text = TrackerState.STATUS_OK, ""
+            self.counters.ok += 1
+        outputs = FrameOutputs(self._state(header, index, status, text, received, result))
+        if status != TrackerState.STATUS_LOST:
+            outputs.pose = PoseStamped(header=header, pose=pose_to_msg(result.pose))
+        outputs.silhouettes, outputs.overlays = self._displays(header, result, arrays)
+        if initialising:
+            outputs.mesh = mesh_to_marker(result.pose.apply(self._tracker.vertices), self._model.faces, header)
+        self.counters.latencies.append(outputs.state.latency)
+        return outputs
+
+    # ------------------------------------------------------------- internals
+    def _check_inputs(self, images, views) -> tuple:
+        arrays = []
+        for name, image, view in zip(VIEW_NAMES, images, views):
+            if view is None:
+                raise ConversionError(f"{name}/calibration: no calibration received for this view")
+            try:
+                array = image_to_array(image)
+            except ConversionError as error:
+                raise ConversionError(f"{name}/image: {error}") from None
+            expected = (view.image_size[1], view.image_size[0])
+            if array.shape != expected:
+                raise ConversionError(f"{name}/image: size {array.shape[1]} x {array.shape[0]} does not match "
+                                      f"its calibration's {expected[1]} x {expected[0]} (width x height)")
+            arrays.append(array)
+        return tuple(arrays)
+
+    def _maybe_initialise(self, stamp_ns: int, views, arrays) -> bool:
+        """Initialise from the stored landmarks if they are new and due; True if it did."""
+        landmarks = self._landmarks
+        if landmarks is None:
+            return False
+        landmark_stamp = stamp_to_ns(landmarks.header.stamp)
+        if landmark_stamp > stamp_ns or (self._landmarks_used_ns is not None
+                                         and landmark_stamp <= self._landmarks_used_ns):
+            return False
+        pixels_a, pixels_b = landmarks_to_arrays(landmarks, self._model.landmark_names)
+        for name, pixels, view in zip(VIEW_NAMES, (pixels_a, pixels_b), views):
+            inside = view.contains(pixels)
+            if not np.all(inside):
+                outside = [self._model.landmark_names[i] for i in np.flatnonzero(~inside)]
+                raise ConversionError(f"landmarks: {outside} lie outside the {name} image "
+                                      f"({view.image_size[0]} x {view.image_size[1]})")
+        # Mark the clicks as used before the tracker can fail on them, so that a
+        # bad set is reported once and not retried on every frame.
+        self._landmarks_used_ns = landmark_stamp
+        self._tracker.initialise(views, pixels_a, pixels_b)
+        return True
+
+    def refused(self, frame: PairedFrame, reason: str) -> FrameOutputs:
+        """The state of a frame that is not tracked (e.g. the node's queue is full): LOST with the reason."""
+        index = self._frame_index
+        self._frame_index += 1
+        self.counters.frames += 1
+        self.counters.lost += 1
+        header = Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id=self._world_frame)
+        return FrameOutputs(self._state(header, index, TrackerState.STATUS_LOST, reason, frame.received))
+
+    def _state(self, header, index, status, text, received, result=None) -> TrackerState:
+        state = TrackerState(header=header, status=status, message=text, frame_index=index)
+        state.covariance[0] = -1.0  # covariance not estimated (sensor_msgs convention)
+        if result is not None:
+            state.pose = pose_to_msg(result.pose)
+            state.scale = float(result.pose.scale)
+            state.shape_weights = result.shape_weights.astype(float).tolist()
+            state.cost = float(result.mean_distance / MM_PER_M) if np.isfinite(result.mean_distance) else -1.0
+            state.generations = int(result.generations)
+            state.cost_evaluations = int(result.evaluations)
+        state.latency = float(time.monotonic() - received)
+        return state
+
+    def _displays(self, header, result, arrays) -> tuple[tuple, tuple]:
+        silhouettes, overlays = [], []
+        for name, match, contour, array in zip(VIEW_NAMES, result.correspondences, result.contours, arrays):
+            view_header = Header(stamp=header.stamp, frame_id=name)
+            silhouette = match.silhouette_pixels
+            silhouettes.append(silhouette_to_msg(name, silhouette, contour, view_header))
+            if self._publish_overlays:
+                overlays.append(array_to_image(overlay_image(array, silhouette, contour), "rgb8", view_header))
+        return tuple(silhouettes), tuple(overlays)

@@ -1,0 +1,155 @@
+"""The node live (its own process, a player in another, this test listening) and offline.
+
+DDS stays on loopback in a domain of this test run's own. The input bag is a
+silhouette-only sequence of the default SSM (no shared data needed).
+"""
+
+import os
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import PoseStamped
+from lifecycle_msgs.msg import State
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.qos import ReliabilityPolicy
+
+from femtrack.msg import TrackerState
+from femtrack_core.anatomy import model_anatomical_frame
+from femtrack_core.simulate import simulate_sequence
+from femtrack_core.ssm import default_model
+from femtrack_ros import topics
+from femtrack_ros.bag import BagReader
+from femtrack_ros.node import FemtrackNode
+from femtrack_ros.offline import config_from_overrides, track_bag
+from femtrack_ros.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
+
+N_FRAMES = 3
+
+
+@pytest.fixture(scope="module")
+def environment():
+    domain = str(100 + os.getpid() % 100)
+    values = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=domain)
+    previous = {key: os.environ.get(key) for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=domain)
+    yield values
+    for key, value in previous.items():
+        if value is None:
+            os.environ.pop(key, None)
+        else:
+            os.environ[key] = value
+
+
+@pytest.fixture(scope="module")
+def input_bag(tmp_path_factory):
+    model = default_model()
+    sequence = simulate_sequence(model, n_frames=N_FRAMES, image_size=(256, 256), pixel_spacing_mm=1.2, seed=3)
+    frame = model_anatomical_frame(model, sequence.true_weights)
+    frames = [SequenceFrame(START_NS + i * 100_000_000, tuple((image * 255).astype(np.uint8) for image in f.images),
+                            f.true_pose * frame) for i, f in enumerate(sequence.frames)]
+    path = tmp_path_factory.mktemp("bags") / "input"
+    write_sequence_bag(path, sequence.frames[0].views, frames, model.landmark_names,
+                       sequence.landmarks_a, sequence.landmarks_b)
+    return path
+
+
+@pytest.fixture
+def context(environment):
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    yield context
+    rclpy.shutdown(context=context)
+
+
+def spin_until(executor, condition, timeout_s):
+    deadline = time.monotonic() + timeout_s
+    while not condition() and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.1)
+    return condition()
+
+
+def test_lifecycle_transitions(context):
+    node = FemtrackNode(context=context, parameter_overrides=[rclpy.parameter.Parameter("autostart", value=False)])
+    try:
+        assert node._state_machine.current_state[1] == "unconfigured"
+        node.trigger_configure()
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_INACTIVE
+        node.trigger_activate()
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_ACTIVE
+        node.trigger_deactivate()
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_INACTIVE
+        node.trigger_cleanup()
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_UNCONFIGURED
+        # Configure again after cleanup works (everything was torn down).
+        node.trigger_configure()
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_INACTIVE
+        node.trigger_cleanup()
+    finally:
+        node.destroy_node()
+
+
+def test_configure_fails_on_bad_parameters(context):
+    node = FemtrackNode(context=context, parameter_overrides=[
+        rclpy.parameter.Parameter("autostart", value=False), rclpy.parameter.Parameter("mode", value="fast")])
+    try:
+        node.trigger_configure()
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_UNCONFIGURED
+    finally:
+        node.destroy_node()
+
+
+def test_live_node_tracks_every_frame_like_the_offline_run(context, environment, input_bag, tmp_path):
+    listener = rclpy.create_node("test_listener", context=context)
+    states, poses, diagnostics = [], [], []
+    listener.create_subscription(TrackerState, topics.STATE, states.append, topics.OUTPUT_QOS)
+    listener.create_subscription(PoseStamped, topics.POSE, poses.append, topics.OUTPUT_QOS)
+    listener.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, diagnostics.append, 10)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(listener)
+    processes = []
+    try:
+        processes.append(subprocess.Popen([sys.executable, "-m", "femtrack_ros.node", "--ros-args",
+                                           "-p", "image_qos:=reliable"], env=environment))
+        assert spin_until(executor, lambda: diagnostics, 60.0), "the node did not become active"
+        # Types and QoS as documented.
+        for topic, type_name in ((topics.STATE, "femtrack/msg/TrackerState"),
+                                 (topics.POSE, "geometry_msgs/msg/PoseStamped")):
+            infos = listener.get_publishers_info_by_topic(topic)
+            assert [info.topic_type for info in infos] == [type_name]
+            assert infos[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
+        processes.append(subprocess.Popen([sys.executable, "-m", "femtrack_ros.bag_commands", "play",
+                                           str(input_bag)], env=environment))
+        assert spin_until(executor, lambda: len(states) >= N_FRAMES, 180.0), f"got {len(states)} states"
+        spin_until(executor, lambda: False, 0.5)  # nothing more arrives: count in = count out
+    finally:
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.wait(timeout=20)
+        executor.shutdown()
+        listener.destroy_node()
+    assert len(states) == N_FRAMES
+    assert [s.frame_index for s in states] == list(range(N_FRAMES))
+    assert states[0].status == TrackerState.STATUS_INITIALISING
+    assert all(s.status == TrackerState.STATUS_OK for s in states[1:])
+    assert len(poses) == N_FRAMES and all(p.header.frame_id == "world" for p in poses)
+
+    # The offline run on the same bag gives the same poses, frame for frame.
+    counts = track_bag(input_bag, tmp_path / "offline", config_from_overrides(["image_qos:=reliable"]))
+    assert counts["frames"] == N_FRAMES and counts["bad_input"] == 0
+    reader = BagReader(tmp_path / "offline")
+    offline = [reader.deserialize(m) for m in reader.messages([topics.POSE])]
+    assert len(offline) == N_FRAMES
+    for live, replayed in zip(poses, offline):
+        assert live.header.stamp == replayed.header.stamp
+        for field in ("x", "y", "z"):
+            assert getattr(live.pose.position, field) == pytest.approx(getattr(replayed.pose.position, field),
+                                                                       abs=1e-9)
+        np.testing.assert_allclose([live.pose.orientation.x, live.pose.orientation.y, live.pose.orientation.z],
+                                   [replayed.pose.orientation.x, replayed.pose.orientation.y,
+                                    replayed.pose.orientation.z], atol=1e-9)
