@@ -43,6 +43,7 @@ if(FEMTRACK_INSTALL_PYTHON_PACKAGES)
   file(WRITE "${_femtrack_node}"
     "#!/usr/bin/env python3\nimport sys\n\nfrom femtrack_ros.node import main\n\nsys.exit(main(sys.argv))\n")
   install(PROGRAMS "${_femtrack_cli}" "${_femtrack_node}" DESTINATION lib/${PROJECT_NAME})
+  install(FILES femtrack_ros/femtrack_node.yaml DESTINATION share/${PROJECT_NAME}/config)
 endif()
 
 if(BUILD_TESTING)

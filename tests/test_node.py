@@ -153,3 +153,14 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
         np.testing.assert_allclose([live.pose.orientation.x, live.pose.orientation.y, live.pose.orientation.z],
                                    [replayed.pose.orientation.x, replayed.pose.orientation.y,
                                     replayed.pose.orientation.z], atol=1e-9)
+
+
+def test_parameter_file_lists_every_parameter_with_its_default():
+    import yaml
+
+    from femtrack_ros.node import PARAMETERS
+
+    path = os.path.join(os.path.dirname(__file__), "..", "femtrack_ros", "femtrack_node.yaml")
+    with open(path) as stream:
+        values = yaml.safe_load(stream)["femtrack_node"]["ros__parameters"]
+    assert values == {name: default for name, (default, _, _) in PARAMETERS.items()}
