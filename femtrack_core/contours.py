@@ -16,7 +16,8 @@ from femtrack_core.geometry import XRayView
 
 
 def extract_edges(image, *, sigma: float = 2.0, low_threshold: float | None = None,
-                  high_threshold: float | None = None, mask=None) -> np.ndarray:
+                  high_threshold: float | None = None, mask=None, expected_direction=None,
+                  min_cosine: float = 0.5) -> np.ndarray:
     """Bone contour pixels of an X-ray image by Canny edge detection.
 
     Parameters
@@ -34,6 +35,18 @@ def extract_edges(image, *, sigma: float = 2.0, low_threshold: float | None = No
     mask : (H, W) bool, optional
         Region of interest: edges outside it are discarded (e.g. outside the
         circular field of view, or far from the predicted silhouette).
+    expected_direction : (H, W) float, optional
+        An image whose gradient gives the direction in which the intensity
+        should *increase* across the wanted edges, e.g. the predicted bone's
+        blurred coverage (:func:`polarity_reference`): edge pixels whose
+        smoothed image gradient makes a cosine below ``min_cosine`` with it
+        are discarded. In a radiograph with bones bright this keeps the
+        outer bone outline (dark outside, bright inside) and drops the inner
+        edge of the cortical shell (bright rim to darker cancellous bone:
+        the opposite polarity) and edges of other bones running across the
+        outline.
+    min_cosine : float
+        Threshold of that test, in (-1, 1).
 
     Returns
     -------
@@ -60,8 +73,61 @@ def extract_edges(image, *, sigma: float = 2.0, low_threshold: float | None = No
         scaled, mask = scaled[top:bottom, left:right], mask[top:bottom, left:right]
     edges = feature.canny(scaled, sigma=sigma, low_threshold=low_threshold,
                           high_threshold=high_threshold, mask=mask)
+    if expected_direction is not None:
+        expected = _as_window("expected_direction", expected_direction, image.shape,
+                              (top, top + edges.shape[0]), (left, left + edges.shape[1]))
+        if not -1.0 < float(min_cosine) < 1.0:
+            raise ValueError(f"min_cosine: expected a number in (-1, 1), got {min_cosine!r}")
+        # Canny's own smoothing, so that the direction is the one its maxima follow.
+        smoothed = ndimage.gaussian_filter(scaled, sigma)
+        image_gradient = np.stack([ndimage.sobel(smoothed, axis=0), ndimage.sobel(smoothed, axis=1)])
+        reference_gradient = np.stack([ndimage.sobel(expected, axis=0), ndimage.sobel(expected, axis=1)])
+        rows, cols = np.nonzero(edges)
+        a, b = image_gradient[:, rows, cols], reference_gradient[:, rows, cols]
+        norms = np.linalg.norm(a, axis=0) * np.linalg.norm(b, axis=0)
+        agree = np.einsum("ik,ik->k", a, b) > min_cosine * np.maximum(norms, 1e-300)
+        edges[rows[~agree], cols[~agree]] = False
     rows, cols = np.nonzero(edges)
     return np.column_stack([cols + left, rows + top]).astype(float)
+
+
+def polarity_reference(vertices, faces, view: XRayView, sigma_px: float, window=None) -> np.ndarray:
+    """Blurred projected coverage of a mesh: the expected polarity of its outline.
+
+    Its gradient points into the projected bone, the direction in which a
+    bones-bright radiograph gets brighter across the bone's outline (see
+    ``expected_direction`` of :func:`extract_edges`).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+        World positions (e.g. the model at the predicted pose).
+    faces : (F, 3) int
+    view : XRayView
+    sigma_px : float, px
+        Gaussian blur, so that the gradient is defined in a band around the
+        outline as wide as the prediction error may be.
+    window : (H, W) bool, optional
+        Only the bounding box of this mask is blurred (the rest is 0).
+
+    Returns
+    -------
+    reference : (H, W) float
+    """
+    sigma_px = positive("sigma_px", sigma_px)
+    coverage = render_mask(vertices, faces, view, supersample=1)
+    if window is None:
+        return ndimage.gaussian_filter(coverage, sigma_px)
+    window = _as_mask(window, coverage.shape)
+    reference = np.zeros_like(coverage)
+    if not np.any(window):
+        return reference
+    rows, cols = np.nonzero(window)
+    pad = int(np.ceil(4 * sigma_px)) + 1
+    top, left = max(rows.min() - pad, 0), max(cols.min() - pad, 0)
+    bottom, right = min(rows.max() + pad + 1, coverage.shape[0]), min(cols.max() + pad + 1, coverage.shape[1])
+    reference[top:bottom, left:right] = ndimage.gaussian_filter(coverage[top:bottom, left:right], sigma_px)
+    return reference
 
 
 def silhouette_band(silhouette_pixels, image_shape, band_px: float) -> np.ndarray:
@@ -175,3 +241,10 @@ def _as_mask(mask, shape) -> np.ndarray:
     if mask.shape != shape:
         raise ValueError(f"mask: expected shape {shape} (the image's), got {mask.shape}")
     return mask.astype(bool)
+
+
+def _as_window(name: str, values, shape, rows: tuple, cols: tuple) -> np.ndarray:
+    values = np.asarray(values, dtype=float)
+    if values.shape != shape:
+        raise ValueError(f"{name}: expected shape {shape} (the image's), got {values.shape}")
+    return values[rows[0]:rows[1], cols[0]:cols[1]]

@@ -1,0 +1,113 @@
+"""The paper's protocol (femtrack_core.protocol) and a small end-to-end benchmark run.
+
+Small images (512 px) and coarse voxels (1 mm) keep this to well under a
+minute; the full protocol is ``make benchmark``. Skipped without the llp26 data.
+"""
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from femtrack_core.shared_data import lower_limb_dir
+
+pytestmark = pytest.mark.skipif(lower_limb_dir() is None, reason="../shared/data/llp26-lower-limb is absent")
+
+PATIENT = "S05"
+
+
+@pytest.fixture(scope="module")
+def ssm(tmp_path_factory):
+    from femtrack_core.benchmark import benchmark_ssm
+    return benchmark_ssm(["S05", "S13", "S21"], tmp_path_factory.mktemp("ssm"))
+
+
+@pytest.fixture(scope="module")
+def patient(ssm):
+    from femtrack_core.protocol import load_patient
+    return load_patient(PATIENT, ssm)
+
+
+@pytest.fixture(scope="module")
+def config():
+    from femtrack_core.protocol import ProtocolConfig
+    return ProtocolConfig(n_frames=2, image_size=512, voxel_mm=(1.0, 1.0, 1.0))
+
+
+@pytest.fixture(scope="module")
+def cache(tmp_path_factory):
+    return tmp_path_factory.mktemp("protocol")
+
+
+@pytest.fixture(scope="module")
+def static(patient, config, cache):
+    from femtrack_core.protocol import record
+    return record(patient, "static", config, cache_dir=cache)
+
+
+def test_patient_is_held_out_and_its_ct_shape_is_the_cropped_femur(ssm, patient):
+    from femtrack_core.protocol import load_patient
+    assert PATIENT not in ssm.subjects
+    assert patient.ct_model.n_modes == 0 and np.array_equal(patient.ct_model.faces, ssm.faces)
+    kept = np.asarray(ssm.metadata["crop"]["kept_vertex_ids"])
+    np.testing.assert_allclose(patient.rest_pose.apply(patient.ct_model.mean),
+                               np.asarray(patient.whole_femur.vertices)[kept], atol=1e-9)
+    # Anatomical X runs lateral -> medial: towards -x in the data frame (x lateral).
+    assert patient.anatomical_frame.rotation.apply([1.0, 0.0, 0.0])[0] < -0.9
+    with pytest.raises(ValueError, match="subject: expected a subject held out"):
+        load_patient(ssm.subjects[0], ssm)
+
+
+def test_static_variant_turns_the_views_about_the_ml_axis_and_keeps_the_femur(patient, config, static):
+    sequence = static.sequence("L0-F")
+    assert [f.index for f in sequence.frames] == [0, 1]
+    assert sequence.frames[1].stamp == pytest.approx(config.frame_interval_s)
+    np.testing.assert_allclose(sequence.frames[1].true_pose.as_matrix(), patient.rest_pose.as_matrix())
+    first, second = (f.views[1] for f in sequence.frames)
+    axes = [np.column_stack([v.detector_u, v.detector_v, v.normal]) for v in (first, second)]
+    turn = Rotation.from_matrix(axes[1] @ axes[0].T)
+    assert np.degrees(turn.magnitude()) == pytest.approx(config.step_deg, abs=1e-6)
+    ml_axis = patient.anatomical_frame.rotation.apply([1.0, 0.0, 0.0])
+    assert abs(turn.as_rotvec() @ ml_axis) / turn.magnitude() == pytest.approx(1.0, abs=1e-9)
+    # Every view turns about the same axis through the knee centre: it stays put.
+    for view_0, view_1 in zip(sequence.frames[0].views, sequence.frames[1].views):
+        assert np.linalg.norm(view_0.source - patient.knee_centre) == pytest.approx(
+            np.linalg.norm(view_1.source - patient.knee_centre))
+    assert sequence.frames[0].images[0].dtype == np.uint8 and sequence.frames[0].images[0].shape == (512, 512)
+    # L0 is shared by both set-ups, clicks included.
+    other = static.sequence("L0-L10")
+    np.testing.assert_array_equal(other.clicks[0], sequence.clicks[0])
+    np.testing.assert_array_equal(other.frames[0].images[0], sequence.frames[0].images[0])
+    truth = sequence.frames[0].views[0].project(sequence.frames[0].true_pose.apply(patient.ct_model.landmarks()))
+    assert 0.5 < np.std(sequence.clicks[0] - truth) < 4.0  # 2 px noise
+    with pytest.raises(ValueError, match="setup"):
+        static.sequence("L10-F")
+
+
+def test_cache_returns_the_same_images(patient, config, cache, static):
+    from femtrack_core.protocol import record
+    again = record(patient, "static", config, cache_dir=cache)
+    for name in static.images:
+        np.testing.assert_array_equal(again.images[name], static.images[name])
+
+
+def test_flexion_variant_moves_the_knee_in_a_static_rig(patient, config, cache):
+    from femtrack_core.protocol import record
+    flexion = record(patient, "flexion", config, cache_dir=cache)
+    sequence = flexion.sequence("L0-L10")
+    views = [f.views for f in sequence.frames]
+    np.testing.assert_array_equal(views[0][0].source, views[1][0].source)
+    poses = [f.true_pose for f in sequence.frames]
+    moved = np.linalg.norm(poses[1].translation - poses[0].translation)
+    assert 0.0 < moved < 15.0
+    assert not np.array_equal(sequence.frames[0].images[0], sequence.frames[1].images[0])
+
+
+def test_small_end_to_end_run_tracks_the_ct_shape(ssm, static):
+    from femtrack_core.benchmark import aggregate, track_sequence
+    run = track_sequence(static.sequence("L0-F"), ssm, "CT", "default")
+    errors = np.abs(np.array(run["errors"]))
+    # Loose: 0.6 mm pixels and 1 mm voxels, 2-3x coarser than the benchmark.
+    assert errors[:, :3].max() < 3.0 and errors[:, 3:].max() < 3.0
+    summary = aggregate([run])["static/default"]["groups"]["CT(L0-F)"]
+    assert summary["errors"]["n"] == 2
+    assert run["surface"]["mean_abs"] < 2.0
