@@ -823,8 +823,8 @@ class BagReader:
             if recover:
                 return partial
             raise BagError(
-                f"{self.path}: recording was not finished (writer killed?); "
-                f"BagReader('{partial[0]}', recover=True) reads its complete chunks"
+                f"{self.path}: recording was not finished (writer killed?); its complete chunks are "
+                f"in {partial[0]} (BagReader(..., recover=True), femtrack bag info --recover)"
             )
         raise BagError(f"{self.path}: not a bag (no {METADATA_FILE} and no .mcap file)")
 

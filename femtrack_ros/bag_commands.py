@@ -25,6 +25,7 @@ import datetime
 import functools
 import signal
 import sys
+import threading
 import time
 
 import rclpy
@@ -33,6 +34,7 @@ from rclpy.duration import Duration
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from rosgraph_msgs.msg import Clock
 
@@ -49,7 +51,11 @@ from femtrack_ros.bag import (
 DISCOVERY_PERIOD_S = 0.1  # rosbag2's default topic polling interval
 DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock default
 DEFAULT_DISCOVERY_DELAY_S = 0.5  # without --wait-for-subscribers: time for subscribers to match
-ACK_TIMEOUT_S = 5.0  # at the end of play: how long reliable subscribers may take to acknowledge
+STOP_CHECK_PERIOD_S = 0.1  # how soon the recorder notices SIGINT / SIGTERM
+# At the end of play, before the publishers go: time for the last messages to leave.
+# (Waiting for acknowledgements is surer but slow: Fast DDS subscribers acknowledge on
+# the writer's heartbeat, every 3 s by default.)
+DEFAULT_LINGER_S = 0.3
 
 
 class RecorderNode(Node):
@@ -200,11 +206,25 @@ class PlayerNode(Node):
             self._topic_publishers[message.topic].publish(message.data)
             self.published += 1
 
-    def wait_for_acknowledgements(self) -> None:
-        """Let reliable subscribers receive the last messages before the process exits."""
-        for publisher in self._topic_publishers.values():
-            if publisher.qos_profile.reliability == ReliabilityPolicy.RELIABLE:
-                publisher.wait_for_all_acked(Duration(seconds=ACK_TIMEOUT_S))
+    def finish(self, ack_timeout_ms: int | None) -> None:
+        """Let subscribers receive the last messages before the publishers are destroyed.
+
+        Parameters
+        ----------
+        ack_timeout_ms : int or None
+            Wait until reliable subscribers acknowledged everything, at most this
+            long (0: no limit), as ``ros2 bag play --wait-for-all-acked``; None:
+            just linger briefly.
+        """
+        if ack_timeout_ms is None:
+            self._sleep(DEFAULT_LINGER_S)
+            return
+        timeout = Duration(seconds=-1) if ack_timeout_ms == 0 else Duration(nanoseconds=ack_timeout_ms * 10**6)
+        for name, publisher in self._topic_publishers.items():
+            if publisher.qos_profile.reliability != ReliabilityPolicy.RELIABLE:
+                continue
+            if not publisher.wait_for_all_acked(timeout):
+                self.get_logger().warning(f"not all subscribers of '{name}' acknowledged within {ack_timeout_ms} ms")
 
     def _publish_clock(self, stamp_ns: int) -> None:
         sec, nanosec = divmod(stamp_ns, 10**9)
@@ -216,27 +236,25 @@ class PlayerNode(Node):
         time.sleep(max(seconds, 0.0))
 
 
-def _ignore_termination_signals() -> None:
-    """A second Ctrl-C while the bag is being finished would leave only its .partial file."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-
-
 def _record(args: argparse.Namespace) -> int:
     if not args.all and not args.topics:
-        raise BagError("record: name topics to record, or --all")
+        raise BagError("name topics to record, or --all")
     writer = BagWriter(args.output)
-    # rclpy installs SIGINT and SIGTERM handlers that shut the context down: spin
-    # then raises ExternalShutdownException and the bag is finished below.
-    rclpy.init()
+    # Own handlers instead of rclpy's: they only set a flag, so that Ctrl-C or SIGTERM
+    # cannot interrupt a write half-way, and they also act when the shell started the
+    # recorder in the background with SIGINT ignored.
+    stop_requested = threading.Event()
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    for signal_number in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signal_number, lambda *_: stop_requested.set())
     node = None
     try:
         node = RecorderNode(writer, None if args.all else args.topics)
-        rclpy.spin(node)
+        while not stop_requested.is_set():
+            rclpy.spin_once(node, timeout_sec=STOP_CHECK_PERIOD_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        _ignore_termination_signals()
         if node is not None:
             node.destroy_node()
         writer.close()
@@ -250,9 +268,9 @@ def _record(args: argparse.Namespace) -> int:
 
 def _play(args: argparse.Namespace) -> int:
     if args.rate <= 0:
-        raise BagError(f"play: --rate must be > 0, not {args.rate}")
+        raise BagError(f"--rate must be > 0, not {args.rate}")
     if args.clock is not None and args.clock <= 0:
-        raise BagError(f"play: --clock rate must be > 0 Hz, not {args.clock}")
+        raise BagError(f"--clock rate must be > 0 Hz, not {args.clock}")
     reader = BagReader(args.bag)
     rclpy.init()
     node = None
@@ -263,7 +281,7 @@ def _play(args: argparse.Namespace) -> int:
             node.play()
             if not args.loop:
                 break
-        node.wait_for_acknowledgements()
+        node.finish(args.wait_for_all_acked)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
@@ -275,12 +293,14 @@ def _play(args: argparse.Namespace) -> int:
 
 
 def _format_size(size: int) -> str:
-    value = float(size)
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if value < 1024 or unit == "GiB":
-            return f"{value:.0f} {unit}" if unit == "B" else f"{value:.1f} {unit}"
-        value /= 1024
-    raise AssertionError("unreachable")
+    if size < 1024:
+        return f"{size} B"
+    value, unit = size / 1024, "KiB"
+    for larger in ("MiB", "GiB"):
+        if value < 1024:
+            break
+        value, unit = value / 1024, larger
+    return f"{value:.1f} {unit}"
 
 
 def _format_time(stamp_ns: int | None) -> str:
@@ -352,6 +372,13 @@ def _parser() -> argparse.ArgumentParser:
         help=f"wait for N subscribers on every topic before playing (default: wait {DEFAULT_DISCOVERY_DELAY_S} s)",
     )
     play.add_argument("--wait-timeout", type=float, default=10.0, metavar="S", help="give up waiting after S seconds")
+    play.add_argument(
+        "--wait-for-all-acked",
+        type=int,
+        metavar="MS",
+        help=f"at the end, wait up to MS ms (0: forever) for reliable subscribers to acknowledge "
+        f"(default: linger {DEFAULT_LINGER_S} s)",
+    )
     play.set_defaults(run=_play)
 
     info = commands.add_parser("info", help="summarise a bag")

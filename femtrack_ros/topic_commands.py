@@ -33,6 +33,7 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 from femtrack_ros.bag import BagError, message_class, subscription_qos_for_publishers
 
 DISCOVERY_TIME_S = 1.0  # how long `list` and `info` let discovery run
+INFO_TIMEOUT_S = 3.0  # how long `info` waits for an unknown topic to appear
 DEFAULT_TIMEOUT_S = 10.0  # how long `echo` and `hz` wait for the topic to appear
 HZ_REPORT_PERIOD_S = 1.0  # ros2 topic hz prints once a second
 DEFAULT_HZ_WINDOW = 10000  # ros2 topic hz default window
@@ -209,9 +210,12 @@ def _list(node: TopicCommandNode, args: argparse.Namespace) -> int:
 
 def _info(node: TopicCommandNode, args: argparse.Namespace) -> int:
     node.spin_for(args.spin_time)
-    types = node.topic_types(include_hidden=True).get(args.topic)
-    if not types:
-        raise TopicCommandError(f"Unknown topic '{args.topic}'")
+    # A loaded machine may need longer than the spin time to discover the topic.
+    deadline = time.monotonic() + max(args.timeout - args.spin_time, 0.0)
+    while not (types := node.topic_types(include_hidden=True).get(args.topic)):
+        if time.monotonic() > deadline:
+            raise TopicCommandError(f"Unknown topic '{args.topic}'")
+        node.spin_for(0.05)
     publishers = node.get_publishers_info_by_topic(args.topic)
     subscriptions = node.get_subscriptions_info_by_topic(args.topic)
     lines = [f"Type: {', '.join(types)}"]
@@ -282,6 +286,9 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("topic")
     info.add_argument("-v", "--verbose", action="store_true", help="list endpoints with node names and QoS")
     info.add_argument("--spin-time", type=float, default=DISCOVERY_TIME_S, help="discovery time, s")
+    info.add_argument(
+        "--timeout", type=float, default=INFO_TIMEOUT_S, help="wait this long in all for the topic to appear, s"
+    )
     info.set_defaults(run=_info)
 
     echo = commands.add_parser("echo", help="print the messages of a topic as YAML")
