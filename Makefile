@@ -20,7 +20,7 @@ export ROS_DOMAIN_ID
 # The demo uses a fixed domain so that a second terminal can watch it (see README).
 DEMO_DOMAIN_ID ?= 42
 
-.PHONY: venv test demo ssm benchmark clean distclean
+.PHONY: venv test demo ssm benchmark jtml clean distclean
 
 venv: $(STAMP)
 
@@ -42,6 +42,11 @@ ssm: $(STAMP)
 # make benchmark BENCHMARK_ARGS="--patients S05 --frames 3 --modes default"
 benchmark: $(STAMP)
 	$(PY) -m femtrack_core.benchmark $(BENCHMARK_ARGS)
+
+# The real JTML biplane example (../shared/data/jtml-biplane-tka): checks the
+# calibration and reference-pose conventions, writes overlays to docs/jtml/.
+jtml: $(STAMP)
+	$(PY) -m femtrack_core.jtml
 
 # Build products and caches; the venv stays (distclean removes it too).
 clean:

@@ -15,6 +15,7 @@ COMMANDS = {
     "track": ("femtrack_ros.offline", "track a bag offline (no DDS) into an output bag"),
     "bag": ("femtrack_ros.bag_commands", "record, play or inspect MCAP bags (rosbag2 layout)"),
     "topic": ("femtrack_ros.topic_commands", "list, inspect, echo and time live topics"),
+    "import": ("femtrack_ros.import_command", "image folders + calibrations + landmarks to an input bag"),
     "demo": ("femtrack_ros.demo", "replay the demo bag through the live node and print the pose errors"),
 }
 
