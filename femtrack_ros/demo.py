@@ -27,10 +27,11 @@ from rclpy.executors import SingleThreadedExecutor
 from femtrack.msg import TrackerState
 from femtrack_core.anatomy import model_anatomical_frame
 from femtrack_core.simulate import pose_error
-from femtrack_core.ssm import default_model
+from femtrack_core.ssm import ShapeModel
 from femtrack_ros import topics
 from femtrack_ros.bag import BagReader
 from femtrack_ros.conversions import msg_to_pose, stamp_to_ns
+from femtrack_ros.sequence_bag import DEMO_MODEL
 
 DEMO_BAG = Path(__file__).resolve().parent.parent / "bags" / "demo"
 DEMO_DOMAIN_ID = "42"
@@ -82,7 +83,7 @@ def print_report(states, truths, model, out=sys.stdout) -> np.ndarray:
     return errors
 
 
-def run_live(bag_path, *, mode: str, timeout_s: float) -> list:
+def run_live(bag_path, *, mode: str, model_path, timeout_s: float) -> list:
     """Run node + player processes and collect the states; returns them in arrival order."""
     environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     environment.setdefault("ROS_DOMAIN_ID", DEMO_DOMAIN_ID)
@@ -99,7 +100,7 @@ def run_live(bag_path, *, mode: str, timeout_s: float) -> list:
     try:
         processes.append(subprocess.Popen(
             [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", f"mode:={mode}",
-             "-p", "image_qos:=reliable"], env=environment))
+             "-p", "image_qos:=reliable", "-p", f"model_path:={model_path}"], env=environment))
         # Wait until the node is active (it publishes diagnostics only then), so
         # that the player's first frames are not ignored.
         diagnostics = []
@@ -112,7 +113,8 @@ def run_live(bag_path, *, mode: str, timeout_s: float) -> list:
         print(f"femtrack demo: node up in domain {environment['ROS_DOMAIN_ID']}; replaying {bag_path} "
               f"({expected} frames, {mode} mode)", flush=True)
         processes.append(subprocess.Popen(
-            [sys.executable, "-m", "femtrack_ros.bag_commands", "play", str(bag_path)], env=environment))
+            [sys.executable, "-m", "femtrack_ros.bag_commands", "play", str(bag_path),
+             "--wait-for-all-acked", "5000"], env=environment))
         deadline = time.monotonic() + timeout_s
         while len(states) < expected and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
@@ -135,15 +137,17 @@ def run_live(bag_path, *, mode: str, timeout_s: float) -> list:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="femtrack demo", description=__doc__.splitlines()[0])
     parser.add_argument("--bag", default=str(DEMO_BAG), help="input bag with ground truth (default: bags/demo)")
+    parser.add_argument("--model", default=str(DEMO_MODEL),
+                        help="shape model of the node (default: the SSM without the demo's patient)")
     parser.add_argument("--mode", choices=("default", "paper"), default="default")
     parser.add_argument("--timeout", type=float, default=600.0, help="give up after this many seconds")
     arguments = parser.parse_args(argv)
     try:
-        states = run_live(arguments.bag, mode=arguments.mode, timeout_s=arguments.timeout)
+        states = run_live(arguments.bag, mode=arguments.mode, model_path=arguments.model, timeout_s=arguments.timeout)
     except RuntimeError as error:
         print(f"femtrack demo: {error}", file=sys.stderr)
         return 1
-    print_report(states, ground_truth(arguments.bag), default_model())
+    print_report(states, ground_truth(arguments.bag), ShapeModel.load(arguments.model))
     return 0
 
 

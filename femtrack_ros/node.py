@@ -343,6 +343,13 @@ class FemtrackNode(LifecycleNode):
 
 
 def main(args=None) -> int:
+    ours = (args or sys.argv)[1:]
+    ours = ours[:ours.index("--ros-args")] if "--ros-args" in ours else ours
+    if ours:
+        print("usage: femtrack node [--ros-args -p NAME:=VALUE ... | --params-file FILE | -r FROM:=TO]\n\n"
+              "parameters:\n" + "\n".join(f"  {name} (default {default!r}): {text}"
+                                         for name, (default, text, _) in PARAMETERS.items()))
+        return 0 if ours[0] in ("-h", "--help") else 2
     rclpy.init(args=args)
     node = FemtrackNode()
     try:

@@ -1,10 +1,11 @@
 """Write a simulated biplane sequence as an input bag of the node, with its ground truth.
 
 ``python -m femtrack_ros.sequence_bag -o bags/demo`` makes the committed demo
-bag: DRRs of the LLP26 knee phantom (subject S05: femur, tibia+fibula,
-patella, soft tissue; :mod:`femtrack_core.phantom`) in a static L0--F rig,
-the knee flexing 5 deg per frame about its medio-lateral axis with a seeded
-small out-of-plane wobble, landmark clicks at t = 0 with 2 px noise.
+bag, tracked with :data:`DEMO_MODEL` (an SSM that has not seen the patient):
+the flexion variant of the validation protocol (:mod:`femtrack_core.protocol`)
+for subject S05's knee phantom (femur, tibia+fibula, patella, soft tissue), view
+pair L0--F of a static rig, 6 frames of 1024 x 1024 DRRs, landmark clicks at
+t = 0 with 2 px noise.
 
 Topics (the node's inputs, :mod:`femtrack_ros.topics`, plus the truth):
 
@@ -25,23 +26,23 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from dataclasses import dataclass
 
-import numpy as np
 from geometry_msgs.msg import PoseStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from scipy.spatial.transform import Rotation
 from std_msgs.msg import Header
 
-from femtrack_core.anatomy import LANDMARK_NAMES, analyse_whole_femur, anatomical_frame
-from femtrack_core.drr import render_drr, to_radiograph
-from femtrack_core.phantom import build_knee_phantom
-from femtrack_core.simulate import rig_view
-from femtrack_core.ssm import default_model
+from femtrack_core.protocol import ProtocolConfig, load_patient, record
+from femtrack_core.ssm import ShapeModel
 from femtrack_core.transform import SimilarityTransform
 from femtrack_ros import topics
 from femtrack_ros.bag import BagWriter
 from femtrack_ros.conversions import arrays_to_landmarks, array_to_image, ns_to_stamp, pose_to_msg, view_to_calibration
+
+#: The demo's shape model: the LLP26 SSM built without the demo's patient, S05
+#: (``python -m femtrack_core.build_ssm --exclude S05 --output bags/ssm_without_S05.npz``).
+DEMO_MODEL = Path(__file__).resolve().parent.parent / "bags" / "ssm_without_S05.npz"
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: First stamp of a generated sequence (any fixed value; rosbag2 needs > 0).
@@ -58,13 +59,14 @@ class SequenceFrame:
     ----------
     stamp_ns : int
     images : ((H, W) uint8, (H, W) uint8)
-    truth : SimilarityTransform
-        The femur's anatomical frame in the world (mm).
+    truth : SimilarityTransform or None
+        The femur's anatomical frame in the world (mm); ``None`` for real
+        data without a ground truth (then no ground-truth message is written).
     """
 
     stamp_ns: int
     images: tuple
-    truth: SimilarityTransform
+    truth: SimilarityTransform | None = None
 
 
 def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, *, world_frame="world") -> None:
@@ -87,7 +89,8 @@ def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, 
         bag.add_topic(topics.CALIBRATION_A, "femtrack/msg/XRayCalibration", LATCHED)
         bag.add_topic(topics.CALIBRATION_B, "femtrack/msg/XRayCalibration", LATCHED)
         bag.add_topic(topics.LANDMARKS, "femtrack/msg/Landmarks", topics.RELIABLE_INPUT_QOS)
-        bag.add_topic(topics.GROUND_TRUTH_POSE, "geometry_msgs/msg/PoseStamped", topics.OUTPUT_QOS)
+        if any(frame.truth is not None for frame in frames):
+            bag.add_topic(topics.GROUND_TRUTH_POSE, "geometry_msgs/msg/PoseStamped", topics.OUTPUT_QOS)
         first = frames[0].stamp_ns
         world = Header(stamp=ns_to_stamp(first), frame_id=world_frame)
         # Logged ahead of the first images: a player then publishes the rig and
@@ -100,62 +103,49 @@ def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, 
         for frame in frames:
             for topic, name, image in zip((topics.IMAGE_A, topics.IMAGE_B), ("view_a", "view_b"), frame.images):
                 header = Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id=name)
-                bag.write(topic, array_to_image(image, "mono8", header), frame.stamp_ns)
+                bag.write(topic, array_to_image(image, _encoding(image), header), frame.stamp_ns)
+            if frame.truth is None:
+                continue
             truth = PoseStamped(header=Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id=world_frame),
                                 pose=pose_to_msg(frame.truth))
             bag.write(topics.GROUND_TRUTH_POSE, truth, frame.stamp_ns)
 
 
-def demo_sequence(*, n_frames: int = 8, flexion_step_deg: float = 5.0, image_size: int = 512,
-                  pixel_spacing_mm: float = 0.6, subject: str = "S05", click_noise_px: float = 2.0,
-                  frame_period_ns: int = 100_000_000, seed: int = 0):
-    """Render the demo scene; returns ``(views, frames, landmark names, clicks_a, clicks_b)``.
+def _encoding(image) -> str:
+    """Image encoding of an array: 8-bit as mono8, 16-bit as mono16 (e.g. DICOM)."""
+    encodings = {"uint8": "mono8", "uint16": "mono16"}
+    dtype = str(getattr(image, "dtype", type(image).__name__))
+    if dtype not in encodings:
+        raise ValueError(f"frames: expected uint8 or uint16 images, got {dtype}")
+    return encodings[dtype]
 
-    The knee moves and the rig stays: a DRR of the knee moved by ``T`` in a
-    view equals the DRR of the static phantom in the view moved by ``T^-1``, so
-    the phantom is voxelised once.
+
+def demo_sequence(*, n_frames: int = 6, subject: str = "S05", seed: int = 0):
+    """The demo scene: the flexion variant of the validation protocol, view pair L0--F.
+
+    :mod:`femtrack_core.protocol`'s flexion variant: a static rig, the tibia
+    flexing 8 deg per frame, the whole knee moving a little out of plane,
+    1024 x 1024 DRRs, 2 px landmark clicks. Returns ``(views, frames,
+    landmark names, clicks_a, clicks_b)`` for :func:`write_sequence_bag`.
     """
-    rng = np.random.default_rng(seed)
-    phantom = build_knee_phantom(subject)
-    model = default_model()
-    whole = np.asarray(phantom.meshes["femur"].vertices)
-    distal = whole[np.asarray(model.metadata["crop"]["kept_vertex_ids"])]
-    centre = distal.mean(axis=0)
-    landmarks = distal[model.landmark_vertices]
-    # Long axis: mid-epicondylar point to the femoral head centre of the whole femur.
-    epicondyles = landmarks[[LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]]
-    long_axis = analyse_whole_femur(whole).head_centre - epicondyles.mean(axis=0)
-    frame_in_phantom = anatomical_frame(landmarks, long_axis)
-    views = tuple(rig_view(angle, centre=centre, image_size=(image_size, image_size),
-                           pixel_spacing_mm=pixel_spacing_mm) for angle in (0.0, 90.0))
-    frames = []
-    for index in range(n_frames):
-        wobble = rng.normal(0.0, 1.0, 3)
-        motion = SimilarityTransform(
-            Rotation.from_euler("xyz", [flexion_step_deg * index, wobble[1], wobble[2]], degrees=True),
-            centre + rng.normal(0.0, 1.0, 3), 1.0) * SimilarityTransform(Rotation.identity(), -centre, 1.0)
-        inverse = motion.inverse()
-        images = [to_radiograph(render_drr(phantom.volume, view.transformed(inverse.rotation.as_matrix(),
-                                                                            translation=inverse.translation)),
-                                bits=8)
-                  for view in views]
-        frames.append(SequenceFrame(START_NS + index * frame_period_ns, tuple(images), motion * frame_in_phantom))
-    true_landmarks = (frames[0].truth * frame_in_phantom.inverse()).apply(landmarks)
-    clicks = [view.project(true_landmarks) + rng.normal(0.0, click_noise_px, (len(landmarks), 2)) for view in views]
-    return views, frames, model.landmark_names, clicks[0], clicks[1]
+    model = ShapeModel.load(DEMO_MODEL)
+    patient = load_patient(subject, model)
+    recording = record(patient, "flexion", ProtocolConfig(n_frames=n_frames, seed=seed), cache_dir=None)
+    sequence = recording.sequence("L0-F")
+    frames = [SequenceFrame(START_NS + int(round(frame.stamp * 1e9)), frame.images,
+                            frame.true_pose * patient.anatomical_frame) for frame in sequence.frames]
+    return (sequence.frames[0].views, frames, patient.ct_model.landmark_names, *sequence.clicks)
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m femtrack_ros.sequence_bag", description=__doc__.splitlines()[0])
     parser.add_argument("-o", "--output", required=True, help="new bag directory")
-    parser.add_argument("--frames", type=int, default=8)
-    parser.add_argument("--image-size", type=int, default=512)
+    parser.add_argument("--frames", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)
     arguments = parser.parse_args(argv)
-    views, frames, names, clicks_a, clicks_b = demo_sequence(n_frames=arguments.frames,
-                                                             image_size=arguments.image_size, seed=arguments.seed)
+    views, frames, names, clicks_a, clicks_b = demo_sequence(n_frames=arguments.frames, seed=arguments.seed)
     write_sequence_bag(arguments.output, views, frames, names, clicks_a, clicks_b)
-    print(f"wrote {arguments.output}: {len(frames)} frames of {arguments.image_size}^2 x 2 views")
+    print(f"wrote {arguments.output}: {len(frames)} frames x 2 views of {views[0].image_size}")
     return 0
 
 

@@ -123,7 +123,7 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
             assert [info.topic_type for info in infos] == [type_name]
             assert infos[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
         processes.append(subprocess.Popen([sys.executable, "-m", "femtrack_ros.bag_commands", "play",
-                                           str(input_bag)], env=environment))
+                                           str(input_bag), "--wait-for-all-acked", "5000"], env=environment))
         assert spin_until(executor, lambda: len(states) >= N_FRAMES, 180.0), f"got {len(states)} states"
         spin_until(executor, lambda: False, 0.5)  # nothing more arrives: count in = count out
     finally:

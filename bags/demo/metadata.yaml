@@ -2,10 +2,10 @@ rosbag2_bagfile_information:
   version: 9
   storage_identifier: mcap
   duration:
-    nanoseconds: 1200000000
+    nanoseconds: 1000000000
   starting_time:
     nanoseconds_since_epoch: 1699999999500000000
-  message_count: 27
+  message_count: 21
   topics_with_message_count:
     - topic_metadata:
         name: /femtrack/view_a/image
@@ -28,7 +28,7 @@ rosbag2_bagfile_information:
               nsec: 0
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
-      message_count: 8
+      message_count: 6
     - topic_metadata:
         name: /femtrack/view_b/image
         type: sensor_msgs/msg/Image
@@ -50,7 +50,7 @@ rosbag2_bagfile_information:
               nsec: 0
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47
-      message_count: 8
+      message_count: 6
     - topic_metadata:
         name: /femtrack/view_a/calibration
         type: femtrack/msg/XRayCalibration
@@ -138,7 +138,7 @@ rosbag2_bagfile_information:
               nsec: 0
             avoid_ros_namespace_conventions: false
         type_description_hash: RIHS01_10f3786d7d40fd2b54367835614bff85d4ad3b5dab62bf8bca0cc232d73b4cd8
-      message_count: 8
+      message_count: 6
   compression_format: ''
   compression_mode: ''
   relative_file_paths:
@@ -148,7 +148,7 @@ rosbag2_bagfile_information:
       starting_time:
         nanoseconds_since_epoch: 1699999999500000000
       duration:
-        nanoseconds: 1200000000
-      message_count: 27
+        nanoseconds: 1000000000
+      message_count: 21
   custom_data: ~
   ros_distro: jazzy
