@@ -617,6 +617,23 @@ class BagWriter:
         temporary.write_text(_dump_yaml({"rosbag2_bagfile_information": metadata}), encoding="utf-8")
         os.replace(temporary, metadata_path)
 
+    def discard(self) -> None:
+        """Abandon the bag: close and delete its files (for a writer whose input failed).
+
+        A tool that cannot finish its output (``femtrack track`` on a corrupt
+        input) calls this instead of :meth:`close`, so that no half-written bag is
+        left looking valid.
+        """
+        if not self._closed:
+            self._closed = True
+            self._file.close()
+        for path in (self.partial_path, self.mcap_path, self.path / METADATA_FILE):
+            path.unlink(missing_ok=True)
+        try:
+            self.path.rmdir()
+        except OSError:
+            pass  # the directory holds other files: leave them
+
     def _check_open(self) -> None:
         if self._closed:
             raise BagError(f"bag {self.path} is closed")

@@ -53,34 +53,44 @@ def track_bag(input_path, output_path, config: NodeConfig, *, progress=None) -> 
     inputs = InputAssembler(int(round(config.sync_slop * 1e9)), config.sync_queue_size,
                             config.camera_info_pixel_spacing)
     inputs_topics = {*_IMAGES, *_CALIBRATIONS, topics.LANDMARKS}
-    with BagWriter(output_path) as bag:
-        for topic, type_name in _OUTPUTS.values():
-            bag.add_topic(topic, type_name, topics.OUTPUT_QOS)
-        for name, info in available.items():
-            if name not in inputs_topics:
-                bag.add_topic(name, info.type_name, info.offered_qos)
-        for message in reader.messages():
-            if message.topic not in inputs_topics:
-                bag.write(message.topic, message.data, message.log_time_ns)
-                continue
-            decoded = reader.deserialize(message)
-            if message.topic in _CALIBRATIONS:
-                try:
-                    inputs.add_calibration(_CALIBRATIONS[message.topic], decoded)
-                except ConversionError as error:
-                    print(f"femtrack track: {message.topic}: {error}", file=sys.stderr)
-            elif message.topic == topics.LANDMARKS:
-                processor.set_landmarks(decoded)
-            else:
-                for frame in inputs.add_image(_IMAGES[message.topic], decoded, time.monotonic()):
-                    _write(bag, processor.process(frame), frame.stamp_ns)
-                    if progress is not None:
-                        progress(processor.counters)
+    bag = BagWriter(output_path)
+    try:
+        _track_into(reader, available, inputs_topics, inputs, processor, bag, progress)
+    except BaseException:
+        bag.discard()  # no half-written output left looking valid
+        raise
+    bag.close()
     counters = processor.counters
     return {"frames": counters.frames, "ok": counters.ok, "initialising": counters.initialising,
             "lost": counters.lost, "bad_input": counters.bad_input, "waiting": counters.waiting,
             "unpaired_a": inputs.synchroniser.counters.dropped_a,
             "unpaired_b": inputs.synchroniser.counters.dropped_b}
+
+
+def _track_into(reader, available, inputs_topics, inputs, processor, bag, progress) -> None:
+    """Feed the bag's messages in log-time order through the node's input logic into ``bag``."""
+    for topic, type_name in _OUTPUTS.values():
+        bag.add_topic(topic, type_name, topics.OUTPUT_QOS)
+    for name, info in available.items():
+        if name not in inputs_topics:
+            bag.add_topic(name, info.type_name, info.offered_qos)
+    for message in reader.messages():
+        if message.topic not in inputs_topics:
+            bag.write(message.topic, message.data, message.log_time_ns)
+            continue
+        decoded = reader.deserialize(message)
+        if message.topic in _CALIBRATIONS:
+            try:
+                inputs.add_calibration(_CALIBRATIONS[message.topic], decoded)
+            except ConversionError as error:
+                print(f"femtrack track: {message.topic}: {error}", file=sys.stderr)
+        elif message.topic == topics.LANDMARKS:
+            processor.set_landmarks(decoded)
+        else:
+            for frame in inputs.add_image(_IMAGES[message.topic], decoded, time.monotonic()):
+                _write(bag, processor.process(frame), frame.stamp_ns)
+                if progress is not None:
+                    progress(processor.counters)
 
 
 def _write(bag: BagWriter, outputs: FrameOutputs, stamp_ns: int) -> None:

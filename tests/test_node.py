@@ -164,3 +164,23 @@ def test_parameter_file_lists_every_parameter_with_its_default():
     with open(path) as stream:
         values = yaml.safe_load(stream)["femtrack_node"]["ros__parameters"]
     assert values == {name: default for name, (default, _, _) in PARAMETERS.items()}
+
+
+def test_offline_track_of_a_truncated_bag_leaves_no_output(input_bag, tmp_path):
+    import shutil
+
+    from femtrack_ros.bag import BagError
+
+    broken = tmp_path / "broken"
+    shutil.copytree(input_bag, broken)
+    mcap = next(broken.glob("*.mcap"))
+    data = mcap.read_bytes()
+    mcap.write_bytes(data[: len(data) * 2 // 3])  # cut inside the image messages
+    output = tmp_path / "out"
+    with pytest.raises(BagError):
+        track_bag(broken, output, config_from_overrides([]))
+    assert not output.exists()
+    result = subprocess.run([sys.executable, "-m", "femtrack_ros.offline", str(broken), "-o", str(output)],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1 and "Traceback" not in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not output.exists()
