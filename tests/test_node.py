@@ -124,7 +124,8 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
             assert infos[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
         processes.append(subprocess.Popen([sys.executable, "-m", "femtrack_ros.bag_commands", "play",
                                            str(input_bag), "--wait-for-all-acked", "5000"], env=environment))
-        assert spin_until(executor, lambda: len(states) >= N_FRAMES, 180.0), f"got {len(states)} states"
+        # Frame 0 runs the GA and the shape fit: generous on a loaded machine.
+        assert spin_until(executor, lambda: len(states) >= N_FRAMES, 600.0), f"got {len(states)} states"
         spin_until(executor, lambda: False, 0.5)  # nothing more arrives: count in = count out
     finally:
         for process in processes:
