@@ -41,6 +41,7 @@ import io
 import json
 import os
 import re
+import struct
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -104,6 +105,9 @@ _PRIMITIVE_TYPES = frozenset(
 _ROS_NAME = r"[a-zA-Z][a-zA-Z0-9_]*"
 _TYPE_NAME = re.compile(rf"^({_ROS_NAME})/(?:({_ROS_NAME})/)?({_ROS_NAME})$")
 _MAX_DEFINITION_DEPTH = 50
+# What the mcap library raises on damaged bytes: its own errors, short reads (struct.error), bad
+# lengths and text, and MemoryError when a damaged length field asks for an impossible buffer.
+_MCAP_READ_ERRORS = (McapError, ValueError, EOFError, KeyError, UnicodeDecodeError, struct.error, MemoryError)
 
 
 class BagError(ValueError):
@@ -726,7 +730,7 @@ def _read_complete(path: Path) -> _McapFile:
         handle.seek(0)
         try:
             summary = make_reader(handle, validate_crcs=True).get_summary()
-        except (McapError, ValueError, EOFError, OSError, KeyError, UnicodeDecodeError) as error:
+        except (*_MCAP_READ_ERRORS, OSError) as error:
             raise BagError(f"{path}: corrupt MCAP summary: {_reason(error)}") from None
     if summary is None or summary.statistics is None:
         raise BagError(f"{path}: MCAP file without summary statistics (not written by rosbag2 or femtrack)")
@@ -762,7 +766,7 @@ def _read_recovering(path: Path) -> _McapFile:
                     messages.append((channels[record.channel_id], record))
             complete = True
         # The end of what the killed writer flushed: a cut record or a cut chunk.
-        except (McapError, ValueError, EOFError, KeyError, UnicodeDecodeError):
+        except _MCAP_READ_ERRORS:
             pass
     messages.sort(key=lambda item: item[1].log_time)
     counts: dict[int, int] = {}
@@ -895,7 +899,7 @@ class BagReader:
                     reader = make_reader(handle, validate_crcs=True)
                     for _, channel, message in reader.iter_messages(topics=wanted, log_time_order=True):
                         yield self._bag_message(channel, message)
-                except (McapError, ValueError, EOFError, KeyError) as error:
+                except _MCAP_READ_ERRORS as error:
                     raise BagError(f"{mcap_file.path}: corrupt MCAP data: {_reason(error)}") from None
 
     def _bag_message(self, channel: Channel, message: Message) -> BagMessage:

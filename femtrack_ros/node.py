@@ -42,7 +42,7 @@ from femtrack_core.ssm import ShapeModel, default_model
 from femtrack_core.tracker import MODES, TrackerConfig
 from femtrack_ros import topics
 from femtrack_ros.conversions import ConversionError
-from femtrack_ros.processing import FrameOutputs, FrameProcessor, InputAssembler
+from femtrack_ros.processing import FrameOutputs, FrameProcessor, InputAssembler, PairedFrame
 
 NODE_NAME = "femtrack_node"
 
@@ -247,9 +247,12 @@ class FemtrackNode(LifecycleNode):
             return
         with self._lock:
             for frame in self._inputs.add_image(view, message, time.monotonic()):
-                # A full queue still yields the frame's state, in order, from the worker.
-                refused = self._work.qsize() >= self._config.max_pending_frames
-                self._work.put(("refused" if refused else "frame", frame))
+                # A full queue still yields the frame's state, in order, from the
+                # worker; a refused frame waits without its images (bounded memory).
+                if self._work.qsize() >= self._config.max_pending_frames:
+                    self._work.put(("refused", PairedFrame(frame.stamp_ns, (), (), frame.received)))
+                else:
+                    self._work.put(("frame", frame))
 
     def _on_calibration(self, view: int, message) -> None:
         try:

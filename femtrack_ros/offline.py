@@ -47,6 +47,18 @@ def track_bag(input_path, output_path, config: NodeConfig, *, progress=None) -> 
     missing = [name for name in (*_IMAGES, *_CALIBRATIONS) if name not in available]
     if missing:
         raise BagError(f"{input_path}: missing input topic(s) {', '.join(missing)}")
+    counts = {topic.name: topic.message_count for topic in reader.info().topics}
+    empty = [name for name in (*_IMAGES, *_CALIBRATIONS) if counts.get(name, 0) == 0]
+    if empty:
+        raise BagError(f"{input_path}: no messages on input topic(s) {', '.join(empty)}")
+    # A message of another type on an input topic is refused here, not met as an AttributeError later.
+    calibration_type = ("femtrack/msg/XRayCalibration" if config.calibration_type == "xray"
+                        else "sensor_msgs/msg/CameraInfo")
+    expected = {**dict.fromkeys(_IMAGES, "sensor_msgs/msg/Image"), **dict.fromkeys(_CALIBRATIONS, calibration_type),
+                topics.LANDMARKS: "femtrack/msg/Landmarks"}
+    for name, type_name in expected.items():
+        if name in available and available[name].type_name != type_name:
+            raise BagError(f"{input_path}: topic {name} has type {available[name].type_name}, expected {type_name}")
     model = ShapeModel.load(config.model_path) if config.model_path else default_model()
     processor = FrameProcessor(model, config.tracker_config(), world_frame=config.world_frame,
                                publish_overlays=config.publish_overlays)

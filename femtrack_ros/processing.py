@@ -204,6 +204,9 @@ class FrameProcessor:
         if landmark_stamp > stamp_ns or (self._landmarks_used_ns is not None
                                          and landmark_stamp <= self._landmarks_used_ns):
             return False
+        # Mark the clicks as used before they are checked or the tracker can fail
+        # on them, so that a bad set is reported once and not on every frame.
+        self._landmarks_used_ns = landmark_stamp
         pixels_a, pixels_b = landmarks_to_arrays(landmarks, self._model.landmark_names)
         for name, pixels, view in zip(VIEW_NAMES, (pixels_a, pixels_b), views):
             inside = view.contains(pixels)
@@ -211,9 +214,6 @@ class FrameProcessor:
                 outside = [self._model.landmark_names[i] for i in np.flatnonzero(~inside)]
                 raise ConversionError(f"landmarks: {outside} lie outside the {name} image "
                                       f"({view.image_size[0]} x {view.image_size[1]})")
-        # Mark the clicks as used before the tracker can fail on them, so that a
-        # bad set is reported once and not retried on every frame.
-        self._landmarks_used_ns = landmark_stamp
         self._tracker.initialise(views, pixels_a, pixels_b)
         return True
 

@@ -1,0 +1,245 @@
+"""Soak benchmark: image pairs at a fixed rate through the live node for a long time.
+
+``python -m femtrack_ros.soak --minutes 10`` starts the node in a process of its
+own (``image_qos:=reliable``, overlays off), publishes a small simulated
+biplane sequence (the default SSM's silhouettes, 128 x 128 px) in a loop at
+``--rate`` Hz with increasing stamps, the rig's calibrations once and (unless
+``--no-landmarks``) the landmark clicks once, and listens to
+``/femtrack/state``. It prints, every ``--report-every`` seconds and at the
+end: frames in (pairs published) and out (states received), frames the node
+refused because its queue was full, drops (pairs that never got a state),
+latency p50/p95/p99 (node-reported: image received to state built; and end to
+end: pair published to state received; over the last interval in the progress
+lines, over the whole run in the final line) and the node's resident memory
+(``VmRSS`` of its process) at the start and now.
+
+DDS stays on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``); the
+domain is ``ROS_DOMAIN_ID`` if set, else one picked from the process id.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+NOT_PROCESSED = "frame not processed"
+
+
+def rss_kib(pid: int) -> int | None:
+    """Resident memory of a process (``VmRSS`` in /proc/PID/status), KiB; None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1])
+    except OSError:
+        return None
+    return None
+
+
+def percentiles(values) -> tuple[float, float, float]:
+    """p50, p95, p99 (NaN for no values)."""
+    if not len(values):
+        return (float("nan"),) * 3
+    return tuple(float(v) for v in np.percentile(np.asarray(values, dtype=float), [50, 95, 99]))
+
+
+@dataclass
+class SoakResult:
+    frames_in: int = 0
+    frames_out: int = 0
+    refused: int = 0
+    statuses: dict = field(default_factory=dict)
+    node_latencies: list = field(default_factory=list)
+    end_to_end_latencies: list = field(default_factory=list)
+    rss_start_kib: int | None = None
+    rss_end_kib: int | None = None
+    frame_indices_in_order: bool = True
+    duration_s: float = 0.0
+
+    @property
+    def dropped(self) -> int:
+        """Pairs published that never got a state (after the drain)."""
+        return self.frames_in - self.frames_out
+
+    def summary(self, since: tuple[int, int] = (0, 0)) -> str:
+        """Counts so far; latency percentiles of the states after ``since`` (indices into the two lists)."""
+        node = percentiles(self.node_latencies[since[0]:])
+        total = percentiles(self.end_to_end_latencies[since[1]:])
+        statuses = ", ".join(f"{name} {count}" for name, count in sorted(self.statuses.items()))
+        return (f"{self.duration_s:.0f} s: frames in {self.frames_in}, out {self.frames_out}, "
+                f"refused (queue full) {self.refused}, dropped {self.dropped}; statuses: {statuses or '-'}; "
+                f"latency node p50/p95/p99 {node[0] * 1e3:.1f}/{node[1] * 1e3:.1f}/{node[2] * 1e3:.1f} ms, "
+                f"end to end {total[0] * 1e3:.1f}/{total[1] * 1e3:.1f}/{total[2] * 1e3:.1f} ms; "
+                f"node RSS start {_mib(self.rss_start_kib)}, now {_mib(self.rss_end_kib)}")
+
+
+def _mib(kib) -> str:
+    return "n/a" if kib is None else f"{kib / 1024:.1f} MiB"
+
+
+def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True, n_frames: int = 4,
+             image_size=(128, 128), drain_s: float = 900.0, stall_s: float = 15.0, report_every_s: float | None = None,
+             node_parameters=(), startup_timeout_s: float = 60.0, out=None) -> SoakResult:
+    """Run the soak (see the module docstring); returns the counts, latencies and memory."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+    from sensor_msgs.msg import Image
+    from std_msgs.msg import Header
+
+    from femtrack.msg import Landmarks, TrackerState, XRayCalibration
+    from femtrack_core.simulate import simulate_sequence
+    from femtrack_core.ssm import default_model
+    from femtrack_ros import topics
+    from femtrack_ros.conversions import array_to_image, arrays_to_landmarks, ns_to_stamp, stamp_to_ns, \
+        view_to_calibration
+    from femtrack_ros.sequence_bag import START_NS
+
+    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    environment.setdefault("ROS_DOMAIN_ID", str(1 + (os.getpid() + 37) % 99))
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=environment["ROS_DOMAIN_ID"])
+    model = default_model()
+    sequence = simulate_sequence(model, n_frames=n_frames, image_size=image_size,
+                                 pixel_spacing_mm=2.4 * 128 / image_size[0], seed=3)
+    arrays = [tuple((image * 255).astype(np.uint8) for image in frame.images) for frame in sequence.frames]
+    period_ns = int(round(1e9 / rate_hz))
+
+    arguments = [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", "image_qos:=reliable",
+                 "-p", "publish_overlays:=false"]
+    for parameter in node_parameters:
+        arguments += ["-p", parameter]
+    node_process = subprocess.Popen(arguments, env=environment, stdout=subprocess.DEVNULL)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    result = SoakResult()
+    published_at: dict[int, float] = {}
+    last_index = [-1]
+
+    names = {getattr(TrackerState, n): n[len("STATUS_"):] for n in dir(TrackerState) if n.startswith("STATUS_")}
+
+    def on_state(state):
+        result.frames_out += 1
+        name = names.get(state.status, str(state.status))
+        result.statuses[name] = result.statuses.get(name, 0) + 1
+        if state.message.startswith(NOT_PROCESSED):
+            result.refused += 1
+        if state.frame_index <= last_index[0]:
+            result.frame_indices_in_order = False
+        last_index[0] = state.frame_index
+        result.node_latencies.append(state.latency)
+        sent = published_at.pop(stamp_to_ns(state.header.stamp), None)
+        if sent is not None:
+            result.end_to_end_latencies.append(time.monotonic() - sent)
+
+    node = rclpy.create_node("femtrack_soak", context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        node.create_subscription(TrackerState, topics.STATE, on_state, topics.OUTPUT_QOS)
+        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
+        calibrations = [node.create_publisher(XRayCalibration, name, latched)
+                        for name in (topics.CALIBRATION_A, topics.CALIBRATION_B)]
+        images = [node.create_publisher(Image, name, topics.RELIABLE_IMAGE_QOS)
+                  for name in (topics.IMAGE_A, topics.IMAGE_B)]
+        landmark_publisher = node.create_publisher(Landmarks, topics.LANDMARKS, topics.RELIABLE_INPUT_QOS)
+
+        def spin_for(seconds):
+            deadline = time.monotonic() + seconds
+            while True:
+                executor.spin_once(timeout_sec=max(0.0, min(0.01, deadline - time.monotonic())))
+                if time.monotonic() >= deadline:
+                    return
+
+        deadline = time.monotonic() + startup_timeout_s
+        while not all(p.get_subscription_count() for p in (*images, *calibrations, landmark_publisher)) \
+                or node.count_publishers(topics.STATE) == 0:
+            if time.monotonic() > deadline or node_process.poll() is not None:
+                raise RuntimeError("the node did not come up")
+            spin_for(0.1)
+        spin_for(1.0)  # let the node finish activating
+        world = Header(stamp=ns_to_stamp(START_NS - period_ns), frame_id="world")
+        for publisher, view in zip(calibrations, sequence.frames[0].views):
+            publisher.publish(view_to_calibration(view, world))
+        if landmarks:
+            landmark_publisher.publish(arrays_to_landmarks(model.landmark_names, sequence.landmarks_a,
+                                                           sequence.landmarks_b, world))
+        spin_for(0.5)
+        result.rss_start_kib = rss_kib(node_process.pid)
+        start = time.monotonic()
+        next_report = start + report_every_s if report_every_s else None
+        since = (0, 0)  # progress lines: latency percentiles over the last interval only
+        frame = 0
+        while time.monotonic() - start < duration_s:
+            stamp = START_NS + frame * period_ns
+            header_stamp = ns_to_stamp(stamp)
+            for publisher, name, array in zip(images, ("view_a", "view_b"), arrays[frame % len(arrays)]):
+                publisher.publish(array_to_image(array, "mono8", Header(stamp=header_stamp, frame_id=name)))
+            published_at[stamp] = time.monotonic()
+            result.frames_in += 1
+            frame += 1
+            target = start + frame / rate_hz
+            spin_for(max(0.0, target - time.monotonic()))
+            if next_report is not None and time.monotonic() >= next_report:
+                result.duration_s = time.monotonic() - start
+                result.rss_end_kib = rss_kib(node_process.pid)
+                print(result.summary(since), file=out or sys.stdout, flush=True)
+                since = (len(result.node_latencies), len(result.end_to_end_latencies))
+                next_report += report_every_s
+        result.duration_s = time.monotonic() - start
+        # Drain: wait while states still come (an overloaded node works through its queue), at most drain_s.
+        deadline = time.monotonic() + drain_s
+        last_count, last_change = result.frames_out, time.monotonic()
+        while result.frames_out < result.frames_in and time.monotonic() < deadline:
+            spin_for(0.1)
+            if result.frames_out != last_count:
+                last_count, last_change = result.frames_out, time.monotonic()
+            elif time.monotonic() - last_change > stall_s:
+                break
+        spin_for(0.5)  # nothing more should arrive: count in = count out
+        result.rss_end_kib = rss_kib(node_process.pid)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        node_process.terminate()
+        try:
+            node_process.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            node_process.kill()
+            node_process.wait()
+    return result
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m femtrack_ros.soak", description=__doc__.splitlines()[0])
+    parser.add_argument("--minutes", type=float, default=10.0, help="how long to publish (default 10)")
+    parser.add_argument("--rate", type=float, default=30.0, help="image pairs per second (default 30)")
+    parser.add_argument("--no-landmarks", action="store_true",
+                        help="publish no landmarks: the node pairs and reports WAITING_FOR_LANDMARKS (no tracking)")
+    parser.add_argument("--report-every", type=float, default=60.0, metavar="S", help="progress line period, s")
+    parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
+                        help="extra node parameter (repeatable)")
+    arguments = parser.parse_args(argv)
+    if arguments.minutes <= 0 or arguments.rate <= 0:
+        print("soak: --minutes and --rate must be > 0", file=sys.stderr)
+        return 2
+    try:
+        result = run_soak(arguments.minutes * 60.0, rate_hz=arguments.rate, landmarks=not arguments.no_landmarks,
+                          report_every_s=arguments.report_every, node_parameters=arguments.param)
+    except RuntimeError as error:
+        print(f"soak: {error}", file=sys.stderr)
+        return 1
+    print("final: " + result.summary())
+    return 0 if result.dropped == 0 and result.frame_indices_in_order else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
