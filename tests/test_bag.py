@@ -13,6 +13,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from _ros_env import loopback_environment
 import yaml
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Vector3
@@ -504,11 +505,7 @@ def test_killed_writer_leaves_a_partial_file_readable_up_to_its_last_chunk(tmp_p
 
 
 def ros_env() -> dict:
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = DOMAIN_ID
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    return env
+    return loopback_environment(DOMAIN_ID)
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ import threading
 from pathlib import Path
 
 import pytest
+from _ros_env import loopback_environment
 import rclpy
 from geometry_msgs.msg import Point, Pose
 from rclpy.context import Context
@@ -39,11 +40,7 @@ STATE_QOS = QoSProfile(
 
 
 def ros_env() -> dict:
-    env = dict(os.environ)
-    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
-    env["ROS_DOMAIN_ID"] = DOMAIN_ID
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH")]))
-    return env
+    return loopback_environment(DOMAIN_ID)
 
 
 def tracker_state(count: int) -> TrackerState:
