@@ -296,6 +296,23 @@ class FemurTracker:
         residuals = np.linalg.norm(pose.apply(model_landmarks) - points, axis=1)
         return InitialPose(pose, points, gaps, residuals)
 
+    def initialise_from_pose(self, pose: SimilarityTransform) -> None:
+        """Initialise from a known pose instead of landmarks.
+
+        E.g. the last good pose of an interrupted session or a reference
+        tracker's pose. The next frame is treated as frame 0 (global search
+        around ``pose`` and, if enabled, the shape fit).
+
+        Parameters
+        ----------
+        pose : SimilarityTransform
+            Model frame to world (mm).
+        """
+        if not isinstance(pose, SimilarityTransform):
+            raise ValueError(f"pose: expected SimilarityTransform, got {type(pose).__name__}")
+        self.reset()
+        self._pose = pose
+
     def predicted_silhouettes(self, views) -> tuple:
         """Silhouette pixels ``(u, v)`` of the current pose in each view, ((J_a, 2), (J_b, 2))."""
         if self._pose is None:

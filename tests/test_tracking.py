@@ -83,9 +83,8 @@ def test_ga_bad_input_raises():
 
 def known_shape_tracker(model, sequence, mode, start_delta):
     tracker = FemurTracker(model, TrackerConfig(mode=mode, seed=3), shape_weights=sequence.true_weights)
-    tracker.initialise(sequence.frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
     # Start from a known offset of the true pose instead of the landmark pose.
-    tracker._pose = sequence.frames[0].true_pose.perturbed(start_delta)
+    tracker.initialise_from_pose(sequence.frames[0].true_pose.perturbed(start_delta))
     return tracker
 
 
@@ -123,6 +122,8 @@ def test_tracker_requires_initialisation_and_checks_input(model, sequence):
         tracker.initialise(frame.views[:1], sequence.landmarks_a, sequence.landmarks_b)
     with pytest.raises(ValueError, match="mode: expected one of"):
         TrackerConfig(mode="fast")
+    with pytest.raises(ValueError, match="pose: expected SimilarityTransform"):
+        tracker.initialise_from_pose(np.eye(4))
 
 
 def test_landmark_initialisation_is_close(model, sequence):
