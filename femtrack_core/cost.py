@@ -12,6 +12,12 @@ For each view ``n`` and each image contour pixel ``c_k``:
 ``F = sum_n sum_k D_k`` over both views. F_pose minimises it over the pose and
 F_shape over the SSM weights: the sum is the same, only the variables differ,
 so one function evaluates both.
+
+:func:`silhouette_cost` evaluates F for a whole population at once with the
+compiled :func:`femtrack_core.kernels.population_costs`; :func:`match_view`
+returns one mesh's full correspondences (for display and the shape fit). Both
+match with the search of :func:`femtrack_core.kernels.nearest_neighbours`, so
+they also break ties (equally near silhouette points) alike.
 """
 
 from __future__ import annotations
@@ -19,10 +25,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from femtrack_core._checks import as_array
 from femtrack_core.geometry import Rays, XRayView
+from femtrack_core.kernels import nearest_neighbours, population_costs
 from femtrack_core.silhouette import MeshTopology, contour_edge_mask, sample_contour_edges
 
 
@@ -37,11 +43,14 @@ class ContourObservation:
         Contour pixels ``(u, v)``.
     rays : Rays
         Back-projection of ``contour`` (derived; computed once per frame).
+    projection : (3, 4) float
+        ``view.as_projection_matrix()`` (derived; computed once per frame).
     """
 
     view: XRayView
     contour: np.ndarray
     rays: Rays = field(init=False, repr=False)
+    projection: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
         if not isinstance(self.view, XRayView):
@@ -51,6 +60,7 @@ class ContourObservation:
             raise ValueError(f"contour: expected at least 3 contour pixels, got {len(contour)}")
         object.__setattr__(self, "contour", contour)
         object.__setattr__(self, "rays", self.view.back_project(contour))
+        object.__setattr__(self, "projection", self.view.as_projection_matrix())
 
 
 @dataclass(frozen=True)
@@ -98,7 +108,7 @@ EDGE_SAMPLE_SPACING_MM = 0.5
 
 
 def match_view(vertices, topology: MeshTopology, observation: ContourObservation, *,
-               silhouette: str = "contour_vertices", contour_edges=None) -> Correspondences | None:
+               silhouette: str = "contour_vertices") -> Correspondences | None:
     """Match one view's contour pixels to the model silhouette (steps 1--3).
 
     Parameters
@@ -110,33 +120,29 @@ def match_view(vertices, topology: MeshTopology, observation: ContourObservation
     silhouette : {"contour_vertices", "contour_edges"}
         Silhouette points: the vertices of the contour edges (the paper) or
         samples every :data:`EDGE_SAMPLE_SPACING_MM` along them.
-    contour_edges : (E,) bool, optional
-        Precomputed contour-edge mask for ``"contour_vertices"`` (batch callers).
 
     Returns
     -------
     Correspondences or None
-        ``None`` if the model has no silhouette point in front of the source.
+        ``None`` if the model has no silhouette point, or one on or behind the
+        source plane.
     """
+    _check_silhouette(silhouette)
     if silhouette == "contour_vertices":
-        if contour_edges is None:
-            contour_edges = contour_edge_mask(vertices, topology, observation.view.source)
-        vertex = np.unique(topology.edges[contour_edges])
+        vertex = np.unique(topology.edges[contour_edge_mask(vertices, topology, observation.view.source)])
         vertex_ids = np.column_stack([vertex, vertex])
         vertex_weights = np.column_stack([np.ones(len(vertex)), np.zeros(len(vertex))])
-    elif silhouette == "contour_edges":
+    else:
         vertex_ids, along = sample_contour_edges(vertices, topology, observation.view.source,
                                                  EDGE_SAMPLE_SPACING_MM)
         vertex_weights = np.column_stack([1.0 - along, along])
-    else:
-        raise ValueError(f"silhouette: expected one of {SILHOUETTE_METHODS}, got {silhouette!r}")
     points = np.einsum("ji,jik->jk", vertex_weights, vertices[vertex_ids])
     if len(points) == 0:
         return None
     if not np.all(observation.view.in_front(points)):
         return None
     pixels = observation.view.project(points)
-    _, nearest = cKDTree(pixels).query(observation.contour)
+    nearest = nearest_neighbours(pixels, observation.contour)
     distances = _point_to_ray(points[nearest], observation.rays)
     return Correspondences(vertex_ids, vertex_weights, points, pixels, nearest, distances)
 
@@ -157,20 +163,34 @@ def silhouette_cost(vertices, topology: MeshTopology, observations, *,
     Returns
     -------
     cost : float or (P,) float, mm
-        ``inf`` for a mesh whose silhouette is missing in a view.
+        ``inf`` for a mesh whose silhouette is missing in a view or has a
+        point on or behind a source (where :func:`match_view` returns None).
+        Equal to the sum of :func:`match_view`'s distances up to rounding.
     """
+    _check_silhouette(silhouette)
+    if not isinstance(topology, MeshTopology):
+        raise ValueError(f"topology: expected MeshTopology, got {type(topology).__name__}")
     array = np.asarray(vertices, dtype=float)
     batched = array.ndim == 3
-    population = array if batched else array[None]
+    if array.ndim not in (2, 3) or array.shape[-2:] != (topology.n_vertices, 3):
+        raise ValueError(f"vertices: expected shape (V, 3) or (P, V, 3) with V = {topology.n_vertices}, "
+                         f"got {array.shape}")
     observations = _check_observations(observations)
-    costs = np.zeros(len(population))
-    for observation in observations:
-        masks = (contour_edge_mask(population, topology, observation.view.source)
-                 if silhouette == "contour_vertices" else [None] * len(population))
-        for index, (mesh, mask) in enumerate(zip(population, masks)):
-            match = match_view(mesh, topology, observation, silhouette=silhouette, contour_edges=mask)
-            costs[index] += np.inf if match is None else match.distances.sum()
+    # population_costs checks the values (once for all views).
+    costs = population_costs(
+        array.reshape(-1, topology.n_vertices, 3), topology.faces, topology.edges, topology.edge_faces,
+        [o.view.source for o in observations], [o.projection for o in observations],
+        np.concatenate([o.contour for o in observations]),
+        np.cumsum([0] + [len(o.contour) for o in observations]),
+        np.concatenate([o.rays.origins for o in observations]),
+        np.concatenate([o.rays.directions for o in observations]),
+        edge_spacing_mm=EDGE_SAMPLE_SPACING_MM if silhouette == "contour_edges" else None)
     return costs if batched else float(costs[0])
+
+
+def _check_silhouette(silhouette: str) -> None:
+    if silhouette not in SILHOUETTE_METHODS:
+        raise ValueError(f"silhouette: expected one of {SILHOUETTE_METHODS}, got {silhouette!r}")
 
 
 def _check_observations(observations) -> list:

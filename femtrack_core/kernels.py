@@ -1,0 +1,469 @@
+"""Numba kernels of the silhouette cost F (:mod:`femtrack_core.cost`).
+
+* :func:`nearest_neighbours`: the exact Euclidean nearest 2D point of many
+  queries, the matching step of F.
+* :func:`population_costs`: F (Eq. 5) of a whole population of posed meshes
+  in all views at once, in parallel over the population: silhouette,
+  projection, matching and point-to-ray distances in one compiled pass, with
+  no Python-level work per individual. It repeats the arithmetic of the NumPy
+  reference (:func:`~femtrack_core.cost.match_view`), so the costs agree to
+  rounding (only the summation order of the distances differs).
+* :func:`gauss_newton_view`: one view's matching round of the default mode's
+  local optimiser (:func:`femtrack_core.tracker.refine_pose`): the same
+  silhouette samples and matches as ``match_view``, plus the robust
+  Gauss--Newton normal equations of the point-to-ray residuals.
+
+Nearest neighbours
+------------------
+The points are bucketed into a uniform grid of about
+:data:`_CELLS_PER_POINT` cells per point (a counting sort, no comparisons).
+A query's search window is the square of half-width ``r`` around it, with
+``r`` its distance to a first candidate: the previous query's nearest point,
+which for queries in contour order is close, so the window holds only the
+outline next to the query. The cells of one grid row are contiguous, so a
+window is scanned row by row as plain runs of points. Every point within
+``r`` is examined, so the result is the exact nearest point; among points at
+exactly the same distance the lowest index wins.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from femtrack_core._checks import as_array, positive
+
+#: Smallest projective depth of a point in front of the source, as in
+#: :meth:`femtrack_core.geometry.XRayView.in_front`.
+_MIN_DEPTH = 1e-12
+
+#: Grid cells per point of the nearest-neighbour search (2 to 4 are fastest
+#: on outlines of 150 to 2000 points matched by 1300 contour pixels).
+_CELLS_PER_POINT = 2.0
+
+
+def nearest_neighbours(points, queries) -> np.ndarray:
+    """Index of the nearest point for each query (exact, Euclidean, 2D).
+
+    Parameters
+    ----------
+    points : (J, 2) float
+        Candidate points ``(u, v)``, ``J >= 1``.
+    queries : (K, 2) float
+        Query points ``(u, v)``. Any order gives the same answer; contour
+        order (neighbouring queries next to each other) is fastest.
+
+    Returns
+    -------
+    nearest : (K,) int64
+        Index into ``points`` of each query's nearest point; among points at
+        exactly the same distance from a query, the lowest index.
+
+    Raises
+    ------
+    ValueError
+        If an argument is not a finite (N, 2) array or ``points`` is empty.
+    """
+    points = as_array("points", points, (None, 2))
+    queries = as_array("queries", queries, (None, 2))
+    if len(points) == 0:
+        raise ValueError("points: expected at least 1 point, got 0")
+    return _nearest_neighbours(np.ascontiguousarray(points), np.ascontiguousarray(queries))
+
+
+def population_costs(vertices, faces, edges, edge_faces, sources, projections, contours, view_starts,
+                     ray_origins, ray_directions, *, edge_spacing_mm: float | None = None) -> np.ndarray:
+    """``F = sum_n sum_k D_k`` of each mesh of a population over N views.
+
+    For each mesh and view: the contour edges seen from the view's source
+    (edges between a face turned towards the source and one turned away),
+    their silhouette points, the nearest projected silhouette point of every
+    contour pixel of the view, and the sum of that point's distances to the
+    pixels' rays.
+
+    Parameters
+    ----------
+    vertices : (P, V, 3) float, mm
+        World vertex positions of P meshes of the same topology.
+    faces : (F, 3) int
+        Triangles, counter-clockwise seen from outside.
+    edges : (E, 2) int
+        Vertex ids of the interior edges.
+    edge_faces : (E, 2) int
+        The two faces adjacent to each edge.
+    sources : (N, 3) float, mm
+        X-ray source of each view.
+    projections : (N, 3, 4) float
+        Projection matrix of each view (:meth:`XRayView.as_projection_matrix`):
+        world mm to pixels, third homogeneous coordinate positive in front of
+        the source.
+    contours : (K, 2) float
+        Contour pixels ``(u, v)`` of all views, view after view.
+    view_starts : (N + 1,) int
+        View ``n``'s pixels are ``contours[view_starts[n]:view_starts[n + 1]]``
+        (``view_starts[0] = 0``, ``view_starts[N] = K``, non-decreasing).
+    ray_origins : (K, 3) float, mm
+        Start point of each contour pixel's ray.
+    ray_directions : (K, 3) float, unit
+        Unit direction of each contour pixel's ray.
+    edge_spacing_mm : float or None, mm
+        ``None``: the silhouette points are the vertices of the contour edges
+        (the paper). A spacing: samples along every contour edge, its two end
+        points included, ``ceil(length / spacing)`` equal segments (at least
+        one), as :func:`~femtrack_core.silhouette.sample_contour_edges`.
+
+    Returns
+    -------
+    costs : (P,) float, mm
+        ``inf`` for a mesh without silhouette points in a view or with one on
+        or behind a view's source plane.
+
+    Raises
+    ------
+    ValueError
+        If an argument has the wrong shape, is not finite or an index is out
+        of range.
+    """
+    vertices = as_array("vertices", vertices, (None, None, 3))
+    faces = _indices("faces", faces, 3, vertices.shape[1])
+    edges = _indices("edges", edges, 2, vertices.shape[1])
+    edge_faces = _indices("edge_faces", edge_faces, 2, len(faces))
+    if len(edge_faces) != len(edges):
+        raise ValueError(f"edge_faces: expected {len(edges)} rows (one per edge), got {len(edge_faces)}")
+    sources = as_array("sources", sources, (None, 3))
+    projections = as_array("projections", projections, (len(sources), 3, 4))
+    contours = as_array("contours", contours, (None, 2))
+    starts = np.asarray(view_starts)
+    if (starts.shape != (len(sources) + 1,) or starts.dtype.kind not in "iu" or starts[0] != 0
+            or starts[-1] != len(contours) or np.any(np.diff(starts) < 0)):
+        raise ValueError(f"view_starts: expected {len(sources) + 1} non-decreasing integers from 0 to "
+                         f"{len(contours)}, got {starts.tolist()}")
+    ray_origins = as_array("ray_origins", ray_origins, (len(contours), 3))
+    ray_directions = as_array("ray_directions", ray_directions, (len(contours), 3))
+    spacing = 0.0 if edge_spacing_mm is None else positive("edge_spacing_mm", edge_spacing_mm)
+    arrays = (vertices, faces, edges, edge_faces, sources, projections, contours, starts.astype(np.int64),
+              ray_origins, ray_directions)
+    return _population_costs(*(np.ascontiguousarray(a) for a in arrays), spacing)
+
+
+def _indices(name: str, value, width: int, bound: int) -> np.ndarray:
+    """Check an (N, width) array of integer ids in ``[0, bound)``; return it as uint64.
+
+    Unsigned, because Numba then skips the negative-index wraparound on
+    every lookup (about a sixth of the time of the face loop).
+    """
+    array = np.asarray(value)
+    if array.ndim != 2 or array.shape[1] != width:
+        raise ValueError(f"{name}: expected shape (N, {width}), got {array.shape}")
+    if array.dtype.kind not in "iu":
+        raise ValueError(f"{name}: expected integer ids, got dtype {array.dtype}")
+    if array.size and (array.min() < 0 or array.max() >= bound):
+        raise ValueError(f"{name}: expected ids in [0, {bound}), got [{array.min()}, {array.max()}]")
+    return array.astype(np.uint64, copy=False)
+
+
+@numba.njit(nogil=True, cache=True)
+def _grid(pixels):
+    """Bucket points (J >= 1, 2) into a uniform square grid (a counting sort).
+
+    Returns ``(u, v, ids, start, u0, v0, scale, nx, ny)``: the points' ``u``,
+    ``v`` and original index in cell order (row-major: cell ``(i, j)`` is
+    ``j * nx + i``; index order within a cell), cell ``c`` holding positions
+    ``start[c]:start[c + 1]``; the grid's corner, cells per pixel and shape.
+    """
+    count = len(pixels)
+    u0, u1 = pixels[:, 0].min(), pixels[:, 0].max()
+    v0, v1 = pixels[:, 1].min(), pixels[:, 1].max()
+    extent = max(u1 - u0, v1 - v0)
+    # About _CELLS_PER_POINT * J cells if the outline's box is square.
+    scale = np.ceil(np.sqrt(_CELLS_PER_POINT * count)) / extent if extent > 0.0 else 1.0
+    nx, ny = int((u1 - u0) * scale) + 1, int((v1 - v0) * scale) + 1
+    cell = np.empty(count, dtype=np.int64)
+    start = np.zeros(nx * ny + 1, dtype=np.int64)
+    for j in range(count):
+        i = min(int((pixels[j, 0] - u0) * scale), nx - 1)
+        k = min(int((pixels[j, 1] - v0) * scale), ny - 1)
+        cell[j] = k * nx + i
+        start[cell[j] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    u, v, ids = np.empty(count), np.empty(count), np.empty(count, dtype=np.int64)
+    for j in range(count):
+        t = fill[cell[j]]
+        fill[cell[j]] += 1
+        u[t], v[t], ids[t] = pixels[j, 0], pixels[j, 1], j
+    return u, v, ids, start, u0, v0, scale, nx, ny
+
+
+@numba.njit(nogil=True, cache=True)
+def _ring_candidate(grid, qu, qv, best, best_d2):
+    """A point of the first non-empty ring of cells around the query's cell (or ``best`` if nearer)."""
+    u, v, ids, start, u0, v0, scale, nx, ny = grid
+    ci = int(min(max((qu - u0) * scale, 0.0), nx - 1.0))
+    cj = int(min(max((qv - v0) * scale, 0.0), ny - 1.0))
+    for ring in range(max(nx, ny)):
+        if ring * ring >= best_d2 * scale * scale:
+            break  # this ring lies beyond the current candidate
+        found = False
+        for row in range(max(cj - ring, 0), min(cj + ring, ny - 1) + 1):
+            edge_row = row == cj - ring or row == cj + ring
+            step = 1 if edge_row else 2 * ring
+            column = ci - ring
+            while column <= ci + ring:
+                if 0 <= column < nx:
+                    for t in range(start[row * nx + column], start[row * nx + column + 1]):
+                        d2 = (u[t] - qu) ** 2 + (v[t] - qv) ** 2
+                        if d2 < best_d2:
+                            best, best_d2 = t, d2
+                        found = True
+                column += step
+        if found:
+            break
+    return best, best_d2
+
+
+# Inlined at the Numba level: a call per query would cost more than the search.
+@numba.njit(nogil=True, cache=True, inline="always")
+def _cell_range(low, high, origin, scale, n):
+    """First and last of ``n`` grid cells overlapping ``[low, high]`` (clamped to the grid)."""
+    first = int(min(max((low - origin) * scale, 0.0), n - 1.0))
+    last = int(min(max((high - origin) * scale, 0.0), n - 1.0))
+    return first, last
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _nearest_in_grid(grid, qu, qv, guess):
+    """Grid position of the point nearest to ``(qu, qv)``; ``guess``: the first candidate's."""
+    u, v, ids, start, u0, v0, scale, nx, ny = grid
+    best, best_d2 = guess, (u[guess] - qu) ** 2 + (v[guess] - qv) ** 2
+    if best_d2 * scale * scale > 4.0:
+        # The guess is more than two cells away (queries not in outline order,
+        # e.g. row-major edge pixels): a closer first candidate from the
+        # nearest non-empty ring of cells keeps the window small.
+        best, best_d2 = _ring_candidate(grid, qu, qv, best, best_d2)
+    # The margins (relative, and absolute for near-zero distances) keep
+    # points at exactly the first candidate's distance (ties) inside the
+    # window despite the rounding of sqrt and of the cell arithmetic.
+    reach = np.sqrt(best_d2) * (1.0 + 1e-9) + 1e-9
+    first_u, last_u = _cell_range(qu - reach, qu + reach, u0, scale, nx)
+    first_v, last_v = _cell_range(qv - reach, qv + reach, v0, scale, ny)
+    for row in range(first_v, last_v + 1):
+        for t in range(start[row * nx + first_u], start[row * nx + last_u + 1]):
+            d2 = (u[t] - qu) ** 2 + (v[t] - qv) ** 2
+            if d2 < best_d2 or (d2 == best_d2 and ids[t] < ids[best]):
+                best, best_d2 = t, d2
+    return best
+
+
+@numba.njit(nogil=True, cache=True)
+def _nearest_neighbours(points, queries):
+    """Kernel of :func:`nearest_neighbours` (``points`` non-empty)."""
+    grid = _grid(points)
+    ids = grid[2]
+    nearest = np.empty(len(queries), dtype=np.int64)
+    best = 0
+    for k in range(len(queries)):
+        best = _nearest_in_grid(grid, queries[k, 0], queries[k, 1], best)
+        nearest[k] = ids[best]
+    return nearest
+
+
+@numba.njit(nogil=True, cache=True)
+def _facing(mesh, faces, sources):
+    """(N, F) 0/1: face turned towards each of N sources (as in ``contour_edge_mask``).
+
+    The face normals are computed once for all views.
+    """
+    normals = np.empty((len(faces), 3))
+    for f in range(len(faces)):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        e1x, e1y, e1z = mesh[b, 0] - mesh[a, 0], mesh[b, 1] - mesh[a, 1], mesh[b, 2] - mesh[a, 2]
+        e2x, e2y, e2z = mesh[c, 0] - mesh[a, 0], mesh[c, 1] - mesh[a, 1], mesh[c, 2] - mesh[a, 2]
+        normals[f, 0] = e1y * e2z - e1z * e2y
+        normals[f, 1] = e1z * e2x - e1x * e2z
+        normals[f, 2] = e1x * e2y - e1y * e2x
+    # uint8 rather than bool: Numba loads and compares bytes faster than i1 flags.
+    facing = np.empty((len(sources), len(faces)), dtype=np.uint8)
+    for n in range(len(sources)):
+        sx, sy, sz = sources[n, 0], sources[n, 1], sources[n, 2]
+        for f in range(len(faces)):
+            a = faces[f, 0]
+            facing[n, f] = (normals[f, 0] * (mesh[a, 0] - sx) + normals[f, 1] * (mesh[a, 1] - sy)
+                            + normals[f, 2] * (mesh[a, 2] - sz)) < 0.0
+    return facing
+
+
+@numba.njit(nogil=True, cache=True)
+def _silhouette_points(mesh, edges, edge_faces, facing, spacing):
+    """(J, 3) silhouette points of one view: contour-edge vertices (``spacing == 0``) or edge samples."""
+    if spacing == 0.0:
+        # Unique vertices in increasing id order, as np.unique gives them.
+        used = np.zeros(len(mesh), dtype=np.uint8)
+        for e in range(len(edges)):
+            if facing[edge_faces[e, 0]] != facing[edge_faces[e, 1]]:
+                used[edges[e, 0]] = 1
+                used[edges[e, 1]] = 1
+        points = np.empty((used.sum(), 3))
+        j = 0
+        for vertex in range(len(mesh)):
+            if used[vertex]:
+                points[j, 0], points[j, 1], points[j, 2] = mesh[vertex, 0], mesh[vertex, 1], mesh[vertex, 2]
+                j += 1
+        return points
+    return _edge_samples(mesh, edges, edge_faces, facing, spacing)[2]
+
+
+@numba.njit(nogil=True, cache=True)
+def _edge_samples(mesh, edges, edge_faces, facing, spacing):
+    """Samples along one view's contour edges: end vertex ids (J, 2), position along (J,), points (J, 3).
+
+    As :func:`~femtrack_core.silhouette.sample_contour_edges`: every contour
+    edge in ``ceil(length / spacing)`` equal segments (at least one), both
+    end points included.
+    """
+    contour = np.empty(len(edges), dtype=np.int64)
+    segments = np.empty(len(edges), dtype=np.int64)
+    n_contour, total = 0, 0
+    for e in range(len(edges)):
+        if facing[edge_faces[e, 0]] != facing[edge_faces[e, 1]]:
+            a, b = edges[e, 0], edges[e, 1]
+            length = np.sqrt((mesh[b, 0] - mesh[a, 0]) ** 2 + (mesh[b, 1] - mesh[a, 1]) ** 2
+                             + (mesh[b, 2] - mesh[a, 2]) ** 2)
+            contour[n_contour] = e
+            segments[n_contour] = max(int(np.ceil(length / spacing)), 1)
+            total += segments[n_contour] + 1
+            n_contour += 1
+    ends = np.empty((total, 2), dtype=np.int64)
+    along = np.empty(total)
+    points = np.empty((total, 3))
+    j = 0
+    for i in range(n_contour):
+        a, b = edges[contour[i], 0], edges[contour[i], 1]
+        for step in range(segments[i] + 1):
+            t = step / segments[i]
+            ends[j, 0], ends[j, 1], along[j] = a, b, t
+            for axis in range(3):
+                points[j, axis] = (1.0 - t) * mesh[a, axis] + t * mesh[b, axis]
+            j += 1
+    return ends, along, points
+
+
+@numba.njit(nogil=True, cache=True)
+def _view_cost(points, source, projection, contour, ray_origins, ray_directions):
+    """One view's F for silhouette ``points`` (``inf`` where match_view returns None)."""
+    if len(points) == 0:
+        return np.inf
+    # Project as XRayView.project does: the inverse detector frame (the
+    # matrix's left block) applied to the offset from the source.
+    pixels = np.empty((len(points), 2))
+    for j in range(len(points)):
+        dx, dy, dz = points[j, 0] - source[0], points[j, 1] - source[1], points[j, 2] - source[2]
+        depth = projection[2, 0] * dx + projection[2, 1] * dy + projection[2, 2] * dz
+        if not depth > _MIN_DEPTH:
+            return np.inf
+        pixels[j, 0] = (projection[0, 0] * dx + projection[0, 1] * dy + projection[0, 2] * dz) / depth
+        pixels[j, 1] = (projection[1, 0] * dx + projection[1, 1] * dy + projection[1, 2] * dz) / depth
+    grid = _grid(pixels)
+    ids = grid[2]
+    total = 0.0
+    best = 0
+    for k in range(len(contour)):
+        best = _nearest_in_grid(grid, contour[k, 0], contour[k, 1], best)
+        j = ids[best]
+        ox = points[j, 0] - ray_origins[k, 0]
+        oy = points[j, 1] - ray_origins[k, 1]
+        oz = points[j, 2] - ray_origins[k, 2]
+        along = ox * ray_directions[k, 0] + oy * ray_directions[k, 1] + oz * ray_directions[k, 2]
+        rx = ox - along * ray_directions[k, 0]
+        ry = oy - along * ray_directions[k, 1]
+        rz = oz - along * ray_directions[k, 2]
+        total += np.sqrt(rx * rx + ry * ry + rz * rz)
+    return total
+
+
+@numba.njit(parallel=True, nogil=True, cache=True)
+def _population_costs(vertices, faces, edges, edge_faces, sources, projections, contours, view_starts,
+                      ray_origins, ray_directions, spacing):
+    """Kernel of :func:`population_costs` (``spacing == 0``: contour-edge vertices)."""
+    costs = np.empty(len(vertices))
+    for p in numba.prange(len(vertices)):
+        facing = _facing(vertices[p], faces, sources)
+        cost = 0.0
+        for n in range(len(sources)):
+            first, last = view_starts[n], view_starts[n + 1]
+            cost += _view_cost(_silhouette_points(vertices[p], edges, edge_faces, facing[n], spacing),
+                               sources[n], projections[n], contours[first:last],
+                               ray_origins[first:last], ray_directions[first:last])
+        costs[p] = cost
+    return costs
+
+
+@numba.njit(nogil=True, cache=True)
+def _gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, contour, ray_origins, ray_directions,
+                       spacing, centre, robust_scale, hessian, gradient):
+    """One view's matching round of :func:`femtrack_core.tracker.refine_pose`.
+
+    Silhouette samples (as ``match_view`` with ``"contour_edges"``), the
+    nearest sample of every contour pixel, its point-to-ray distance ``D_k``
+    and the soft-L1 weighted Gauss--Newton terms of the normal residual
+    ``r_k = m_k . (S_k - o_k)``, ``m_k = d_k x e_k / |d_k x e_k|``, added to
+    ``hessian`` (n, n) and ``gradient`` (n,) in place (n = 6: world-axes
+    rotation about ``centre`` and translation; n = 7: and scale).
+
+    Returns ``(ends, along, points, pixels, nearest, distances, weighted, used)``:
+    the samples (as :func:`_edge_samples`), their projections, each pixel's
+    nearest sample and ``D_k``, ``sum w r^2`` and the number of residuals
+    used (pixels whose edge is parallel to the ray are skipped); ``used = -1``
+    if the view has no silhouette or a sample on or behind the source plane.
+    """
+    facing = _facing(mesh, faces, source.reshape(1, 3))[0]
+    ends, along, points = _edge_samples(mesh, edges, edge_faces, facing, spacing)
+    pixels = np.empty((len(points), 2))
+    nearest = np.zeros(len(contour), dtype=np.int64)
+    distances = np.full(len(contour), np.inf)
+    if len(points) == 0:
+        return ends, along, points, pixels, nearest, distances, 0.0, -1
+    for j in range(len(points)):
+        dx, dy, dz = points[j, 0] - source[0], points[j, 1] - source[1], points[j, 2] - source[2]
+        depth = projection[2, 0] * dx + projection[2, 1] * dy + projection[2, 2] * dz
+        if not depth > _MIN_DEPTH:
+            return ends, along, points, pixels, nearest, distances, 0.0, -1
+        pixels[j, 0] = (projection[0, 0] * dx + projection[0, 1] * dy + projection[0, 2] * dz) / depth
+        pixels[j, 1] = (projection[1, 0] * dx + projection[1, 1] * dy + projection[1, 2] * dz) / depth
+    grid = _grid(pixels)
+    ids = grid[2]
+    n_parameters = len(gradient)
+    row = np.empty(7)
+    best, weighted, used = 0, 0.0, 0
+    for k in range(len(contour)):
+        best = _nearest_in_grid(grid, contour[k, 0], contour[k, 1], best)
+        j = ids[best]
+        nearest[k] = j
+        ox, oy, oz = points[j, 0] - ray_origins[k, 0], points[j, 1] - ray_origins[k, 1], points[j, 2] - ray_origins[k, 2]
+        dx, dy, dz = ray_directions[k, 0], ray_directions[k, 1], ray_directions[k, 2]
+        t = ox * dx + oy * dy + oz * dz
+        px, py, pz = ox - t * dx, oy - t * dy, oz - t * dz
+        distances[k] = np.sqrt(px * px + py * py + pz * pz)
+        # The residual's direction: normal to the ray and to the sample's contour edge.
+        a, b = ends[j, 0], ends[j, 1]
+        ex, ey, ez = mesh[b, 0] - mesh[a, 0], mesh[b, 1] - mesh[a, 1], mesh[b, 2] - mesh[a, 2]
+        mx, my, mz = dy * ez - dz * ey, dz * ex - dx * ez, dx * ey - dy * ex
+        norm = np.sqrt(mx * mx + my * my + mz * mz)
+        if not norm > 1e-9 * np.sqrt(ex * ex + ey * ey + ez * ez):
+            continue
+        mx, my, mz = mx / norm, my / norm, mz / norm
+        r = mx * ox + my * oy + mz * oz
+        # Jacobian row: d r / d omega = lever x m, d r / d tau = m, d r / d scale = m . lever.
+        lx, ly, lz = points[j, 0] - centre[0], points[j, 1] - centre[1], points[j, 2] - centre[2]
+        row[0], row[1], row[2] = ly * mz - lz * my, lz * mx - lx * mz, lx * my - ly * mx
+        row[3], row[4], row[5] = mx, my, mz
+        row[6] = mx * lx + my * ly + mz * lz
+        w = 1.0 / np.sqrt(1.0 + (r / robust_scale) ** 2)  # soft-L1 (IRLS) weight
+        for p in range(n_parameters):
+            gradient[p] += w * row[p] * r
+            for q in range(n_parameters):
+                hessian[p, q] += w * row[p] * row[q]
+        weighted += w * r * r
+        used += 1
+    return ends, along, points, pixels, nearest, distances, weighted, used
