@@ -180,6 +180,45 @@ def sample_contour_edges(vertices, topology: MeshTopology, source, spacing_mm: f
     return edges[edge_of], step / np.repeat(segments, counts)
 
 
+def contour_outline(vertices, topology: MeshTopology, view) -> tuple[np.ndarray, np.ndarray]:
+    """Coarse projected outline: the midpoint of every contour edge and its outward image normal.
+
+    One point per contour edge is enough for what needs only the outline's
+    whereabouts and orientation (a search band, an edge polarity), and far
+    cheaper than :func:`sample_contour_edges`. At a contour edge the
+    surface's normal (here the sum of its two faces' unit normals) is nearly
+    perpendicular to the ray and, projected, points out of the projected
+    bone: the direction in which the X-ray path length through the bone,
+    hence a bones-bright image's intensity, *decreases*.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+        World vertex positions.
+    topology : MeshTopology
+    view : femtrack_core.geometry.XRayView
+
+    Returns
+    -------
+    pixels : (J, 2) float
+        Projected midpoints ``(u, v)`` of the contour edges in front of the source.
+    normals : (J, 2) float
+        Unit outward normals ``(du, dv)``.
+    """
+    vertices, _ = _as_vertices(vertices, topology)
+    vertices = vertices[0]
+    contour = np.flatnonzero(contour_edge_mask(vertices, topology, view.source))
+    edges = topology.edges[contour]
+    middle = 0.5 * (vertices[edges[:, 0]] + vertices[edges[:, 1]])
+    front = view.in_front(middle)
+    contour, middle = contour[front], middle[front]
+    normals = face_normals(vertices[topology.faces[topology.edge_faces[contour]]])      # (J, 2, 3)
+    normals /= np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-300)
+    pixels = view.project(middle)
+    step = view.project(middle + normals.sum(axis=1)) - pixels
+    return pixels, step / np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-300)
+
+
 def _as_vertices(vertices, topology: MeshTopology) -> tuple[np.ndarray, bool]:
     """Validate (V, 3) or (P, V, 3) vertices; return (P, V, 3) and whether batched."""
     if not isinstance(topology, MeshTopology):

@@ -6,7 +6,8 @@ import trimesh
 
 from femtrack_core.contours import mask_outline, render_mask
 from femtrack_core.geometry import XRayView
-from femtrack_core.silhouette import MeshTopology, contour_edge_mask, contour_vertices, sample_contour_edges
+from femtrack_core.silhouette import (MeshTopology, contour_edge_mask, contour_outline, contour_vertices,
+                                     sample_contour_edges)
 
 
 def test_sphere_silhouette_matches_tangent_cone():
@@ -93,3 +94,19 @@ def test_topology_of_open_mesh_and_bad_faces():
         MeshTopology.from_faces(np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]]))
     with pytest.raises(ValueError, match=r"vertices: expected shape \(8, 3\)"):
         contour_edge_mask(np.zeros((7, 3)), MeshTopology.from_faces(box.faces), np.zeros(3))
+
+
+def test_contour_outline_normals_point_out_of_a_projected_sphere():
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    topology = MeshTopology.from_faces(sphere.faces, len(sphere.vertices))
+    view = XRayView.from_source_and_centre([0.0, 0.0, -1000.0], [0.0, 0.0, 200.0], [0.0, 1.0, 0.0],
+                                           0.5, (256, 256))
+    pixels, normals = contour_outline(sphere.vertices, topology, view)
+    centre = view.project(np.zeros((1, 3)))[0]
+    radius = np.linalg.norm(pixels - centre, axis=1)
+    # The projected sphere: a circle of radius 20 mm x magnification / pixel spacing.
+    expected = 20.0 * 1200.0 / 1000.0 / 0.5
+    assert len(pixels) > 20 and np.all(np.abs(radius - expected) < 0.03 * expected)
+    np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)
+    # A sphere's outline normal is radial (within the mesh's facet angles).
+    assert np.all(np.einsum("ij,ij->i", normals, (pixels - centre) / radius[:, None]) > 0.9)
