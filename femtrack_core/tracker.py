@@ -28,19 +28,22 @@ Two modes share every step but the optimiser:
 
 from __future__ import annotations
 
+import dataclasses
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array, positive, positive_int
-from femtrack_core.contours import extract_edges, polarity_reference, silhouette_band
-from femtrack_core.cost import EDGE_SAMPLE_SPACING_MM, ContourObservation, Correspondences, match_view
+from femtrack_core.contours import band_edges
+from femtrack_core.cost import (EDGE_SAMPLE_SPACING_MM, ContourObservation, Correspondences, match_view,
+                                silhouette_cost)
 from femtrack_core.ga import GAConfig, minimise_ga
+from femtrack_core.kernels import _gauss_newton_view, nearest_neighbours
 from femtrack_core.geometry import XRayView, triangulate
-from femtrack_core.silhouette import MeshTopology, sample_contour_edges
+from femtrack_core.silhouette import MeshTopology, contour_outline
 from femtrack_core.transform import EULER_SEQUENCE, SimilarityTransform, refine_similarity_l1, register_similarity
 
 MODES = ("paper", "default")
@@ -74,8 +77,24 @@ class TrackerConfig:
         Default mode: soft-L1 loss scale: residuals beyond it (edges of other
         bones, noise) count linearly, not quadratically.
     lost_residual_mm : float, mm
-        Default mode: median point-to-ray distance (robust to clutter edges)
-        above which a frame is declared lost and re-searched by the GA.
+        Median point-to-ray distance (robust to clutter edges) above which a
+        frame is lost; default mode then re-searches it with the GA.
+    recovery_range_factor : float
+        Default mode: a frame lost by the local optimiser is re-searched by
+        the GA with ``ga_half_range`` times this (a wider global search).
+    min_inside_fraction : float
+        A pose whose projected vertices lie less than this fraction inside
+        either image is lost (the bone leaves the field of view).
+    min_contour_pixels : int
+        A view with fewer contour pixels than this makes the frame lost
+        without optimisation (the pose is not moved).
+    min_support, support_px : float, float px
+        A pose is lost if less than ``min_support`` of its projected
+        silhouette in a view has an image contour pixel within
+        ``support_px`` (a pose beside the bone can match the few edges of
+        its band closely, so the distances alone do not show it). Parts of
+        a true silhouette have no edge (folds inside the projection, weak
+        or occluded outline), hence a fraction well below 1.
     edge_sigma_px : float, px
         :meth:`FemurTracker.track_images`: Canny smoothing.
     edge_low_threshold, edge_high_threshold : float or None
@@ -84,11 +103,15 @@ class TrackerConfig:
     band_px : float, px
         :meth:`FemurTracker.track_images`: edges are kept within this distance
         of the silhouette predicted by the previous pose (both modes).
+    recovery_band_px : float, px
+        Default mode, :meth:`FemurTracker.track_images`: the band of the
+        second attempt at a lost frame.
     edge_polarity_min_cosine : float or None
         Default mode, :meth:`FemurTracker.track_images`: keep only edges whose
         image gradient agrees in direction and sign (cosine above this) with
-        that of the predicted bone's blurred coverage, i.e. dark outside,
-        bright inside (bones-bright images); drops the inner cortical edge and
+        the inward normal of the nearest predicted outline point
+        (:func:`~femtrack_core.silhouette.contour_outline`), i.e. dark
+        outside, bright inside (bones-bright images); drops the inner cortical edge and
         crossing edges of other bones. ``None``: no test (paper mode never
         tests: the published pipeline takes every Canny edge in the band).
     seed : int
@@ -104,10 +127,16 @@ class TrackerConfig:
     refine_iterations: int = 30
     robust_scale_mm: float = 1.0
     lost_residual_mm: float = 1.5
+    recovery_range_factor: float = 2.0
+    min_inside_fraction: float = 0.5
+    min_contour_pixels: int = 20
+    min_support: float = 0.4
+    support_px: float = 8.0
     edge_sigma_px: float = 2.0
     edge_low_threshold: float | None = 0.02
     edge_high_threshold: float | None = 0.05
     band_px: float = 25.0
+    recovery_band_px: float = 100.0
     edge_polarity_min_cosine: float | None = 0.5
     seed: int = 0
 
@@ -125,8 +154,17 @@ class TrackerConfig:
         positive_int("refine_iterations", self.refine_iterations)
         positive("robust_scale_mm", self.robust_scale_mm)
         positive("lost_residual_mm", self.lost_residual_mm)
+        if not self.recovery_range_factor >= 1.0:
+            raise ValueError(f"recovery_range_factor: expected a number >= 1, got {self.recovery_range_factor!r}")
+        positive("support_px", self.support_px)
+        positive_int("min_contour_pixels", self.min_contour_pixels)
+        if not 0.0 <= self.min_support <= 1.0:
+            raise ValueError(f"min_support: expected a number in [0, 1], got {self.min_support!r}")
+        if not 0.0 <= self.min_inside_fraction <= 1.0:
+            raise ValueError(f"min_inside_fraction: expected a number in [0, 1], got {self.min_inside_fraction!r}")
         positive("edge_sigma_px", self.edge_sigma_px)
         positive("band_px", self.band_px)
+        positive("recovery_band_px", self.recovery_band_px)
         if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:
             raise ValueError(f"edge_polarity_min_cosine: expected None or a number in (-1, 1), "
                              f"got {self.edge_polarity_min_cosine!r}")
@@ -173,9 +211,13 @@ class FrameResult:
         ``F = sum of D_k`` over both views (Eq. 5) at the final pose.
     mean_distance : float, mm
         ``F`` divided by the number of contour pixels.
-    lost : bool
-        No silhouette in a view, or (default mode) the median distance stayed
-        above ``lost_residual_mm`` after the global search.
+    median_distance : float, mm
+        Median ``D_k`` over both views (robust to edges of other objects).
+    lost_reason : str
+        Why the pose cannot be trusted (``""`` if it can): the model leaves
+        an image (less than ``min_inside_fraction`` of its projected vertices
+        inside), no silhouette in a view, or the median distance above
+        ``lost_residual_mm`` even after the global search. See :attr:`lost`.
     generations : int
         GA generations plus local-optimiser rounds run for this frame.
     evaluations : int
@@ -184,8 +226,18 @@ class FrameResult:
         Contour pixels ``(u, v)`` used in each view.
     correspondences : tuple of Correspondences
         Final silhouette/contour matches per view (for display).
+    covariance : (6, 6) float
+        Default mode: the pose's covariance from the local optimiser
+        (:attr:`Refinement.covariance`: translation mm, rotation rad about the
+        world axes, order tx, ty, tz, rx, ry, rz); all zeros where not
+        estimated (paper mode).
     elapsed : float, s
         Wall time of the optimisation.
+    timings : dict of str to float, s
+        Stages of the frame: ``"matching"`` (silhouettes of the model and
+        their matching to the contours: every cost or residual evaluation),
+        ``"optimiser"`` (the rest of :attr:`elapsed`: GA operators, solves,
+        shape fit) and, from :meth:`FemurTracker.track_images`, ``"contours"``.
     """
 
     frame_index: int
@@ -193,12 +245,20 @@ class FrameResult:
     shape_weights: np.ndarray
     cost: float
     mean_distance: float
-    lost: bool
+    median_distance: float
+    lost_reason: str
     generations: int
     evaluations: int
     contours: tuple
     correspondences: tuple
+    covariance: np.ndarray
     elapsed: float
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def lost(self) -> bool:
+        """True if the pose cannot be trusted (see :attr:`lost_reason`)."""
+        return bool(self.lost_reason)
 
 
 class FemurTracker:
@@ -232,6 +292,7 @@ class FemurTracker:
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
         self._frame_index = 0
+        self._executor: ThreadPoolExecutor | None = None  # the two views' edge extraction, made on first use
 
     @property
     def config(self) -> TrackerConfig:
@@ -314,19 +375,21 @@ class FemurTracker:
         self._pose = pose
 
     def predicted_silhouettes(self, views) -> tuple:
-        """Silhouette pixels ``(u, v)`` of the current pose in each view, ((J_a, 2), (J_b, 2))."""
-        if self._pose is None:
-            raise RuntimeError("predicted_silhouettes: the tracker is not initialised")
-        world = self._pose.apply(self._vertices)
-        silhouettes = []
-        for view in _check_views(views):
-            ends, along = sample_contour_edges(world, self._topology, view.source, EDGE_SAMPLE_SPACING_MM)
-            points = (1.0 - along[:, None]) * world[ends[:, 0]] + along[:, None] * world[ends[:, 1]]
-            silhouettes.append(view.project(points[view.in_front(points)]))
-        return tuple(silhouettes)
+        """Outline of the current pose in each view: contour-edge midpoints ``(u, v)``, ((J_a, 2), (J_b, 2)).
 
-    def extract_contours(self, views, images, masks=(None, None)) -> tuple:
+        The coarse outline the edge band is built around
+        (:func:`~femtrack_core.silhouette.contour_outline`).
+        """
+        return tuple(pixels for pixels, _ in self._predicted_outlines(_check_views(views)))
+
+    def extract_contours(self, views, images, masks=(None, None), *, band_px: float | None = None) -> tuple:
         """Edge pixels of each image within ``band_px`` of the predicted silhouette.
+
+        Canny edges (:func:`femtrack_core.contours.band_edges`) in a band
+        around the silhouette of the current pose; in default mode only those
+        whose gradient agrees with the outline's predicted polarity (bright
+        inside). The two views run in two threads (the edge kernel releases
+        the GIL).
 
         Parameters
         ----------
@@ -334,35 +397,67 @@ class FemurTracker:
         images : ((H, W) array, (H, W) array)
         masks : ((H, W) bool or None, (H, W) bool or None)
             Optional extra regions of interest (e.g. the field of view).
+        band_px : float, px, optional
+            Half-width of the band (default: the configuration's ``band_px``).
 
         Returns
         -------
         contours : ((K_a, 2) float, (K_b, 2) float)
+            Edge pixels ``(u, v)`` in Z (Morton) order.
         """
+        views = _check_views(views)
         config = self._config
+        band_px = positive("band_px", config.band_px if band_px is None else band_px)
         test_polarity = config.mode == "default" and config.edge_polarity_min_cosine is not None
-        contours = []
-        for view, image, mask, silhouette in zip(views, images, masks, self.predicted_silhouettes(views)):
-            image = np.asarray(image)
-            if image.shape != (view.image_size[1], view.image_size[0]):
+        images, masks = tuple(images), tuple(masks)
+        if len(images) != 2 or len(masks) != 2:
+            raise ValueError(f"images, masks: expected two of each (view a, view b), got {len(images)}, {len(masks)}")
+        for view, image in zip(views, images):
+            if np.shape(image) != (view.image_size[1], view.image_size[0]):
                 raise ValueError(f"images: expected shape {(view.image_size[1], view.image_size[0])} "
-                                 f"(the calibration's height x width), got {image.shape}")
-            band = silhouette_band(silhouette, image.shape, config.band_px)
-            if mask is not None:
-                band &= np.asarray(mask, dtype=bool)
-            # Blurred over half the band, the predicted coverage still gives the
-            # outline's direction where the true outline is up to ~band_px away.
-            reference = (polarity_reference(self._pose.apply(self._vertices), self._model.faces, view,
-                                            config.band_px / 2.0, window=band) if test_polarity else None)
-            contours.append(extract_edges(image, sigma=config.edge_sigma_px, low_threshold=config.edge_low_threshold,
-                                          high_threshold=config.edge_high_threshold, mask=band,
-                                          expected_direction=reference,
-                                          min_cosine=config.edge_polarity_min_cosine or 0.0))
-        return tuple(contours)
+                                 f"(the calibration's height x width), got {np.shape(image)}")
+
+        def edges(view_index):
+            pixels, normals = outlines[view_index]
+            found, _ = band_edges(images[view_index], pixels, normals if test_polarity else None, band_px=band_px,
+                                  sigma=config.edge_sigma_px, low_threshold=config.edge_low_threshold,
+                                  high_threshold=config.edge_high_threshold,
+                                  min_cosine=config.edge_polarity_min_cosine if test_polarity else None,
+                                  mask=masks[view_index])
+            # Z-order: neighbouring pixels mostly adjacent, so that the matching
+            # kernels' first candidate (the previous pixel's match) is close.
+            return found[_z_order(found)]
+
+        outlines = self._predicted_outlines(views)
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="femtrack-edges")
+        return tuple(self._executor.map(edges, range(2)))
 
     def track_images(self, views, images, masks=(None, None)) -> FrameResult:
-        """Track one frame from its two images (contours by :meth:`extract_contours`)."""
-        return self.track(views, self.extract_contours(views, images, masks))
+        """Track one frame from its two images (contours by :meth:`extract_contours`).
+
+        In default mode a frame lost within the band around the predicted
+        silhouette (the bone moved further than ``band_px``, or a wrong
+        local minimum) is tried once more with the edges of the wider
+        ``recovery_band_px`` band and the wider global search.
+        """
+        started = time.perf_counter()
+        contours = self.extract_contours(views, images, masks)
+        extracted = time.perf_counter() - started
+        result = self._solve(views, contours)
+        if result.lost and self._config.mode == "default" and self._frame_index > 0:
+            started = time.perf_counter()
+            wider = self.extract_contours(views, images, masks, band_px=self._config.recovery_band_px)
+            retry = self._solve(views, wider)
+            # Confirm in the normal band around the recovered pose: the wide band
+            # around the last good pose need not cover the whole outline.
+            last_good, self._pose = self._pose, retry.pose
+            contours = self.extract_contours(views, images, masks)
+            self._pose = last_good
+            extracted += time.perf_counter() - started - retry.elapsed
+            result = _combined(result, retry, self._solve(views, contours))
+        self._commit(result)
+        return dataclasses.replace(result, timings={**result.timings, "contours": extracted})
 
     def track(self, views, contours) -> FrameResult:
         """Track one frame from its two views' contour pixels.
@@ -382,65 +477,125 @@ class FemurTracker:
         RuntimeError
             If the tracker has not been initialised.
         """
+        result = self._solve(views, contours)
+        self._commit(result)
+        return result
+
+    # ------------------------------------------------------------- internals
+    def _predicted_outlines(self, views) -> list:
+        """Per view: the current pose's outline (contour-edge midpoints, (J, 2) px) and outward normals (J, 2)."""
+        if self._pose is None:
+            raise RuntimeError("predicted_silhouettes: the tracker is not initialised")
+        world = self._pose.apply(self._vertices)
+        return [contour_outline(world, self._topology, view) for view in views]
+
+    def _solve(self, views, contours) -> FrameResult:
+        """One frame's pose (and shape at t = 0); the pose and frame index are left to :meth:`_commit`."""
         if self._pose is None:
             raise RuntimeError("track: the tracker is not initialised; call initialise() with landmarks first")
         views = _check_views(views)
         contours = tuple(contours)
         if len(contours) != 2:
             raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
+        contours = tuple(as_array(f"contours[{i}]", contour, (None, 2)) for i, contour in enumerate(contours))
+        for name, contour in zip(("a", "b"), contours):
+            if len(contour) < self._config.min_contour_pixels:
+                # Nothing to fit (the bone left the band or the image): report, do not move.
+                return FrameResult(self._frame_index, self._pose, self._weights.copy(), np.inf, np.inf, np.inf,
+                                   f"view {name}: only {len(contour)} contour pixels near the predicted silhouette "
+                                   f"(min_contour_pixels {self._config.min_contour_pixels})", 0, 0, contours, (),
+                                   np.zeros((6, 6)), 0.0, {"matching": 0.0, "optimiser": 0.0})
         observations = [ContourObservation(view, contour) for view, contour in zip(views, contours)]
         started = time.perf_counter()
         counter = _Counter()
         first_frame = self._frame_index == 0
-        pose = self._optimise_pose(observations, self._pose, counter, global_search=first_frame)
+        config = self._config
+        pose, refinement = self._optimise_pose(observations, self._pose, counter, global_search=first_frame)
         if first_frame and not self._shape_fixed:
             self._weights = fit_shape(self._model, self._topology, observations, pose, self._weights,
-                                      silhouette=self._config.silhouette,
-                                      iterations=self._config.shape_iterations,
-                                      noise_mm=self._config.shape_noise_mm,
-                                      robust_scale_mm=self._robust_scale)
+                                      silhouette=config.silhouette, iterations=config.shape_iterations,
+                                      noise_mm=config.shape_noise_mm, robust_scale_mm=self._robust_scale)
             self._vertices = self._model.instance(self._weights)
             self._shape_fixed = True
-            pose = self._optimise_pose(observations, pose, counter, global_search=self._config.mode == "paper")
-        matches = _match_all(pose.apply(self._vertices), self._topology, observations, self._config.silhouette)
+            pose, refinement = self._optimise_pose(observations, pose, counter, global_search=config.mode == "paper")
+        # The local optimiser's last round already matched (at convergence its
+        # step is below tolerance); the GA's result is matched once more.
+        matches = (refinement.matches if refinement is not None
+                   else _match_all(pose.apply(self._vertices), self._topology, observations, config.silhouette))
         cost = float(sum(m.distances.sum() for m in matches)) if matches else np.inf
         pixels = sum(len(o.contour) for o in observations)
-        mean_distance = cost / pixels
         median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
-        lost = not np.isfinite(median_distance) or (self._config.mode == "default"
-                                                     and median_distance > self._config.lost_residual_mm)
-        result = FrameResult(self._frame_index, pose, self._weights.copy(), cost, mean_distance, lost,
-                             counter.generations, counter.evaluations,
+        lost_reason = self._lost_reason(views, pose, observations, matches, median_distance)
+        result = FrameResult(self._frame_index, pose, self._weights.copy(), cost, cost / pixels, median_distance,
+                             lost_reason, counter.generations, counter.evaluations,
                              tuple(o.contour for o in observations), tuple(matches or ()),
-                             time.perf_counter() - started)
-        self._pose = pose
-        self._frame_index += 1
+                             np.zeros((6, 6)) if refinement is None else refinement.covariance,
+                             elapsed := time.perf_counter() - started,
+                             {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s})
         return result
 
-    # ------------------------------------------------------------- internals
+    def _commit(self, result: FrameResult) -> None:
+        # Default mode keeps the last good pose when a frame is lost, so that
+        # the next frame searches from it instead of from a drifted pose; the
+        # paper's frame t always starts from frame t-1's result.
+        if not result.lost or self._config.mode == "paper" or self._frame_index == 0:
+            self._pose = result.pose
+        self._frame_index += 1
+
     @property
     def _robust_scale(self) -> float | None:
         return self._config.robust_scale_mm if self._config.mode == "default" else None
 
-    def _optimise_pose(self, observations, start, counter, *, global_search: bool) -> SimilarityTransform:
+    def _lost_reason(self, views, pose, observations, matches, median_distance) -> str:
+        """Why the frame's pose cannot be trusted, or ``""`` (both modes report; only default recovers)."""
+        world = pose.apply(self._vertices)
+        for view in views:
+            visible = world[view.in_front(world)]
+            inside = float(view.contains(view.project(visible)).mean()) if len(visible) else 0.0
+            if inside < self._config.min_inside_fraction:
+                return (f"the model leaves the image: {100 * (1 - inside):.0f} % of its projected vertices are "
+                        f"outside the {view.image_size[0]} x {view.image_size[1]} view")
+        if not np.isfinite(median_distance):
+            return "no silhouette in a view"
+        for name, match, observation in zip(("a", "b"), matches, observations):
+            support = _support(match, observation, self._config.support_px)
+            if support < self._config.min_support:
+                return (f"view {name}: only {100 * support:.0f} % of the model's silhouette has an image edge "
+                        f"within {self._config.support_px:g} px (min_support {self._config.min_support:g})")
+        if median_distance > self._config.lost_residual_mm:
+            return (f"median silhouette-to-contour distance {median_distance:.2f} mm > lost_residual_mm "
+                    f"{self._config.lost_residual_mm:g} mm after the global search")
+        return ""
+
+    def _optimise_pose(self, observations, start, counter, *, global_search: bool):
+        """Pose of one frame and, in default mode, its local refinement (None after a bare GA)."""
         config = self._config
         if config.mode == "paper":
-            return self._ga_pose(observations, start, counter, fit_scale=True)
+            return self._ga_pose(observations, start, counter, fit_scale=True), None
         fit_scale = not self._shape_known and self._frame_index == 0
+        half_range = np.asarray(config.ga_half_range)
         if not global_search:
-            pose = refine_pose(self._vertices, self._topology, observations, start,
-                               iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
-                               fit_scale=fit_scale, counter=counter)
-            if _median_distance(pose, self._vertices, self._topology, observations,
-                                config.silhouette) <= config.lost_residual_mm:
-                return pose
-        # First frame, or the local optimiser lost the track: global search, then refine.
-        pose = self._ga_pose(observations, start, counter, fit_scale=fit_scale)
-        return refine_pose(self._vertices, self._topology, observations, pose,
-                           iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
-                           fit_scale=fit_scale, counter=counter)
+            refinement = self._refine(observations, start, counter, fit_scale)
+            if refinement.median_distance <= config.lost_residual_mm:
+                return refinement.pose, refinement
+            # The local optimiser lost the track: a wider global search.
+            half_range = half_range * config.recovery_range_factor
+        # First frame, or lost: global search, then refine.
+        pose = self._ga_pose(observations, start, counter, fit_scale=fit_scale, half_range=half_range)
+        refinement = self._refine(observations, pose, counter, fit_scale)
+        return refinement.pose, refinement
 
-    def _ga_pose(self, observations, start, counter, *, fit_scale: bool) -> SimilarityTransform:
+    def _refine(self, observations, start, counter, fit_scale) -> "Refinement":
+        config = self._config
+        refinement = refine_pose(self._vertices, self._topology, observations, start,
+                                 iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
+                                 fit_scale=fit_scale, correlation_px=2.0 * config.edge_sigma_px)
+        counter.generations += refinement.rounds
+        counter.evaluations += refinement.evaluations
+        counter.matching_s += refinement.matching_s
+        return refinement
+
+    def _ga_pose(self, observations, start, counter, *, fit_scale: bool, half_range=None) -> SimilarityTransform:
         vertices, topology, silhouette = self._vertices, self._topology, self._config.silhouette
         # A fixed scale keeps its gene at 0 (the GA still draws it, harmlessly).
         gene_mask = np.array([1, 1, 1, 1, 1, 1, 1 if fit_scale else 0], dtype=float)
@@ -449,14 +604,17 @@ class FemurTracker:
             deltas = deltas * gene_mask
             posed, valid = posed_population(vertices, start, deltas)
             costs = np.full(len(deltas), np.inf)
-            for index in np.flatnonzero(valid):
-                matches = _match_all(posed[index], topology, observations, silhouette)
-                if matches is not None:
-                    costs[index] = sum(m.distances.sum() for m in matches)
+            costs[valid] = silhouette_cost(posed[valid], topology, observations, silhouette=silhouette)
             return costs
 
-        result = minimise_ga(objective, np.zeros(7), np.asarray(self._config.ga_half_range), self._rng,
-                             self._config.ga)
+        def timed_objective(deltas):
+            started = time.perf_counter()
+            costs = objective(deltas)
+            counter.matching_s += time.perf_counter() - started
+            return costs
+
+        half_range = np.asarray(self._config.ga_half_range if half_range is None else half_range)
+        result = minimise_ga(timed_objective, np.zeros(7), half_range, self._rng, self._config.ga)
         counter.generations += result.generations
         counter.evaluations += result.evaluations
         return start.perturbed(result.best * gene_mask)
@@ -483,20 +641,64 @@ def posed_population(vertices, start: SimilarityTransform, deltas) -> tuple[np.n
     rotations = (start.rotation * Rotation.from_euler(EULER_SEQUENCE, deltas[:, :3], degrees=True)).as_matrix()
     scales = start.scale + deltas[:, 6]
     translations = start.translation + deltas[:, 3:6]
-    posed = scales[:, None, None] * np.einsum("pij,vj->pvi", rotations, vertices) + translations[:, None, :]
+    # Batched matmul (BLAS per individual), several times faster than the equivalent einsum.
+    posed = scales[:, None, None] * (vertices @ rotations.transpose(0, 2, 1)) + translations[:, None, :]
     return posed, scales > 0
 
 
+@dataclass(frozen=True)
+class Refinement:
+    """Result of :func:`refine_pose`.
+
+    Attributes
+    ----------
+    pose : SimilarityTransform
+    covariance : (6, 6) float
+        Covariance of the pose's translation (mm) and rotation (rad, about the
+        world axes through the model origin), in the order tx, ty, tz, rx, ry,
+        rz (the ROS ``PoseWithCovariance`` order): ``s^2 (J^T W J)^-1`` of the
+        last Gauss--Newton step, inflated by ``correlation_px`` (see
+        :func:`refine_pose`). NaN-free; all zeros if it could not be estimated.
+    matches : list of Correspondences or None
+        The last round's matches (at the pose before its step, which is
+        below ``step_tolerance`` at convergence); ``None`` if no round matched.
+    median_distance : float, mm
+        Median ``D_k`` of those matches (``inf`` without matches).
+    rounds : int
+        Matching rounds run.
+    evaluations : int
+        Residual and Jacobian evaluations.
+    matching_s : float, s
+        Time spent computing silhouettes and matching them.
+    """
+
+    pose: SimilarityTransform
+    covariance: np.ndarray
+    matches: list | None
+    median_distance: float
+    rounds: int
+    evaluations: int
+    matching_s: float
+
+
 def refine_pose(vertices, topology: MeshTopology, observations, start: SimilarityTransform, *,
-                iterations: int = 30, robust_scale_mm: float = 1.0, silhouette: str = "contour_edges",
-                fit_scale: bool = True, counter=None) -> SimilarityTransform:
+                iterations: int = 30, robust_scale_mm: float = 1.0, fit_scale: bool = True,
+                correlation_px: float = 1.0, step_tolerance: float = 1e-2) -> Refinement:
     """Local pose refinement on the point-to-ray distances (default mode).
 
-    ICP-style: match every contour pixel to its nearest projected silhouette
-    point (as F_pose does), then solve for the similarity increment that
-    minimises the robust (soft-L1) sum of squared point-to-ray vectors with
-    Levenberg--Marquardt-type trust-region steps, and repeat until
-    re-matching lowers that cost by less than 0.01 %.
+    ICP-style Gauss--Newton: each round matches every contour pixel to its
+    nearest projected silhouette point (as F_pose does, silhouette sampled
+    along the contour edges) and takes one robust (soft-L1, iteratively
+    reweighted) Gauss--Newton step with an analytic Jacobian, until the step
+    is below ``step_tolerance`` (deg and mm).
+
+    The residual of contour pixel ``k`` is the component of the paper's
+    point-to-ray vector ``S_k - C_k`` normal to the silhouette: along
+    ``m_k = d_k x e_k / |d_k x e_k|`` (``d_k`` the pixel's ray, ``e_k`` the
+    direction of the contour edge its silhouette point lies on). The
+    tangential component only says which sample of the edge was nearest
+    (sampling, not misfit); leaving it out is what makes a round converge
+    like point-to-plane ICP instead of crawling like point-to-point.
 
     Parameters
     ----------
@@ -508,42 +710,88 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
     iterations : int
         Maximum matching rounds.
     robust_scale_mm : float, mm
-    silhouette : {"contour_vertices", "contour_edges"}
+        Soft-L1 scale: residuals beyond it count linearly, not quadratically.
     fit_scale : bool
         Optimise the scale too (7 parameters) or keep ``start``'s (6).
+    correlation_px : float, px
+        Contour pixels closer than this are not independent (the edge
+        detector's smoothing correlates them): the covariance is multiplied
+        by it.
+    step_tolerance : float, deg and mm
+        Convergence: largest rotation (deg) and translation (mm) of a step.
 
     Returns
     -------
-    SimilarityTransform
+    Refinement
     """
     vertices = as_array("vertices", vertices, (topology.n_vertices, 3))
+    iterations = positive_int("iterations", iterations)
+    robust_scale_mm = positive("robust_scale_mm", robust_scale_mm)
+    correlation_px = positive("correlation_px", correlation_px)
+    if not isinstance(topology, MeshTopology):
+        raise ValueError(f"topology: expected MeshTopology, got {type(topology).__name__}")
+    observations = list(observations)
+    if not observations or not all(isinstance(o, ContourObservation) for o in observations):
+        raise ValueError("observations: expected a non-empty sequence of ContourObservation")
+    if not isinstance(start, SimilarityTransform):
+        raise ValueError(f"start: expected SimilarityTransform, got {type(start).__name__}")
     n_parameters = 7 if fit_scale else 6
-    pose = start
-    previous_cost = np.inf
-    for _ in range(positive_int("iterations", iterations)):
-        matches = _match_all(pose.apply(vertices), topology, observations, silhouette)
-        if matches is None:
+    mesh_arrays = (topology.faces.astype(np.uint64), topology.edges.astype(np.uint64),
+                   topology.edge_faces.astype(np.uint64))
+    pose, last_round, matching_s = start, None, 0.0
+    for round_index in range(1, iterations + 1):
+        started = time.perf_counter()
+        world = np.ascontiguousarray(pose.apply(vertices))
+        hessian, gradient = np.zeros((n_parameters, n_parameters)), np.zeros(n_parameters)
+        views, weighted, used = [], 0.0, 0
+        for observation in observations:
+            # One compiled pass per view: silhouette, matching, normal equations.
+            *view, view_weighted, view_used = _gauss_newton_view(
+                world, *mesh_arrays, observation.view.source, observation.projection, observation.contour,
+                observation.rays.origins, observation.rays.directions, EDGE_SAMPLE_SPACING_MM,
+                pose.translation, robust_scale_mm, hessian, gradient)
+            if view_used < 0:
+                break
+            views.append(view)
+            weighted, used = weighted + view_weighted, used + view_used
+        matching_s += time.perf_counter() - started
+        if len(views) < len(observations) or used <= n_parameters:
             break
-        model_points = np.concatenate([m.matched_points(vertices) for m in matches])
-        origins = np.concatenate([o.rays.origins for o in observations])
-        directions = np.concatenate([o.rays.directions for o in observations])
-
-        def residuals(delta):
-            moved = pose.perturbed(np.append(delta, [0.0] * (7 - n_parameters))).apply(model_points) - origins
-            along = np.einsum("ij,ij->i", moved, directions)
-            return (moved - along[:, None] * directions).ravel()
-
-        solution = least_squares(residuals, np.zeros(n_parameters), loss="soft_l1", f_scale=robust_scale_mm,
-                                 x_scale=np.array([1, 1, 1, 1, 1, 1, 0.01])[:n_parameters], method="trf")
-        if counter is not None:
-            counter.generations += 1
-            counter.evaluations += solution.nfev
-        pose = pose.perturbed(np.append(solution.x, [0.0] * (7 - n_parameters)))
-        # Converged when re-matching no longer lowers the robust cost noticeably.
-        if solution.cost > previous_cost * (1.0 - 1e-4):
+        last_round = (views, hessian, weighted, used)
+        # The damped normal equations of the world-axes rotation omega about the
+        # model origin, the translation tau and the scale factor.
+        damping = 1e-9 * np.trace(hessian) / n_parameters
+        try:
+            step = -np.linalg.solve(hessian + damping * np.eye(n_parameters), gradient)
+        except np.linalg.LinAlgError:
             break
-        previous_cost = solution.cost
-    return pose
+        pose = SimilarityTransform(Rotation.from_rotvec(step[0:3]) * pose.rotation, pose.translation + step[3:6],
+                                   pose.scale * (1.0 + (step[6] if fit_scale else 0.0)))
+        if np.degrees(np.abs(step[0:3])).max() < step_tolerance and np.abs(step[3:6]).max() < step_tolerance:
+            break
+    if last_round is None:
+        return Refinement(pose, np.zeros((6, 6)), None, np.inf, round_index, round_index, matching_s)
+    views, hessian, weighted, used = last_round
+    matches = [Correspondences(ends, np.column_stack([1.0 - along, along]), points, pixels, nearest, distances)
+               for ends, along, points, pixels, nearest, distances in views]
+    median = float(np.median(np.concatenate([m.distances for m in matches])))
+    return Refinement(pose, _pose_covariance(hessian, weighted, used, n_parameters, correlation_px), matches,
+                      median, round_index, round_index, matching_s)
+
+
+def _pose_covariance(hessian, weighted, used, n_parameters, correlation_px) -> np.ndarray:
+    """``s^2 H^-1`` reordered to (translation, rotation), 6 x 6 (a fitted scale marginalised out)."""
+    dof = used - n_parameters
+    if dof <= 0:
+        return np.zeros((6, 6))
+    variance = weighted / dof * correlation_px
+    try:
+        inverse = np.linalg.inv(hessian)
+    except np.linalg.LinAlgError:
+        return np.zeros((6, 6))
+    order = [3, 4, 5, 0, 1, 2]
+    covariance = variance * inverse[np.ix_(order, order)]
+    return covariance if np.all(np.isfinite(covariance)) else np.zeros((6, 6))
 
 
 def fit_shape(model, topology: MeshTopology, observations, pose: SimilarityTransform, weights, *,
@@ -617,6 +865,7 @@ def fit_shape(model, topology: MeshTopology, observations, pose: SimilarityTrans
 class _Counter:
     generations: int = 0
     evaluations: int = 0
+    matching_s: float = 0.0
 
 
 def _match_all(world_vertices, topology, observations, silhouette) -> list[Correspondences] | None:
@@ -624,12 +873,33 @@ def _match_all(world_vertices, topology, observations, silhouette) -> list[Corre
     return None if any(m is None for m in matches) else matches
 
 
-def _median_distance(pose, vertices, topology, observations, silhouette) -> float:
-    """Median point-to-ray distance over both views: robust to edges of other bones."""
-    matches = _match_all(pose.apply(vertices), topology, observations, silhouette)
-    if matches is None:
-        return np.inf
-    return float(np.median(np.concatenate([m.distances for m in matches])))
+def _support(match: Correspondences, observation: ContourObservation, radius_px: float) -> float:
+    """Fraction of the silhouette's projected points with a contour pixel within ``radius_px``."""
+    nearest = nearest_neighbours(observation.contour, match.silhouette_pixels)
+    distances = np.linalg.norm(observation.contour[nearest] - match.silhouette_pixels, axis=1)
+    return float(np.mean(distances <= radius_px))
+
+
+def _z_order(pixels) -> np.ndarray:
+    """Order of integer pixels ``(u, v)`` (K, 2) along the Z (Morton) curve, (K,) int."""
+    def spread(values):
+        # Interleave the 16 bits of each coordinate with zeros (bit-twiddling).
+        values = values & 0xFFFF
+        values = (values | (values << 8)) & 0x00FF00FF
+        values = (values | (values << 4)) & 0x0F0F0F0F
+        values = (values | (values << 2)) & 0x33333333
+        return (values | (values << 1)) & 0x55555555
+
+    integer = np.round(pixels).astype(np.int64)
+    return np.argsort(spread(integer[:, 0]) | (spread(integer[:, 1]) << 1), kind="stable")
+
+
+def _combined(*attempts: FrameResult) -> FrameResult:
+    """The last attempt at a frame, with the work of all of them (generations, evaluations, times)."""
+    return dataclasses.replace(
+        attempts[-1], generations=sum(a.generations for a in attempts),
+        evaluations=sum(a.evaluations for a in attempts), elapsed=sum(a.elapsed for a in attempts),
+        timings={stage: sum(a.timings[stage] for a in attempts) for stage in attempts[-1].timings})
 
 
 def _check_views(views) -> tuple[XRayView, XRayView]:

@@ -8,10 +8,11 @@ answer is known and the contour has no edge-detection error.
 import numpy as np
 import pytest
 
+from femtrack_core.contours import render_mask
 from femtrack_core.cost import ContourObservation, match_view, silhouette_cost
 from femtrack_core.ga import GAConfig, minimise_ga
 from femtrack_core.silhouette import MeshTopology
-from femtrack_core.simulate import pose_error, simulate_sequence
+from femtrack_core.simulate import pose_error, rig_view, simulate_sequence
 from femtrack_core.ssm import default_model
 from femtrack_core.tracker import FemurTracker, TrackerConfig, posed_population
 
@@ -133,3 +134,57 @@ def test_landmark_initialisation_is_close(model, sequence):
     # 2 px click noise: a few degrees and millimetres, inside the GA's +-10 deg / +-10 mm.
     assert np.abs(rotation).max() < 5.0 and np.abs(translation).max() < 5.0
     assert initial.ray_gaps.shape == (7,) and np.all(initial.residuals < 5.0)
+
+
+def test_default_mode_recovers_from_a_jump_beyond_the_band(model, sequence):
+    """A 40 mm jump puts the bone outside the edge band: the frame is re-searched and recovered."""
+    tracker = known_shape_tracker(model, sequence, "default", np.zeros(7))
+    tracker.track_images(sequence.frames[0].views, sequence.frames[0].images)
+    frame = sequence.frames[1]
+    jumped = frame.true_pose.perturbed(np.array([0, 0, 0, 0, 0, 40.0, 0]))
+    images = tuple(render_mask(jumped.apply(sequence.true_vertices), model.faces, view) for view in frame.views)
+    result = tracker.track_images(frame.views, images)
+    rotation, translation = pose_error(result.pose, jumped)
+    assert not result.lost, result.lost_reason
+    # Canny edges of a 512^2 image with 0.6 mm pixels: within 0.5 deg and 0.5 mm.
+    assert np.abs(rotation).max() < 0.5 and np.abs(translation).max() < 0.5
+
+
+def test_a_frame_without_the_bone_is_lost_and_the_last_good_pose_kept(model, sequence):
+    tracker = known_shape_tracker(model, sequence, "default", np.zeros(7))
+    tracker.track_images(sequence.frames[0].views, sequence.frames[0].images)
+    good = tracker.pose
+    frame = sequence.frames[1]
+    empty = tuple(np.zeros_like(image) for image in frame.images)
+    result = tracker.track_images(frame.views, empty)
+    assert result.lost and "contour pixels" in result.lost_reason
+    assert tracker.pose is good  # the next frame starts from the last good pose, not a drifted one
+    result = tracker.track_images(frame.views, frame.images)
+    assert not result.lost
+    assert np.abs(np.concatenate(pose_error(result.pose, frame.true_pose))).max() < 0.5
+
+
+def test_a_bone_leaving_the_field_of_view_is_reported(model):
+    # The rig looks 60 mm above the knee: about a fifth of the distal femur is in the images.
+    views = tuple(rig_view(angle, image_size=(256, 256), pixel_spacing_mm=0.6, centre=(0.0, 0.0, 60.0))
+                  for angle in (0.0, 90.0))
+    scene = simulate_sequence(model, n_frames=1, views=views, seed=2)
+    frame = scene.frames[0]
+    tracker = FemurTracker(model, TrackerConfig(seed=3), shape_weights=scene.true_weights)
+    tracker.initialise_from_pose(frame.true_pose)
+    result = tracker.track(frame.views, frame.contours)
+    assert result.lost and "leaves the image" in result.lost_reason
+
+
+def test_default_mode_publishes_a_consistent_covariance(model, sequence):
+    tracker = known_shape_tracker(model, sequence, "default", np.zeros(7))
+    frame = sequence.frames[0]
+    result = tracker.track(frame.views, frame.contours)
+    covariance = result.covariance
+    np.testing.assert_allclose(covariance, covariance.T, atol=1e-15)
+    assert np.all(np.linalg.eigvalsh(covariance) > 0)
+    sd = np.sqrt(np.diag(covariance))
+    # Silhouette-only contours: tiny but non-zero spread (mm, rad).
+    assert np.all(sd[:3] < 0.2) and np.all(np.degrees(sd[3:]) < 0.2)
+    paper = known_shape_tracker(model, sequence, "paper", np.zeros(7)).track(frame.views, frame.contours)
+    assert not np.any(paper.covariance)  # not estimated by the GA
