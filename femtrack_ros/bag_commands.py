@@ -50,7 +50,7 @@ from femtrack_ros.bag import (
 
 DISCOVERY_PERIOD_S = 0.1  # rosbag2's default topic polling interval
 DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock default
-DEFAULT_DISCOVERY_DELAY_S = 0.5  # without --wait-for-subscribers: time for subscribers to match
+DEFAULT_DISCOVERY_DELAY_S = 2.0  # without --wait-for-subscribers: time for subscribers to match (loaded machines)
 STOP_CHECK_PERIOD_S = 0.1  # how soon the recorder notices SIGINT / SIGTERM
 # At the end of play, before the publishers go: time for the last messages to leave.
 # (Waiting for acknowledgements is surer but slow: Fast DDS subscribers acknowledge on

@@ -215,6 +215,32 @@ def pose_to_msg(pose: SimilarityTransform) -> Pose:
                                                                               w=float(w)))
 
 
+def covariance_to_msg(covariance) -> list:
+    """Pose covariance (6, 6) in mm and rad to the 36 floats of ``PoseWithCovariance`` (m and rad).
+
+    Parameters
+    ----------
+    covariance : (6, 6) float
+        Order tx, ty, tz (mm), rx, ry, rz (rad, rotations about the parent
+        frame's axes), as :class:`femtrack_core.tracker.FrameResult` gives it.
+
+    Returns
+    -------
+    list of 36 float
+        Row-major, translation block in m^2, cross terms in m rad.
+
+    Raises
+    ------
+    ConversionError
+        If ``covariance`` is not a finite (6, 6) array.
+    """
+    covariance = np.asarray(covariance, dtype=float)
+    if covariance.shape != (6, 6) or not np.all(np.isfinite(covariance)):
+        raise ConversionError(f"covariance: expected a finite (6, 6) array, got shape {covariance.shape}")
+    units = np.array([1.0 / MM_PER_M] * 3 + [1.0] * 3)
+    return (covariance * np.outer(units, units)).ravel().tolist()
+
+
 def msg_to_pose(message: Pose, scale: float = 1.0) -> SimilarityTransform:
     """``geometry_msgs/Pose`` (m) plus a scale to a :class:`SimilarityTransform` (mm)."""
     quaternion = [message.orientation.x, message.orientation.y, message.orientation.z, message.orientation.w]

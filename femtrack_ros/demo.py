@@ -114,7 +114,8 @@ def run_live(bag_path, *, mode: str, model_path, timeout_s: float) -> list:
               f"({expected} frames, {mode} mode)", flush=True)
         processes.append(subprocess.Popen(
             [sys.executable, "-m", "femtrack_ros.bag_commands", "play", str(bag_path),
-             "--wait-for-all-acked", "5000"], env=environment))
+             "--topics", topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS,
+             "--wait-for-subscribers", "1", "--wait-timeout", "30", "--wait-for-all-acked", "5000"], env=environment))
         deadline = time.monotonic() + timeout_s
         while len(states) < expected and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)

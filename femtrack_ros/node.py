@@ -27,7 +27,7 @@ from pathlib import Path
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import Node as LifecycleNode
@@ -192,6 +192,8 @@ class FemtrackNode(LifecycleNode):
         output = topics.OUTPUT_QOS
         self._outputs = {
             "pose": self.create_lifecycle_publisher(PoseStamped, topics.POSE, output),
+            "pose_with_covariance": self.create_lifecycle_publisher(PoseWithCovarianceStamped,
+                                                                    topics.POSE_WITH_COVARIANCE, output),
             "state": self.create_lifecycle_publisher(TrackerState, topics.STATE, output),
             "silhouettes": (self.create_lifecycle_publisher(Silhouette, topics.SILHOUETTE_A, output),
                             self.create_lifecycle_publisher(Silhouette, topics.SILHOUETTE_B, output)),
@@ -216,6 +218,8 @@ class FemtrackNode(LifecycleNode):
             self.create_subscription(calibration_type, topics.CALIBRATION_B,
                                      lambda m: self._on_calibration(1, m), calibration_qos),
             self.create_subscription(Landmarks, topics.LANDMARKS, self._on_landmarks, topics.RELIABLE_INPUT_QOS),
+            self.create_subscription(PoseWithCovarianceStamped, topics.INITIAL_POSE, self._on_initial_pose,
+                                     topics.RELIABLE_INPUT_QOS),
         ]
         self._reset_service = self.create_service(Trigger, topics.RESET_SERVICE, self._on_reset)
         self._diagnostics_timer = self.create_timer(1.0, self._publish_diagnostics)
@@ -265,10 +269,14 @@ class FemtrackNode(LifecycleNode):
         if self._active:
             self._work.put(("landmarks", message))
 
+    def _on_initial_pose(self, message: PoseWithCovarianceStamped) -> None:
+        if self._active:
+            self._work.put(("initial_pose", message))
+
     def _on_reset(self, request, response):
         self._work.put(("reset",))
         response.success = True
-        response.message = "re-initialising from the next landmarks"
+        response.message = "re-initialising from the next landmarks or initial pose"
         return response
 
     def _report_input_error(self, text: str) -> None:
@@ -291,9 +299,11 @@ class FemtrackNode(LifecycleNode):
         kind = item[0]
         if kind == "landmarks":
             self._processor.set_landmarks(item[1])
+        elif kind == "initial_pose":
+            self._processor.set_initial_pose(item[1])
         elif kind == "reset":
             self._processor.reset()
-            self.get_logger().info("reset: waiting for landmarks")
+            self.get_logger().info("reset: waiting for landmarks or an initial pose")
         elif kind == "refused":
             self._publish(self._processor.refused(
                 item[1], f"frame not processed: {self._config.max_pending_frames} frames already waiting"))
@@ -306,6 +316,8 @@ class FemtrackNode(LifecycleNode):
     def _publish(self, outputs: FrameOutputs) -> None:
         if outputs.pose is not None:
             self._outputs["pose"].publish(outputs.pose)
+        if outputs.pose_with_covariance is not None:
+            self._outputs["pose_with_covariance"].publish(outputs.pose_with_covariance)
         for publisher, message in zip(self._outputs["silhouettes"], outputs.silhouettes):
             publisher.publish(message)
         for publisher, message in zip(self._outputs["overlays"], outputs.overlays):
@@ -334,6 +346,7 @@ class FemtrackNode(LifecycleNode):
             "stamps out of order": sync.out_of_order, "frames waiting": self._work.qsize(),
             "ok": counters.ok, "initialising": counters.initialising, "lost": counters.lost,
             "bad input": counters.bad_input, "waiting for landmarks": counters.waiting,
+            "last lost reason": counters.last_lost_reason or "none",
             "input errors": self._input_errors,
             "latency median (s)": f"{sorted(latencies)[len(latencies) // 2]:.4f}" if latencies else "n/a",
         }

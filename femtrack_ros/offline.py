@@ -25,6 +25,7 @@ _IMAGES = {topics.IMAGE_A: 0, topics.IMAGE_B: 1}
 _CALIBRATIONS = {topics.CALIBRATION_A: 0, topics.CALIBRATION_B: 1}
 _OUTPUTS = {
     "pose": (topics.POSE, "geometry_msgs/msg/PoseStamped"),
+    "pose_with_covariance": (topics.POSE_WITH_COVARIANCE, "geometry_msgs/msg/PoseWithCovarianceStamped"),
     "state": (topics.STATE, "femtrack/msg/TrackerState"),
     "silhouette_a": (topics.SILHOUETTE_A, "femtrack/msg/Silhouette"),
     "silhouette_b": (topics.SILHOUETTE_B, "femtrack/msg/Silhouette"),
@@ -55,7 +56,8 @@ def track_bag(input_path, output_path, config: NodeConfig, *, progress=None) -> 
     calibration_type = ("femtrack/msg/XRayCalibration" if config.calibration_type == "xray"
                         else "sensor_msgs/msg/CameraInfo")
     expected = {**dict.fromkeys(_IMAGES, "sensor_msgs/msg/Image"), **dict.fromkeys(_CALIBRATIONS, calibration_type),
-                topics.LANDMARKS: "femtrack/msg/Landmarks"}
+                topics.LANDMARKS: "femtrack/msg/Landmarks",
+                topics.INITIAL_POSE: "geometry_msgs/msg/PoseWithCovarianceStamped"}
     for name, type_name in expected.items():
         if name in available and available[name].type_name != type_name:
             raise BagError(f"{input_path}: topic {name} has type {available[name].type_name}, expected {type_name}")
@@ -64,7 +66,7 @@ def track_bag(input_path, output_path, config: NodeConfig, *, progress=None) -> 
                                publish_overlays=config.publish_overlays)
     inputs = InputAssembler(int(round(config.sync_slop * 1e9)), config.sync_queue_size,
                             config.camera_info_pixel_spacing)
-    inputs_topics = {*_IMAGES, *_CALIBRATIONS, topics.LANDMARKS}
+    inputs_topics = {*_IMAGES, *_CALIBRATIONS, topics.LANDMARKS, topics.INITIAL_POSE}
     bag = BagWriter(output_path)
     try:
         _track_into(reader, available, inputs_topics, inputs, processor, bag, progress)
@@ -98,6 +100,8 @@ def _track_into(reader, available, inputs_topics, inputs, processor, bag, progre
                 print(f"femtrack track: {message.topic}: {error}", file=sys.stderr)
         elif message.topic == topics.LANDMARKS:
             processor.set_landmarks(decoded)
+        elif message.topic == topics.INITIAL_POSE:
+            processor.set_initial_pose(decoded)
         else:
             for frame in inputs.add_image(_IMAGES[message.topic], decoded, time.monotonic()):
                 _write(bag, processor.process(frame), frame.stamp_ns)
@@ -108,6 +112,8 @@ def _track_into(reader, available, inputs_topics, inputs, processor, bag, progre
 def _write(bag: BagWriter, outputs: FrameOutputs, stamp_ns: int) -> None:
     if outputs.pose is not None:
         bag.write(topics.POSE, outputs.pose, stamp_ns)
+    if outputs.pose_with_covariance is not None:
+        bag.write(topics.POSE_WITH_COVARIANCE, outputs.pose_with_covariance, stamp_ns)
     for topic, message in zip((topics.SILHOUETTE_A, topics.SILHOUETTE_B), outputs.silhouettes):
         bag.write(topic, message, stamp_ns)
     for topic, message in zip((topics.OVERLAY_A, topics.OVERLAY_B), outputs.overlays):

@@ -15,16 +15,17 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from geometry_msgs.msg import PoseStamped
+from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from femtrack.msg import Landmarks, TrackerState, XRayCalibration
 from femtrack_core.ssm import ShapeModel
-from femtrack_core.tracker import FemurTracker, TrackerConfig
+from femtrack_core.tracker import FemurTracker, FrameResult, TrackerConfig
 from femtrack_ros.conversions import (MM_PER_M, ConversionError, array_to_image, calibration_to_view,
-                                      camera_info_to_view, image_to_array, landmarks_to_arrays, mesh_to_marker,
-                                      ns_to_stamp, overlay_image, pose_to_msg, silhouette_to_msg, stamp_to_ns)
+                                      camera_info_to_view, covariance_to_msg, image_to_array, landmarks_to_arrays,
+                                      mesh_to_marker, msg_to_pose, ns_to_stamp, overlay_image, pose_to_msg,
+                                      silhouette_to_msg, stamp_to_ns)
 from femtrack_ros.sync import CalibrationBuffer, PairSynchroniser
 
 VIEW_NAMES = ("view_a", "view_b")
@@ -86,6 +87,7 @@ class FrameOutputs:
 
     state: TrackerState
     pose: PoseStamped | None = None
+    pose_with_covariance: PoseWithCovarianceStamped | None = None
     silhouettes: tuple = ()
     overlays: tuple = ()
     mesh: object | None = None
@@ -101,6 +103,7 @@ class ProcessorCounters:
     lost: int = 0
     bad_input: int = 0
     waiting: int = 0
+    last_lost_reason: str = ""
     latencies: list = field(default_factory=list)
 
 
@@ -123,10 +126,13 @@ class FrameProcessor:
         self._tracker = FemurTracker(model, config)
         self._world_frame = world_frame
         self._publish_overlays = publish_overlays
-        self._landmarks: Landmarks | None = None
-        self._landmarks_used_ns: int | None = None
+        # The latest landmarks or initial pose, and the stamp of the last one used.
+        self._initialisation: Landmarks | PoseWithCovarianceStamped | None = None
+        self._initialisation_used_ns: int | None = None
         self._frame_index = 0
         self.counters = ProcessorCounters()
+        #: The tracker's result of the last processed frame (None if it was not tracked).
+        self.last_result: FrameResult | None = None
 
     @property
     def tracker(self) -> FemurTracker:
@@ -134,12 +140,20 @@ class FrameProcessor:
 
     def set_landmarks(self, message: Landmarks) -> None:
         """Store landmark clicks; a newer set re-initialises at the next frame at or after its stamp."""
-        self._landmarks = message
+        self._initialisation = message
+
+    def set_initial_pose(self, message: PoseWithCovarianceStamped) -> None:
+        """Store a known pose (e.g. the last good pose before a restart); it re-initialises like landmarks.
+
+        The message carries no scale: the model starts at scale 1 (the
+        frame-0 fit then adjusts an SSM's scale as after landmarks).
+        """
+        self._initialisation = message
 
     def reset(self) -> None:
-        """Forget the pose and the fitted shape: re-initialise from the next landmarks."""
+        """Forget the pose, the fitted shape and the stored clicks: re-initialise from new landmarks or a pose."""
         self._tracker.reset()
-        self._landmarks_used_ns = None
+        self._initialisation = None
 
     def process(self, frame: PairedFrame) -> FrameOutputs:
         """Track one paired frame (calibrations ``None`` where none was received)."""
@@ -147,6 +161,7 @@ class FrameProcessor:
         index = self._frame_index
         self._frame_index += 1
         self.counters.frames += 1
+        self.last_result = None
         header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=self._world_frame)
         try:
             arrays = self._check_inputs(images, views)
@@ -155,23 +170,28 @@ class FrameProcessor:
                 self.counters.waiting += 1
                 return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS,
                                                 "waiting for landmarks on the landmarks topic", received))
-            result = self._tracker.track_images(views, arrays)
+            result = self.last_result = self._tracker.track_images(views, arrays)
         except (ConversionError, ValueError) as error:
             self.counters.bad_input += 1
             return FrameOutputs(self._state(header, index, TrackerState.STATUS_BAD_INPUT, str(error), received))
         if result.lost:
-            status, text = TrackerState.STATUS_LOST, ("silhouette and contour disagree after a global search "
-                                                      f"(mean distance {result.mean_distance:.2f} mm): track lost")
+            status, text = TrackerState.STATUS_LOST, f"track lost: {result.lost_reason}"
             self.counters.lost += 1
+            self.counters.last_lost_reason = result.lost_reason
         elif initialising:
-            status, text = TrackerState.STATUS_INITIALISING, "initialised from landmarks"
+            source = "a pose" if isinstance(self._initialisation, PoseWithCovarianceStamped) else "landmarks"
+            status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}"
             self.counters.initialising += 1
         else:
             status, text = TrackerState.STATUS_OK, ""
             self.counters.ok += 1
         outputs = FrameOutputs(self._state(header, index, status, text, received, result))
         if status != TrackerState.STATUS_LOST:
-            outputs.pose = PoseStamped(header=header, pose=pose_to_msg(result.pose))
+            outputs.pose = PoseStamped(header=header, pose=outputs.state.pose)
+            if outputs.state.covariance[0] >= 0.0:
+                outputs.pose_with_covariance = PoseWithCovarianceStamped(header=header)
+                outputs.pose_with_covariance.pose.pose = outputs.state.pose
+                outputs.pose_with_covariance.pose.covariance = outputs.state.covariance
         outputs.silhouettes, outputs.overlays = self._displays(header, result, arrays)
         if initialising:
             outputs.mesh = mesh_to_marker(result.pose.apply(self._tracker.vertices), self._model.faces, header)
@@ -196,17 +216,20 @@ class FrameProcessor:
         return tuple(arrays)
 
     def _maybe_initialise(self, stamp_ns: int, views, arrays) -> bool:
-        """Initialise from the stored landmarks if they are new and due; True if it did."""
-        landmarks = self._landmarks
-        if landmarks is None:
+        """Initialise from the stored landmarks or pose if they are new and due; True if it did."""
+        message = self._initialisation
+        if message is None:
             return False
-        landmark_stamp = stamp_to_ns(landmarks.header.stamp)
-        if landmark_stamp > stamp_ns or (self._landmarks_used_ns is not None
-                                         and landmark_stamp <= self._landmarks_used_ns):
+        stamp = stamp_to_ns(message.header.stamp)
+        if stamp > stamp_ns or (self._initialisation_used_ns is not None and stamp <= self._initialisation_used_ns):
             return False
-        # Mark the clicks as used before they are checked or the tracker can fail
-        # on them, so that a bad set is reported once and not on every frame.
-        self._landmarks_used_ns = landmark_stamp
+        # Mark the input as used before it is checked or the tracker can fail
+        # on it, so that a bad one is reported once and not on every frame.
+        self._initialisation_used_ns = stamp
+        if isinstance(message, PoseWithCovarianceStamped):
+            self._tracker.initialise_from_pose(msg_to_pose(message.pose.pose))
+            return True
+        landmarks = message
         pixels_a, pixels_b = landmarks_to_arrays(landmarks, self._model.landmark_names)
         for name, pixels, view in zip(VIEW_NAMES, (pixels_a, pixels_b), views):
             inside = view.contains(pixels)
@@ -231,6 +254,8 @@ class FrameProcessor:
         state.covariance[0] = -1.0  # covariance not estimated (sensor_msgs convention)
         if result is not None:
             state.pose = pose_to_msg(result.pose)
+            if np.any(result.covariance):
+                state.covariance = covariance_to_msg(result.covariance)
             state.scale = float(result.pose.scale)
             state.shape_weights = result.shape_weights.astype(float).tolist()
             state.cost = float(result.mean_distance / MM_PER_M) if np.isfinite(result.mean_distance) else -1.0

@@ -15,9 +15,11 @@ IMAGE_B = "/femtrack/view_b/image"
 CALIBRATION_A = "/femtrack/view_a/calibration"
 CALIBRATION_B = "/femtrack/view_b/calibration"
 LANDMARKS = "/femtrack/landmarks"
+INITIAL_POSE = "/femtrack/initial_pose"
 
 # Outputs
 POSE = "/femtrack/pose"
+POSE_WITH_COVARIANCE = "/femtrack/pose_with_covariance"
 STATE = "/femtrack/state"
 SILHOUETTE_A = "/femtrack/silhouette/view_a"
 SILHOUETTE_B = "/femtrack/silhouette/view_b"

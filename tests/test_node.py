@@ -29,6 +29,7 @@ from femtrack_ros.offline import config_from_overrides, track_bag
 from femtrack_ros.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
 
 N_FRAMES = 3
+INPUT_TOPICS = (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS)
 
 
 @pytest.fixture(scope="module")
@@ -118,12 +119,15 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
         assert spin_until(executor, lambda: diagnostics, 60.0), "the node did not become active"
         # Types and QoS as documented.
         for topic, type_name in ((topics.STATE, "femtrack/msg/TrackerState"),
-                                 (topics.POSE, "geometry_msgs/msg/PoseStamped")):
+                                 (topics.POSE, "geometry_msgs/msg/PoseStamped"),
+                                 (topics.POSE_WITH_COVARIANCE, "geometry_msgs/msg/PoseWithCovarianceStamped")):
             infos = listener.get_publishers_info_by_topic(topic)
             assert [info.topic_type for info in infos] == [type_name]
             assert infos[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
+        # The node's inputs only (nobody listens to the ground truth), once the node subscribes to them.
         processes.append(subprocess.Popen([sys.executable, "-m", "femtrack_ros.bag_commands", "play",
-                                           str(input_bag), "--wait-for-all-acked", "5000"], env=environment))
+                                           str(input_bag), "--topics", *INPUT_TOPICS, "--wait-for-subscribers", "1",
+                                           "--wait-timeout", "30", "--wait-for-all-acked", "5000"], env=environment))
         # Frame 0 runs the GA and the shape fit: generous on a loaded machine.
         assert spin_until(executor, lambda: len(states) >= N_FRAMES, 600.0), f"got {len(states)} states"
         spin_until(executor, lambda: False, 0.5)  # nothing more arrives: count in = count out
