@@ -1,0 +1,257 @@
+"""Speed benchmark (issue 5): per-stage timings, frames/s and accuracy of both modes.
+
+``python -m femtrack_ros.speed_benchmark [--patients S05 S13 S21] [--setups L0-L10 L0-F]
+[--shapes CT SSM] [--modes default paper]`` (``make benchmark-speed``).
+
+Each sequence of the validation protocol (:mod:`femtrack_core.protocol`,
+flexion variant: a static rig and a moving knee, as a live session sees it;
+1024 x 1024 DRRs) is fed frame by frame through the node's own path, without
+DDS: ``sensor_msgs/Image`` messages in -> :class:`~femtrack_ros.processing.InputAssembler`
+-> :class:`~femtrack_ros.processing.FrameProcessor` (image conversion,
+contours, tracking, output messages) -> every output message serialised as
+``publish`` would (CDR). The end-to-end time of a frame runs from its two
+images being handed over to the last output serialised. Stages:
+
+* ``contours``: edge extraction in both images;
+* ``matching``: model silhouettes and their matching to the contours (every
+  cost or residual evaluation);
+* ``optimiser``: the rest of the tracker (GA operators, Gauss--Newton
+  solves, shape fit);
+* ``messages``: image conversion in and output messages built;
+* ``publish``: serialisation of the outputs.
+
+Frame 0 (landmarks, global search, shape fit) is an initialisation reported
+on its own; the frame rates are over frames 1..T-1. Accuracy is the pose
+error in the true anatomical frame (as the validation benchmark), both
+modes on the same frames. Peak memory is the process's maximum resident set.
+Writes ``docs/benchmark/SPEED.md`` and ``speed.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import resource
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from rclpy.serialization import serialize_message
+from std_msgs.msg import Header
+
+from femtrack_core.anatomy import model_anatomical_frame
+from femtrack_core.benchmark import DEFAULT_OUTPUT, DEFAULT_WORK, SHAPES, benchmark_ssm
+from femtrack_core.evaluation import AXES, UNITS, anatomical_error
+from femtrack_core.protocol import DEFAULT_PATIENTS, SETUPS, ProtocolConfig, load_patient, record
+from femtrack_core.shared_data import lower_limb_dir
+from femtrack_core.tracker import MODES, TrackerConfig
+from femtrack_ros.conversions import (IMAGE_ENCODINGS, array_to_image, arrays_to_landmarks, ns_to_stamp,
+                                      view_to_calibration)
+from femtrack_ros.processing import FrameProcessor, InputAssembler
+
+STAGES = ("contours", "matching", "optimiser", "messages", "publish")
+#: The issue's targets: default median and p95 end-to-end ms per frame; paper frames/s.
+TARGETS = {"default_median_ms": 33.0, "default_p95_ms": 50.0, "paper_fps": 1.0, "memory_mib": 1024.0}
+_ENCODING = {dtype: name for name, dtype in IMAGE_ENCODINGS.items()}
+
+
+def run_sequence(sequence, model, mode: str, *, publish_overlays: bool, seed: int = 0) -> dict:
+    """Feed one sequence through the node's processing path; timings and errors per frame.
+
+    Parameters
+    ----------
+    sequence : femtrack_core.protocol.Sequence
+    model : ShapeModel
+        The tracked model (the patient's CT shape or the SSM).
+    mode : {"default", "paper"}
+    publish_overlays : bool
+        Build the overlay images too (the node's ``publish_overlays``).
+    seed : int
+
+    Returns
+    -------
+    run : dict
+        ``end_to_end_s`` (T,), ``stages`` {stage: (T,) s}, ``errors`` (T, 6)
+        (deg, deg, deg, mm, mm, mm), ``lost`` (T,), ``predicted_sd`` (T, 6)
+        (mm, mm, mm, deg, deg, deg; 0 where not estimated).
+    """
+    processor = FrameProcessor(model, TrackerConfig(mode=mode, seed=seed), publish_overlays=publish_overlays)
+    assembler = InputAssembler(slop_ns=1_000_000, queue_size=4)
+    first = sequence.frames[0]
+    stamp0 = 1_000_000_000
+    for index, view in enumerate(first.views):
+        assembler.add_calibration(index, view_to_calibration(view, Header(stamp=ns_to_stamp(0), frame_id="world")))
+    processor.set_landmarks(arrays_to_landmarks(model.landmark_names, *sequence.clicks,
+                                                Header(stamp=ns_to_stamp(stamp0), frame_id="world")))
+    patient = sequence.patient
+    run = {"end_to_end_s": [], "stages": {stage: [] for stage in STAGES}, "errors": [], "lost": [],
+           "predicted_sd": []}
+    for frame in sequence.frames:
+        header = Header(stamp=ns_to_stamp(stamp0 + int(round(frame.stamp * 1e9))), frame_id="view")
+        messages = [array_to_image(image, _ENCODING[np.dtype(image.dtype)], header) for image in frame.images]
+        # Step 1: two images in (as the subscriptions hand them over).
+        started = time.perf_counter()
+        paired = assembler.add_image(0, messages[0], time.monotonic())
+        paired += assembler.add_image(1, messages[1], time.monotonic())
+        if len(paired) != 1:
+            raise RuntimeError(f"frame {frame.index}: expected one paired frame, got {len(paired)}")
+        # Step 2: the node's processing (conversion, contours, tracking, output messages).
+        outputs = processor.process(paired[0])
+        processed = time.perf_counter()
+        # Step 3: what publish() costs on top: CDR serialisation of every output.
+        for message in (outputs.state, outputs.pose, outputs.pose_with_covariance, *outputs.silhouettes,
+                        *outputs.overlays, outputs.mesh):
+            if message is not None:
+                serialize_message(message)
+        finished = time.perf_counter()
+        result = processor.last_result
+        if result is None:
+            raise RuntimeError(f"frame {frame.index}: not tracked: {outputs.state.message}")
+        timings = result.timings
+        run["end_to_end_s"].append(finished - started)
+        run["stages"]["contours"].append(timings["contours"])
+        run["stages"]["matching"].append(timings["matching"])
+        run["stages"]["optimiser"].append(timings["optimiser"])
+        run["stages"]["messages"].append(processed - started - timings["contours"] - result.elapsed)
+        run["stages"]["publish"].append(finished - processed)
+        frame_of = model_anatomical_frame(model, result.shape_weights)
+        run["errors"].append(anatomical_error(result.pose, frame_of, frame.true_pose,
+                                              patient.anatomical_frame).tolist())
+        run["lost"].append(result.lost)
+        sd = np.sqrt(np.clip(np.diag(result.covariance), 0.0, None))
+        run["predicted_sd"].append(np.concatenate([sd[:3], np.degrees(sd[3:])]).tolist())
+    return run
+
+
+def summarise(runs: list) -> dict:
+    """Frame-rate, stage and accuracy statistics per mode (frames 1..T-1 for timings)."""
+    summary = {}
+    for mode in sorted({run["mode"] for run in runs}):
+        mine = [run for run in runs if run["mode"] == mode]
+        totals = np.concatenate([run["end_to_end_s"][1:] for run in mine])
+        first = np.array([run["end_to_end_s"][0] for run in mine])
+        stages = {stage: float(np.median(np.concatenate([run["stages"][stage][1:] for run in mine])))
+                  for stage in STAGES}
+        errors = {}
+        for shape in SHAPES:
+            for setup in SETUPS:
+                cell = [run for run in mine if run["shape"] == shape and run["setup"] == setup]
+                if cell:
+                    errors[f"{shape}({setup})"] = np.median(
+                        np.abs(np.concatenate([run["errors"] for run in cell])), axis=0).tolist()
+        summary[mode] = {
+            "frames": int(totals.size), "median_ms": 1e3 * float(np.median(totals)),
+            "p95_ms": 1e3 * float(np.percentile(totals, 95)), "fps_median": float(1.0 / np.median(totals)),
+            "fps_mean": float(totals.size / totals.sum()), "frame0_median_s": float(np.median(first)),
+            "stages_median_ms": {stage: 1e3 * value for stage, value in stages.items()},
+            "lost_frames": int(sum(sum(run["lost"]) for run in mine)), "median_abs_error": errors}
+    return summary
+
+
+def write_report(runs: list, summary: dict, output_dir: Path, command: str, settings: dict) -> Path:
+    """``SPEED.md`` and ``speed.json`` in ``output_dir``."""
+    output_dir.mkdir(parents=True, exist_ok=True)
+    (output_dir / "speed.json").write_text(json.dumps({"settings": settings, "summary": summary, "runs": runs})
+                                           + "\n")
+    lines = ["# Speed benchmark (issue 5)", "", f"Command: `{command}`", "",
+             f"Machine: {settings['machine']}; {settings['cpus']} CPUs; Python {settings['python']}; "
+             f"load average before the run {settings['load_before']}, after {settings['load_after']}.", "",
+             "End-to-end time per biplane frame (two 1024 x 1024 images in -> pose and outputs serialised), "
+             "frames 1..T-1 of every sequence; frame 0 (landmarks, global search, shape fit) separately.", "",
+             "| mode | frames | median ms | p95 ms | frames/s (median) | frame 0 median s | lost frames |",
+             "|---|---|---|---|---|---|---|"]
+    for mode, row in summary.items():
+        lines.append(f"| {mode} | {row['frames']} | {row['median_ms']:.1f} | {row['p95_ms']:.1f} | "
+                     f"{row['fps_median']:.1f} | {row['frame0_median_s']:.2f} | {row['lost_frames']} |")
+    if {"default", "paper"} <= summary.keys():
+        lines += ["", f"Speed ratio paper / default (median frame): "
+                      f"{summary['paper']['median_ms'] / summary['default']['median_ms']:.0f}x."]
+    lines += ["", "Median time per stage (ms):", "", "| mode | " + " | ".join(STAGES) + " |",
+              "|---|" + "---|" * len(STAGES)]
+    for mode, row in summary.items():
+        lines.append(f"| {mode} | " + " | ".join(f"{row['stages_median_ms'][s]:.1f}" for s in STAGES) + " |")
+    lines += ["", f"Peak resident memory of the benchmark process: {settings['peak_rss_mib']:.0f} MiB "
+                  f"(target < {TARGETS['memory_mib']:.0f} MiB).", "",
+              "Accuracy on the same frames: median |error| per axis in the true anatomical frame "
+              "(" + ", ".join(f"{a} {u}" for a, u in zip(AXES, UNITS)) + "):", "",
+              "| set-up | " + " | ".join(f"{mode} {a}" for mode in summary for a in AXES) + " |",
+              "|---|" + "---|" * (len(AXES) * len(summary))]
+    cells = sorted({cell for row in summary.values() for cell in row["median_abs_error"]})
+    for cell in cells:
+        values = [f"{v:.2f}" for row in summary.values() for v in row["median_abs_error"].get(cell, [np.nan] * 6)]
+        lines.append(f"| {cell} | " + " | ".join(values) + " |")
+    default = summary.get("default")
+    if default is not None:
+        met = [f"median {default['median_ms']:.1f} ms <= {TARGETS['default_median_ms']:.0f}: "
+               f"{'met' if default['median_ms'] <= TARGETS['default_median_ms'] else 'MISSED'}",
+               f"p95 {default['p95_ms']:.1f} ms <= {TARGETS['default_p95_ms']:.0f}: "
+               f"{'met' if default['p95_ms'] <= TARGETS['default_p95_ms'] else 'MISSED'}"]
+        if "paper" in summary:
+            fps = summary["paper"]["fps_median"]
+            met.append(f"paper {fps:.2f} frames/s >= {TARGETS['paper_fps']:.0f}: "
+                       f"{'met' if fps >= TARGETS['paper_fps'] else 'MISSED'}")
+        lines += ["", "Targets: " + "; ".join(met) + "."]
+    predicted = np.array([sd for run in runs if run["mode"] == "default" for sd in run["predicted_sd"][1:]])
+    actual = np.array([e for run in runs if run["mode"] == "default" for e in run["errors"][1:]])
+    if len(predicted):
+        actual = np.concatenate([actual[:, 3:], actual[:, :3]], axis=1)  # to the covariance's order
+        lines += ["", "Per-frame uncertainty (default mode, translation mm then rotation deg, as published on "
+                      "`/femtrack/pose_with_covariance`): median predicted SD "
+                  + ", ".join(f"{v:.3f}" for v in np.median(predicted, axis=0))
+                  + "; RMS actual error " + ", ".join(f"{v:.3f}" for v in np.sqrt(np.mean(actual ** 2, axis=0)))
+                  + ". The covariance is the local optimiser's (Gauss--Newton Hessian, contour noise); "
+                    "systematic errors (edge localisation, the SSM's shape) are not in it."]
+    readme = output_dir / "SPEED.md"
+    readme.write_text("\n".join(lines) + "\n")
+    return readme
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m femtrack_ros.speed_benchmark",
+                                     description=__doc__.split("\n")[0])
+    parser.add_argument("--patients", nargs="+", default=list(DEFAULT_PATIENTS), metavar="SUBJECT")
+    parser.add_argument("--setups", nargs="+", default=list(SETUPS), choices=list(SETUPS))
+    parser.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=SHAPES)
+    parser.add_argument("--modes", nargs="+", default=["default", "paper"], choices=MODES)
+    parser.add_argument("--frames", type=int, default=11, help="time steps per sequence")
+    parser.add_argument("--overlays", action="store_true", help="build overlay images too (publish_overlays)")
+    parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT, help="report folder")
+    parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="SSM and image cache")
+    arguments = parser.parse_args(argv)
+    if lower_limb_dir() is None:
+        parser.error("the llp26 data (../shared/data/llp26-lower-limb) was not found")
+    import os
+
+    load_before = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    config = ProtocolConfig(n_frames=arguments.frames)
+    ssm = benchmark_ssm(arguments.patients, arguments.work)
+    runs = []
+    for patient_id in arguments.patients:
+        patient = load_patient(patient_id, ssm)
+        recording = record(patient, "flexion", config, cache_dir=arguments.work / "images")
+        for setup in arguments.setups:
+            sequence = recording.sequence(setup)
+            for shape in arguments.shapes:
+                model = patient.ct_model if shape == "CT" else ssm
+                for mode in arguments.modes:
+                    run = run_sequence(sequence, model, mode, publish_overlays=arguments.overlays)
+                    run.update(patient=patient_id, setup=setup, shape=shape, mode=mode)
+                    runs.append(run)
+                    times = np.array(run["end_to_end_s"][1:]) * 1e3
+                    print(f"{patient_id} {setup} {shape} {mode}: frame 0 {run['end_to_end_s'][0]:.2f} s, "
+                          f"then median {np.median(times):.1f} ms, max {times.max():.1f} ms", flush=True)
+    summary = summarise(runs)
+    settings = {"patients": arguments.patients, "frames": arguments.frames, "overlays": arguments.overlays,
+                "machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
+                "load_before": load_before, "load_after": " ".join(f"{v:.2f}" for v in os.getloadavg()),
+                "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+    command = "python -m femtrack_ros.speed_benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
+    readme = write_report(runs, summary, arguments.output, command.strip(), settings)
+    print(readme.read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
