@@ -20,7 +20,7 @@ export ROS_DOMAIN_ID
 # The demo uses a fixed domain so that a second terminal can watch it (see README).
 DEMO_DOMAIN_ID ?= 42
 
-.PHONY: venv test demo ssm benchmark jtml clean distclean
+.PHONY: venv test demo ssm benchmark benchmark-speed jtml clean distclean
 
 venv: $(STAMP)
 
@@ -43,10 +43,19 @@ ssm: $(STAMP)
 benchmark: $(STAMP)
 	$(PY) -m femtrack_core.benchmark $(BENCHMARK_ARGS)
 
-# The real JTML biplane example (../shared/data/jtml-biplane-tka): checks the
-# calibration and reference-pose conventions, writes overlays to docs/jtml/.
+# Speed (issue 5): per-stage timings, frames/s and accuracy of both modes on the
+# flexion variant; report in docs/benchmark/SPEED.md. E.g.
+# make benchmark-speed SPEED_ARGS="--patients S05 --modes default"
+benchmark-speed: $(STAMP)
+	$(PY) -m femtrack_ros.speed_benchmark $(SPEED_ARGS)
+
+# The real JTML biplane example (../shared/data/jtml-biplane-tka): tracks the
+# femoral implant through its 40 frames in both modes, checks JTML's pose
+# conventions against the images, writes docs/jtml/ (README.md with every
+# number, overlays, our poses); a few minutes. JTML_ARGS adds options, e.g.
+# make jtml JTML_ARGS="--frames 5 --modes default -o /tmp/jtml"
 jtml: $(STAMP)
-	$(PY) -m femtrack_core.jtml
+	$(PY) -m femtrack_core.jtml $(JTML_ARGS)
 
 # Build products and caches; the venv stays (distclean removes it too).
 clean:
