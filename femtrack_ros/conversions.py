@@ -277,10 +277,19 @@ def mesh_to_marker(vertices_mm, faces, header: Header, *, namespace: str = "femu
 
 def overlay_image(image, silhouette_pixels, contour_pixels) -> np.ndarray:
     """An (H, W, 3) uint8 picture: the X-ray in grey, contour green, silhouette red."""
-    image = np.asarray(image, dtype=float)
-    span = float(image.max() - image.min())
-    grey = ((image - image.min()) / span * 255.0 if span > 0 else np.zeros_like(image)).astype(np.uint8)
-    picture = np.repeat(grey[:, :, None], 3, axis=2)
+    image = np.asarray(image)
+    low, high = float(image.min()), float(image.max())
+    if image.dtype == np.uint8 and (low, high) == (0.0, 255.0):
+        grey = image  # already full range: no float pass over the image
+    else:
+        # float32 and in place: this runs on every frame at 30 Hz.
+        grey = image.astype(np.float32)
+        grey -= low
+        grey *= 255.0 / (high - low) if high > low else 0.0
+        grey = grey.astype(np.uint8)
+    picture = np.empty(grey.shape + (3,), dtype=np.uint8)
+    for channel in range(3):  # channel by channel: several times faster than a broadcast copy
+        picture[:, :, channel] = grey
     for pixels, colour in ((contour_pixels, (0, 255, 0)), (silhouette_pixels, (255, 0, 0))):
         points = np.round(np.asarray(pixels, dtype=float).reshape(-1, 2)).astype(int)
         inside = ((points[:, 0] >= 0) & (points[:, 0] < image.shape[1])

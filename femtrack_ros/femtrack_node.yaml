@@ -27,6 +27,10 @@ femtrack_node:
     edge_low_threshold: 0.02
     # Canny high hysteresis threshold (image scaled to [0, 1])
     edge_high_threshold: 0.05
+    # A frame is lost if the median silhouette-to-contour distance stays above this after the global search, mm
+    lost_residual_mm: 1.5
+    # A frame is lost if less than this fraction of the model's silhouette has an image edge within 8 px (lower it for implants, whose inner folds show no edge)
+    min_support: 0.4
     # Paired frames waiting for the tracker before new ones are refused (each refused frame still gets a LOST state)
     max_pending_frames: 100
     # Publish overlay images (X-ray, contour green, silhouette red)

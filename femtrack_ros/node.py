@@ -64,6 +64,8 @@ class NodeConfig:
     edge_sigma_px: float
     edge_low_threshold: float
     edge_high_threshold: float
+    lost_residual_mm: float
+    min_support: float
     max_pending_frames: int
     publish_overlays: bool
     world_frame: str
@@ -86,7 +88,8 @@ class NodeConfig:
     def tracker_config(self) -> TrackerConfig:
         return TrackerConfig(mode=self.mode, seed=self.seed, band_px=self.band_px,
                              edge_sigma_px=self.edge_sigma_px, edge_low_threshold=self.edge_low_threshold,
-                             edge_high_threshold=self.edge_high_threshold)
+                             edge_high_threshold=self.edge_high_threshold, lost_residual_mm=self.lost_residual_mm,
+                             min_support=self.min_support)
 
 
 def _floats(low, high, step=0.0):
@@ -115,6 +118,10 @@ PARAMETERS = {
     "edge_sigma_px": (2.0, "Canny smoothing, px", _floats(0.1, 20.0)),
     "edge_low_threshold": (0.02, "Canny low hysteresis threshold (image scaled to [0, 1])", _floats(0.0, 1.0)),
     "edge_high_threshold": (0.05, "Canny high hysteresis threshold (image scaled to [0, 1])", _floats(0.0, 1.0)),
+    "lost_residual_mm": (1.5, "A frame is lost if the median silhouette-to-contour distance stays above this "
+                         "after the global search, mm", _floats(0.01, 100.0)),
+    "min_support": (0.4, "A frame is lost if less than this fraction of the model's silhouette has an image "
+                    "edge within 8 px (lower it for implants, whose inner folds show no edge)", _floats(0.0, 1.0)),
     "max_pending_frames": (100, "Paired frames waiting for the tracker before new ones are refused "
                            "(each refused frame still gets a LOST state)", _ints(1, 100000)),
     "publish_overlays": (True, "Publish overlay images (X-ray, contour green, silhouette red)", {}),

@@ -1,9 +1,11 @@
 """Soak benchmark: image pairs at a fixed rate through the live node for a long time.
 
 ``python -m femtrack_ros.soak --minutes 10`` starts the node in a process of its
-own (``image_qos:=reliable``, overlays off), publishes a small simulated
-biplane sequence (the default SSM's silhouettes, 128 x 128 px) in a loop at
-``--rate`` Hz with increasing stamps, the rig's calibrations once and (unless
+own (``image_qos:=reliable``, overlays off), publishes a simulated biplane
+sequence (the default SSM's silhouettes, ``--frames`` frames 8 deg of flexion
+apart, ``--image-size`` px, 128 by default) forwards and backwards (so that
+the motion stays continuous for the tracker) at ``--rate`` Hz with
+increasing stamps, the rig's calibrations once and (unless
 ``--no-landmarks``) the landmark clicks once, and listens to
 ``/femtrack/state``. It prints, every ``--report-every`` seconds and at the
 end: frames in (pairs published) and out (states received), frames the node
@@ -78,6 +80,14 @@ class SoakResult:
                 f"latency node p50/p95/p99 {node[0] * 1e3:.1f}/{node[1] * 1e3:.1f}/{node[2] * 1e3:.1f} ms, "
                 f"end to end {total[0] * 1e3:.1f}/{total[1] * 1e3:.1f}/{total[2] * 1e3:.1f} ms; "
                 f"node RSS start {_mib(self.rss_start_kib)}, now {_mib(self.rss_end_kib)}")
+
+
+def _ping_pong(step: int, count: int) -> int:
+    """Frame of ``step`` when playing ``count`` frames forwards, backwards, forwards...: 0, 1, .., n-1, n-2, .., 1, 0, 1."""
+    if count == 1:
+        return 0
+    phase = step % (2 * count - 2)
+    return phase if phase < count else 2 * count - 2 - phase
 
 
 def _mib(kib) -> str:
@@ -180,7 +190,7 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         while time.monotonic() - start < duration_s:
             stamp = START_NS + frame * period_ns
             header_stamp = ns_to_stamp(stamp)
-            for publisher, name, array in zip(images, ("view_a", "view_b"), arrays[frame % len(arrays)]):
+            for publisher, name, array in zip(images, ("view_a", "view_b"), arrays[_ping_pong(frame, len(arrays))]):
                 publisher.publish(array_to_image(array, "mono8", Header(stamp=header_stamp, frame_id=name)))
             published_at[stamp] = time.monotonic()
             result.frames_in += 1
@@ -224,15 +234,18 @@ def main(argv=None) -> int:
     parser.add_argument("--rate", type=float, default=30.0, help="image pairs per second (default 30)")
     parser.add_argument("--no-landmarks", action="store_true",
                         help="publish no landmarks: the node pairs and reports WAITING_FOR_LANDMARKS (no tracking)")
+    parser.add_argument("--frames", type=int, default=4, help="frames of the simulated sequence (default 4)")
+    parser.add_argument("--image-size", type=int, default=128, metavar="PX", help="detector side (default 128)")
     parser.add_argument("--report-every", type=float, default=60.0, metavar="S", help="progress line period, s")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="extra node parameter (repeatable)")
     arguments = parser.parse_args(argv)
-    if arguments.minutes <= 0 or arguments.rate <= 0:
-        print("soak: --minutes and --rate must be > 0", file=sys.stderr)
+    if arguments.minutes <= 0 or arguments.rate <= 0 or arguments.frames < 1 or arguments.image_size < 16:
+        print("soak: --minutes and --rate must be > 0, --frames >= 1, --image-size >= 16", file=sys.stderr)
         return 2
     try:
         result = run_soak(arguments.minutes * 60.0, rate_hz=arguments.rate, landmarks=not arguments.no_landmarks,
+                          n_frames=arguments.frames, image_size=(arguments.image_size,) * 2,
                           report_every_s=arguments.report_every, node_parameters=arguments.param)
     except RuntimeError as error:
         print(f"soak: {error}", file=sys.stderr)

@@ -43,7 +43,7 @@ from std_msgs.msg import Header
 
 from femtrack_core.anatomy import model_anatomical_frame
 from femtrack_core.benchmark import DEFAULT_OUTPUT, DEFAULT_WORK, SHAPES, benchmark_ssm
-from femtrack_core.evaluation import AXES, UNITS, anatomical_error
+from femtrack_core.evaluation import AXES, UNITS, anatomical_error, precision
 from femtrack_core.protocol import DEFAULT_PATIENTS, SETUPS, ProtocolConfig, load_patient, record
 from femtrack_core.shared_data import lower_limb_dir
 from femtrack_core.tracker import MODES, TrackerConfig
@@ -193,16 +193,26 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
             met.append(f"paper {fps:.2f} frames/s >= {TARGETS['paper_fps']:.0f}: "
                        f"{'met' if fps >= TARGETS['paper_fps'] else 'MISSED'}")
         lines += ["", "Targets: " + "; ".join(met) + "."]
-    predicted = np.array([sd for run in runs if run["mode"] == "default" for sd in run["predicted_sd"][1:]])
-    actual = np.array([e for run in runs if run["mode"] == "default" for e in run["errors"][1:]])
-    if len(predicted):
-        actual = np.concatenate([actual[:, 3:], actual[:, :3]], axis=1)  # to the covariance's order
-        lines += ["", "Per-frame uncertainty (default mode, translation mm then rotation deg, as published on "
-                      "`/femtrack/pose_with_covariance`): median predicted SD "
-                  + ", ".join(f"{v:.3f}" for v in np.median(predicted, axis=0))
-                  + "; RMS actual error " + ", ".join(f"{v:.3f}" for v in np.sqrt(np.mean(actual ** 2, axis=0)))
-                  + ". The covariance is the local optimiser's (Gauss--Newton Hessian, contour noise); "
-                    "systematic errors (edge localisation, the SSM's shape) are not in it."]
+    default_runs = [run for run in runs if run["mode"] == "default"]
+    if default_runs:
+        predicted = np.array([sd for run in default_runs for sd in run["predicted_sd"][1:]])
+        errors = np.array([e for run in default_runs for e in run["errors"][1:]])
+        ids = np.concatenate([[i] * (len(run["errors"]) - 1) for i, run in enumerate(default_runs)])
+        # To the covariance's order (translation, then rotation).
+        errors = np.concatenate([errors[:, 3:], errors[:, :3]], axis=1)
+        spread = precision(errors, ids)
+        rms = np.sqrt(np.mean(errors ** 2, axis=0))
+        lines += ["", "Per-frame uncertainty (default mode; translation X, Y, Z mm, then rotation X, Y, Z deg, "
+                      "world axes; published on `/femtrack/pose_with_covariance`):", "",
+                  "| | tX | tY | tZ | rX | rY | rZ |", "|---|---|---|---|---|---|---|",
+                  "| median predicted SD | " + " | ".join(f"{v:.3f}" for v in np.median(predicted, axis=0)) + " |",
+                  "| actual frame-to-frame SD (precision: errors minus their sequence's mean) | "
+                  + " | ".join(f"{v:.3f}" for v in spread) + " |",
+                  "| actual RMS error (with the bias) | " + " | ".join(f"{v:.3f}" for v in rms) + " |", "",
+                  "The covariance is the local optimiser's (Gauss--Newton Hessian scaled by the residuals, "
+                  "contour noise only); the errors are in the anatomical frame, the SDs about the world axes "
+                  "(the axes differ, the magnitudes compare). Systematic errors (edge localisation, the SSM's "
+                  "shape) are not in it."]
     readme = output_dir / "SPEED.md"
     readme.write_text("\n".join(lines) + "\n")
     return readme
