@@ -16,14 +16,17 @@ Two modes share every step but the optimiser:
   contour edges; each frame a genetic algorithm (40 x 100, initial spread
   +-10 deg, +-10 mm, +-0.1 scale).
 * ``"default"``: faster and more accurate. Silhouette points sampled every
-  0.5 mm along the contour edges (the outline between vertices too); each
-  frame a robust Levenberg--Marquardt refinement of the same point-to-ray
-  distances, warm-started from the previous pose, with correspondences
-  re-matched ICP-style; the paper's GA runs only at t = 0 (the landmark pose
-  can be several mm and degrees off) and as a fallback when the mean residual
-  says the track is lost. A bone does not change size: the scale is fitted
-  with the shape at t = 0 and then fixed (a known shape keeps scale 1), so
-  frames are tracked with the 6 rigid degrees of freedom.
+  0.5 mm along the contour edges (the outline between vertices too); edges
+  kept only where their polarity agrees with the predicted outline; each
+  frame a robust Gauss--Newton refinement of the same point-to-ray distances
+  (their component normal to the silhouette, analytic Jacobian, one compiled
+  matching round per view), warm-started from the previous pose, with
+  correspondences re-matched ICP-style. The paper's GA runs only at t = 0
+  (the landmark pose can be several mm and degrees off) and, wider, when a
+  frame is lost (:attr:`FrameResult.lost_reason`). A bone does not change
+  size: the scale is fitted with the shape at t = 0 and then fixed (a known
+  shape keeps scale 1), so frames are tracked with the 6 rigid degrees of
+  freedom. Each pose comes with a covariance (:class:`Refinement`).
 """
 
 from __future__ import annotations
@@ -439,7 +442,8 @@ class FemurTracker:
         In default mode a frame lost within the band around the predicted
         silhouette (the bone moved further than ``band_px``, or a wrong
         local minimum) is tried once more with the edges of the wider
-        ``recovery_band_px`` band and the wider global search.
+        ``recovery_band_px`` band and the wider global search; if that is
+        lost too, the first attempt's result is returned (flagged lost).
         """
         started = time.perf_counter()
         contours = self.extract_contours(views, images, masks)
@@ -455,7 +459,12 @@ class FemurTracker:
             contours = self.extract_contours(views, images, masks)
             self._pose = last_good
             extracted += time.perf_counter() - started - retry.elapsed
-            result = _combined(result, retry, self._solve(views, contours))
+            confirmed = _combined(result, retry, self._solve(views, contours))
+            # Still lost: keep the first attempt (near the prediction), flagged
+            # lost, rather than a far pose the wider search settled on.
+            result = confirmed if not confirmed.lost else dataclasses.replace(
+                result, **{name: getattr(confirmed, name) for name in ("generations", "evaluations", "elapsed",
+                                                                      "timings")})
         self._commit(result)
         return dataclasses.replace(result, timings={**result.timings, "contours": extracted})
 

@@ -33,8 +33,8 @@ femtrack_node:
     min_support: 0.4
     # Paired frames waiting for the tracker before new ones are refused (each refused frame still gets a LOST state)
     max_pending_frames: 100
-    # Publish overlay images (X-ray, contour green, silhouette red)
-    publish_overlays: true
+    # Publish overlay images (X-ray, contour green, silhouette red): for inspection; about 8 ms and 6 MB per 1024^2 frame
+    publish_overlays: false
     # frame_id of poses, the mesh and the calibrations' geometry
     world_frame: "world"
     # Configure and activate at start-up (otherwise wait for lifecycle transitions)

@@ -124,7 +124,8 @@ PARAMETERS = {
                     "edge within 8 px (lower it for implants, whose inner folds show no edge)", _floats(0.0, 1.0)),
     "max_pending_frames": (100, "Paired frames waiting for the tracker before new ones are refused "
                            "(each refused frame still gets a LOST state)", _ints(1, 100000)),
-    "publish_overlays": (True, "Publish overlay images (X-ray, contour green, silhouette red)", {}),
+    "publish_overlays": (False, "Publish overlay images (X-ray, contour green, silhouette red): for inspection; "
+                         "about 8 ms and 6 MB per 1024^2 frame", {}),
     "world_frame": ("world", "frame_id of poses, the mesh and the calibrations' geometry", {}),
     "autostart": (True, "Configure and activate at start-up (otherwise wait for lifecycle transitions)", {}),
 }

@@ -121,7 +121,7 @@ class FrameProcessor:
     """
 
     def __init__(self, model: ShapeModel, config: TrackerConfig, *, world_frame: str = "world",
-                 publish_overlays: bool = True):
+                 publish_overlays: bool = False):
         self._model = model
         self._tracker = FemurTracker(model, config)
         self._world_frame = world_frame
