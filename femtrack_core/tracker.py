@@ -295,7 +295,7 @@ class FemurTracker:
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
         self._frame_index = 0
-        self._executor: ThreadPoolExecutor | None = None  # the two views' edge extraction, made on first use
+        self._executor: ThreadPoolExecutor | None = None
 
     @property
     def config(self) -> TrackerConfig:
@@ -420,8 +420,13 @@ class FemurTracker:
                 raise ValueError(f"images: expected shape {(view.image_size[1], view.image_size[0])} "
                                  f"(the calibration's height x width), got {np.shape(image)}")
 
+        if self._pose is None:
+            raise RuntimeError("extract_contours: the tracker is not initialised")
+        world = self._pose.apply(self._vertices)
+
         def edges(view_index):
-            pixels, normals = outlines[view_index]
+            # Each view in its thread: its outline, then its edges (the kernel releases the GIL).
+            pixels, normals = contour_outline(world, self._topology, views[view_index])
             found, _ = band_edges(images[view_index], pixels, normals if test_polarity else None, band_px=band_px,
                                   sigma=config.edge_sigma_px, low_threshold=config.edge_low_threshold,
                                   high_threshold=config.edge_high_threshold,
@@ -431,10 +436,7 @@ class FemurTracker:
             # kernels' first candidate (the previous pixel's match) is close.
             return found[_z_order(found)]
 
-        outlines = self._predicted_outlines(views)
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="femtrack-edges")
-        return tuple(self._executor.map(edges, range(2)))
+        return tuple(self._views_executor().map(edges, range(2)))
 
     def track_images(self, views, images, masks=(None, None)) -> FrameResult:
         """Track one frame from its two images (contours by :meth:`extract_contours`).
@@ -491,6 +493,12 @@ class FemurTracker:
         return result
 
     # ------------------------------------------------------------- internals
+    def _views_executor(self) -> ThreadPoolExecutor:
+        """Two threads for per-view work whose compiled kernels release the GIL (made on first use)."""
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="femtrack-views")
+        return self._executor
+
     def _predicted_outlines(self, views) -> list:
         """Per view: the current pose's outline (contour-edge midpoints, (J, 2) px) and outward normals (J, 2)."""
         if self._pose is None:
@@ -598,7 +606,8 @@ class FemurTracker:
         config = self._config
         refinement = refine_pose(self._vertices, self._topology, observations, start,
                                  iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
-                                 fit_scale=fit_scale, correlation_px=2.0 * config.edge_sigma_px)
+                                 fit_scale=fit_scale, correlation_px=2.0 * config.edge_sigma_px,
+                                 executor=self._views_executor())
         counter.generations += refinement.rounds
         counter.evaluations += refinement.evaluations
         counter.matching_s += refinement.matching_s
@@ -692,7 +701,7 @@ class Refinement:
 
 def refine_pose(vertices, topology: MeshTopology, observations, start: SimilarityTransform, *,
                 iterations: int = 30, robust_scale_mm: float = 1.0, fit_scale: bool = True,
-                correlation_px: float = 1.0, step_tolerance: float = 1e-2) -> Refinement:
+                correlation_px: float = 1.0, step_tolerance: float = 1e-2, executor=None) -> Refinement:
     """Local pose refinement on the point-to-ray distances (default mode).
 
     ICP-style Gauss--Newton: each round matches every contour pixel to its
@@ -728,6 +737,9 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
         by it.
     step_tolerance : float, deg and mm
         Convergence: largest rotation (deg) and translation (mm) of a step.
+    executor : concurrent.futures.Executor, optional
+        Runs the views of a round in parallel (the compiled round releases
+        the GIL); default: one after the other.
 
     Returns
     -------
@@ -751,21 +763,25 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
     for round_index in range(1, iterations + 1):
         started = time.perf_counter()
         world = np.ascontiguousarray(pose.apply(vertices))
-        hessian, gradient = np.zeros((n_parameters, n_parameters)), np.zeros(n_parameters)
-        views, weighted, used = [], 0.0, 0
-        for observation in observations:
+
+        def view_round(observation):
             # One compiled pass per view: silhouette, matching, normal equations.
-            *view, view_weighted, view_used = _gauss_newton_view(
+            terms = (np.zeros((n_parameters, n_parameters)), np.zeros(n_parameters))
+            return terms, _gauss_newton_view(
                 world, *mesh_arrays, observation.view.source, observation.projection, observation.contour,
                 observation.rays.origins, observation.rays.directions, EDGE_SAMPLE_SPACING_MM,
-                pose.translation, robust_scale_mm, hessian, gradient)
-            if view_used < 0:
-                break
-            views.append(view)
-            weighted, used = weighted + view_weighted, used + view_used
+                pose.translation, robust_scale_mm, *terms)
+
+        # The kernel releases the GIL: the views run in parallel on an executor.
+        rounds = list(executor.map(view_round, observations) if executor is not None
+                      else map(view_round, observations))
         matching_s += time.perf_counter() - started
-        if len(views) < len(observations) or used <= n_parameters:
+        if any(view[-1] < 0 for _, view in rounds) or sum(view[-1] for _, view in rounds) <= n_parameters:
             break
+        hessian = sum(terms[0] for terms, _ in rounds)
+        gradient = sum(terms[1] for terms, _ in rounds)
+        views = [view[:-2] for _, view in rounds]
+        weighted, used = sum(view[-2] for _, view in rounds), sum(view[-1] for _, view in rounds)
         last_round = (views, hessian, weighted, used)
         # The damped normal equations of the world-axes rotation omega about the
         # model origin, the translation tau and the scale factor.
