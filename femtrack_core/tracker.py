@@ -383,7 +383,11 @@ class FemurTracker:
         The coarse outline the edge band is built around
         (:func:`~femtrack_core.silhouette.contour_outline`).
         """
-        return tuple(pixels for pixels, _ in self._predicted_outlines(_check_views(views)))
+        views = _check_views(views)
+        if self._pose is None:
+            raise RuntimeError("predicted_silhouettes: the tracker is not initialised")
+        world = self._pose.apply(self._vertices)
+        return tuple(contour_outline(world, self._topology, view)[0] for view in views)
 
     def extract_contours(self, views, images, masks=(None, None), *, band_px: float | None = None) -> tuple:
         """Edge pixels of each image within ``band_px`` of the predicted silhouette.
@@ -498,13 +502,6 @@ class FemurTracker:
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="femtrack-views")
         return self._executor
-
-    def _predicted_outlines(self, views) -> list:
-        """Per view: the current pose's outline (contour-edge midpoints, (J, 2) px) and outward normals (J, 2)."""
-        if self._pose is None:
-            raise RuntimeError("predicted_silhouettes: the tracker is not initialised")
-        world = self._pose.apply(self._vertices)
-        return [contour_outline(world, self._topology, view) for view in views]
 
     def _solve(self, views, contours) -> FrameResult:
         """One frame's pose (and shape at t = 0); the pose and frame index are left to :meth:`_commit`."""

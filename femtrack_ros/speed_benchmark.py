@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import resource
 import sys
@@ -232,8 +233,6 @@ def main(argv=None) -> int:
     arguments = parser.parse_args(argv)
     if lower_limb_dir() is None:
         parser.error("the llp26 data (../shared/data/llp26-lower-limb) was not found")
-    import os
-
     load_before = " ".join(f"{v:.2f}" for v in os.getloadavg())
     config = ProtocolConfig(n_frames=arguments.frames)
     ssm = benchmark_ssm(arguments.patients, arguments.work)

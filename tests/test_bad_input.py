@@ -19,6 +19,8 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header, String
 
+from _ros_env import loopback_process_environment
+
 from femtrack.msg import Landmark, TrackerState
 from femtrack_core.ga import GAConfig
 from femtrack_core.simulate import simulate_sequence
@@ -296,74 +298,68 @@ def node_calibration_qos():
 
 def test_wrong_message_type_on_an_image_topic_does_not_stop_the_node(model, sequence):
     domain = str(1 + (os.getpid() + 37) % 99)
-    saved = {key: os.environ.get(key) for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=domain)
-    from femtrack_ros.node import FemtrackNode
-    # The wrong-type publisher needs a DDS participant of its own (Fast DDS refuses two types on one
-    # topic within a participant): its own context. The node and the good publisher share the other.
-    contexts = [rclpy.Context(), rclpy.Context()]
-    for context in contexts:
-        rclpy.init(context=context)
-    nodes, executors = [], []
-    try:
-        node = FemtrackNode(context=contexts[0], parameter_overrides=[
-            rclpy.parameter.Parameter("autostart", value=False),
-            rclpy.parameter.Parameter("image_qos", value="reliable"),
-            rclpy.parameter.Parameter("publish_overlays", value=False)])
-        nodes.append(node)
-        node.trigger_configure()
-        node.trigger_activate()
-        helper = rclpy.create_node("test_good_publisher", context=contexts[0])
-        intruder = rclpy.create_node("test_wrong_type_publisher", context=contexts[1])
-        nodes += [helper, intruder]
-        states = []
-        helper.create_subscription(TrackerState, topics.STATE, states.append, topics.OUTPUT_QOS)
-        wrong = intruder.create_publisher(String, topics.IMAGE_A, topics.RELIABLE_IMAGE_QOS)
-        images = (helper.create_publisher(Image, topics.IMAGE_A, topics.RELIABLE_IMAGE_QOS),
-                  helper.create_publisher(Image, topics.IMAGE_B, topics.RELIABLE_IMAGE_QOS))
-        calibrations = (helper.create_publisher(type(view_to_calibration(sequence.frames[0].views[0], Header())),
-                                                topics.CALIBRATION_A, node_calibration_qos()),
-                        helper.create_publisher(type(view_to_calibration(sequence.frames[0].views[0], Header())),
-                                                topics.CALIBRATION_B, node_calibration_qos()))
-        for context, members in zip(contexts, ((node, helper), (intruder,))):
-            executor = SingleThreadedExecutor(context=context)
-            for member in members:
-                executor.add_node(member)
-            executors.append(executor)
-
-        def spin_until(condition, timeout_s):
-            deadline = time.monotonic() + timeout_s
-            while not condition() and time.monotonic() < deadline:
-                for executor in executors:
-                    executor.spin_once(timeout_sec=0.02)
-            return condition()
-
-        assert spin_until(lambda: all(p.get_subscription_count() >= 1 for p in (*images, *calibrations)), 30.0)
-        # The intruder sees the node's Image subscription on the topic, but DDS does not match the types.
-        assert spin_until(lambda: intruder.count_subscribers(topics.IMAGE_A) >= 1, 10.0)
-        for _ in range(5):
-            wrong.publish(String(data="not an image"))
-            spin_until(lambda: False, 0.05)
-        assert wrong.get_subscription_count() == 0
-        for publisher, geometry in zip(calibrations, sequence.frames[0].views):
-            publisher.publish(view_to_calibration(geometry, Header(stamp=ns_to_stamp(0))))
-        spin_until(lambda: False, 0.5)
-        for publisher, image in zip(images, Rig(model, sequence, calibrate=False).images(START_NS)):
-            publisher.publish(image)
-        assert spin_until(lambda: states, 30.0), "no state for the good frame after the wrong-type messages"
-        assert [s.status for s in states] == [WAITING], [s.message for s in states]
-    finally:
-        for executor in executors:
-            executor.shutdown()
-        for member in reversed(nodes):
-            member.destroy_node()
+    with loopback_process_environment(domain):
+        from femtrack_ros.node import FemtrackNode
+        # The wrong-type publisher needs a DDS participant of its own (Fast DDS refuses two types on one
+        # topic within a participant): its own context. The node and the good publisher share the other.
+        contexts = [rclpy.Context(), rclpy.Context()]
         for context in contexts:
-            rclpy.shutdown(context=context)
-        for key, value in saved.items():
-            if value is None:
-                os.environ.pop(key, None)
-            else:
-                os.environ[key] = value
+            rclpy.init(context=context)
+        nodes, executors = [], []
+        try:
+            node = FemtrackNode(context=contexts[0], parameter_overrides=[
+                rclpy.parameter.Parameter("autostart", value=False),
+                rclpy.parameter.Parameter("image_qos", value="reliable"),
+                rclpy.parameter.Parameter("publish_overlays", value=False)])
+            nodes.append(node)
+            node.trigger_configure()
+            node.trigger_activate()
+            helper = rclpy.create_node("test_good_publisher", context=contexts[0])
+            intruder = rclpy.create_node("test_wrong_type_publisher", context=contexts[1])
+            nodes += [helper, intruder]
+            states = []
+            helper.create_subscription(TrackerState, topics.STATE, states.append, topics.OUTPUT_QOS)
+            wrong = intruder.create_publisher(String, topics.IMAGE_A, topics.RELIABLE_IMAGE_QOS)
+            images = (helper.create_publisher(Image, topics.IMAGE_A, topics.RELIABLE_IMAGE_QOS),
+                      helper.create_publisher(Image, topics.IMAGE_B, topics.RELIABLE_IMAGE_QOS))
+            calibrations = (helper.create_publisher(type(view_to_calibration(sequence.frames[0].views[0], Header())),
+                                                    topics.CALIBRATION_A, node_calibration_qos()),
+                            helper.create_publisher(type(view_to_calibration(sequence.frames[0].views[0], Header())),
+                                                    topics.CALIBRATION_B, node_calibration_qos()))
+            for context, members in zip(contexts, ((node, helper), (intruder,))):
+                executor = SingleThreadedExecutor(context=context)
+                for member in members:
+                    executor.add_node(member)
+                executors.append(executor)
+
+            def spin_until(condition, timeout_s):
+                deadline = time.monotonic() + timeout_s
+                while not condition() and time.monotonic() < deadline:
+                    for executor in executors:
+                        executor.spin_once(timeout_sec=0.02)
+                return condition()
+
+            assert spin_until(lambda: all(p.get_subscription_count() >= 1 for p in (*images, *calibrations)), 30.0)
+            # The intruder sees the node's Image subscription on the topic, but DDS does not match the types.
+            assert spin_until(lambda: intruder.count_subscribers(topics.IMAGE_A) >= 1, 10.0)
+            for _ in range(5):
+                wrong.publish(String(data="not an image"))
+                spin_until(lambda: False, 0.05)
+            assert wrong.get_subscription_count() == 0
+            for publisher, geometry in zip(calibrations, sequence.frames[0].views):
+                publisher.publish(view_to_calibration(geometry, Header(stamp=ns_to_stamp(0))))
+            spin_until(lambda: False, 0.5)
+            for publisher, image in zip(images, Rig(model, sequence, calibrate=False).images(START_NS)):
+                publisher.publish(image)
+            assert spin_until(lambda: states, 30.0), "no state for the good frame after the wrong-type messages"
+            assert [s.status for s in states] == [WAITING], [s.message for s in states]
+        finally:
+            for executor in executors:
+                executor.shutdown()
+            for member in reversed(nodes):
+                member.destroy_node()
+            for context in contexts:
+                rclpy.shutdown(context=context)
 
 
 # ------------------------------------------------------------------ offline

@@ -18,6 +18,8 @@ from lifecycle_msgs.msg import State
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.qos import ReliabilityPolicy
 
+from _ros_env import loopback_process_environment
+
 from femtrack.msg import TrackerState
 from femtrack_core.anatomy import model_anatomical_frame
 from femtrack_core.simulate import simulate_sequence
@@ -35,15 +37,8 @@ INPUT_TOPICS = (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CAL
 @pytest.fixture(scope="module")
 def environment():
     domain = str(100 + os.getpid() % 100)
-    values = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=domain)
-    previous = {key: os.environ.get(key) for key in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=domain)
-    yield values
-    for key, value in previous.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+    with loopback_process_environment(domain):
+        yield dict(os.environ)
 
 
 @pytest.fixture(scope="module")
