@@ -32,22 +32,22 @@ test: $(STAMP)
 	$(PY) -m pytest tests -q
 
 demo: $(STAMP)
-	ROS_DOMAIN_ID=$(DEMO_DOMAIN_ID) $(PY) -m femtrack_ros.demo
+	ROS_DOMAIN_ID=$(DEMO_DOMAIN_ID) $(PY) -m femtrack_ros.benchmarks.demo
 
 ssm: $(STAMP)
-	$(PY) -m femtrack_core.build_ssm
+	$(PY) -m femtrack_core.datasets.build_ssm
 
 # The paper's DRR protocol, both modes, both variants (hours on 2 cores); the
 # report goes to docs/benchmark/. BENCHMARK_ARGS narrows it, e.g.
 # make benchmark BENCHMARK_ARGS="--patients S05 --frames 3 --modes default"
 benchmark: $(STAMP)
-	$(PY) -m femtrack_core.benchmark $(BENCHMARK_ARGS)
+	$(PY) -m femtrack_ros.benchmarks.validation --output docs/benchmark $(BENCHMARK_ARGS)
 
 # Speed (issue 5): per-stage timings, frames/s and accuracy of both modes on the
 # flexion variant; report in docs/benchmark/SPEED.md. E.g.
 # make benchmark-speed SPEED_ARGS="--patients S05 --modes default"
 benchmark-speed: $(STAMP)
-	$(PY) -m femtrack_ros.speed_benchmark $(SPEED_ARGS)
+	$(PY) -m femtrack_ros.benchmarks.speed --output docs/benchmark $(SPEED_ARGS)
 
 # The real JTML biplane example (../shared/data/jtml-biplane-tka): tracks the
 # femoral implant through its 40 frames in both modes, checks JTML's pose
@@ -55,7 +55,7 @@ benchmark-speed: $(STAMP)
 # number, overlays, our poses); a few minutes. JTML_ARGS adds options, e.g.
 # make jtml JTML_ARGS="--frames 5 --modes default -o /tmp/jtml"
 jtml: $(STAMP)
-	$(PY) -m femtrack_core.jtml $(JTML_ARGS)
+	$(PY) -m femtrack_core.datasets.jtml -o docs/jtml --landmarks docs/jtml/landmarks_frame000.yaml $(JTML_ARGS)
 
 # Build products and caches; the venv stays (distclean removes it too).
 clean:

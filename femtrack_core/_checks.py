@@ -48,6 +48,14 @@ def as_array(name: str, value, shape: tuple, *, dtype=float) -> np.ndarray:
     return array
 
 
+def as_mask(name: str, mask, shape) -> np.ndarray:
+    """Return ``mask`` as a bool array after checking that its shape is ``shape`` (an image's)."""
+    mask = np.asarray(mask)
+    if mask.shape != tuple(shape):
+        raise ValueError(f"{name}: expected shape {tuple(shape)} (the image's), got {mask.shape}")
+    return mask.astype(bool)
+
+
 def positive(name: str, value: float) -> float:
     """Return ``value`` as a float after checking that it is finite and > 0."""
     number = float(value)

@@ -322,7 +322,7 @@ def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
     try:
         long_axis = model.metadata["anatomy"]["long_axis"]
     except (KeyError, TypeError):
-        raise ValueError("model: expected metadata['anatomy']['long_axis'] (built by femtrack_core.build_ssm)") \
+        raise ValueError("model: expected metadata['anatomy']['long_axis'] (built by femtrack_core.datasets.build_ssm)") \
             from None
     return anatomical_frame(model.landmarks(weights), long_axis)
 

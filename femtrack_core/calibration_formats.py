@@ -40,7 +40,7 @@ from OpenGL. For the JTML ``Camcal`` files, the per-camera implant positions
 of ``Cam1/fem_poses.jts`` and ``Cam2/fem_poses.jts`` map to the same world
 point through the two calibrations (to 0.001 mm over the 40 frames) under this
 convention, and the projection lands on the implant in both images
-(:mod:`femtrack_core.jtml`). MayaCam 1.0 (5 lines, cm, Euler angles) is not
+(:mod:`femtrack_core.datasets.jtml`). MayaCam 1.0 (5 lines, cm, Euler angles) is not
 supported.
 
 ``dlt`` -- **XROMM DLT** (DLTdv / XMALab), 11 coefficients per camera::

@@ -147,6 +147,26 @@ def match_view(vertices, topology: MeshTopology, observation: ContourObservation
     return Correspondences(vertex_ids, vertex_weights, points, pixels, nearest, distances)
 
 
+def match_views(vertices, topology: MeshTopology, observations, silhouette: str = "contour_vertices"
+                ) -> list[Correspondences] | None:
+    """:func:`match_view` for every observation; ``None`` if a view has no silhouette.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+        World vertex positions of the posed model.
+    topology : MeshTopology
+    observations : sequence of ContourObservation
+    silhouette : {"contour_vertices", "contour_edges"}
+
+    Returns
+    -------
+    list of Correspondences, one per observation, or None
+    """
+    matches = [match_view(vertices, topology, o, silhouette=silhouette) for o in observations]
+    return None if any(m is None for m in matches) else matches
+
+
 def silhouette_cost(vertices, topology: MeshTopology, observations, *,
                     silhouette: str = "contour_vertices") -> np.ndarray:
     """``F = sum_n sum_k D_k`` (mm) for one posed mesh or a population of them.

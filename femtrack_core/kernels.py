@@ -9,7 +9,7 @@
   reference (:func:`~femtrack_core.cost.match_view`), so the costs agree to
   rounding (only the summation order of the distances differs).
 * :func:`gauss_newton_view`: one view's matching round of the default mode's
-  local optimiser (:func:`femtrack_core.tracker.refine_pose`): the same
+  local optimiser (:func:`femtrack_core.local_optimiser.refine_pose`): the same
   silhouette samples and matches as ``match_view``, plus the robust
   Gauss--Newton normal equations of the point-to-ray residuals.
 
@@ -399,10 +399,74 @@ def _population_costs(vertices, faces, edges, edge_faces, sources, projections, 
     return costs
 
 
+def gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, contour, ray_origins, ray_directions,
+                      spacing, centre, robust_scale, hessian, gradient):
+    """One view's matching round of :func:`femtrack_core.local_optimiser.refine_pose`.
+
+    Silhouette samples (as ``match_view`` with ``"contour_edges"``), the
+    nearest sample of every contour pixel, its point-to-ray distance ``D_k``
+    and the soft-L1 weighted Gauss--Newton terms of the normal residual
+    ``r_k = m_k . (S_k - o_k)``, ``m_k = d_k x e_k / |d_k x e_k|``, added to
+    ``hessian`` and ``gradient`` in place. It releases the GIL.
+
+    The local optimiser calls it every round: the checks here are of shapes
+    and dtypes only (no copies, no scans of the values); the values were
+    checked where they entered (:class:`~femtrack_core.cost.ContourObservation`,
+    :class:`~femtrack_core.silhouette.MeshTopology`, ``refine_pose``).
+
+    Parameters
+    ----------
+    mesh : (V, 3) float64 C-contiguous, mm
+        World vertices.
+    faces, edges, edge_faces : (F, 3), (E, 2), (E, 2) uint64
+        :class:`~femtrack_core.silhouette.MeshTopology` arrays.
+    source : (3,) float64, mm
+    projection : (3, 4) float64
+    contour : (K, 2) float64, px
+    ray_origins, ray_directions : (K, 3) float64
+        The contour pixels' rays (unit directions).
+    spacing : float, mm
+        Sample spacing along the contour edges.
+    centre : (3,) float64, mm
+        Point the rotation is about (the model origin in the world).
+    robust_scale : float, mm
+        Soft-L1 scale.
+    hessian : (n, n) float64, modified in place
+    gradient : (n,) float64, modified in place
+        ``n = 6`` (world-axes rotation and translation) or 7 (and scale).
+
+    Returns
+    -------
+    ends, along, points, pixels, nearest, distances, weighted, used
+        The samples (their edge's two vertices, the fraction along it, the
+        world point), their projections, each pixel's nearest sample and
+        ``D_k``, ``sum w r^2`` and the number of residuals used (pixels whose
+        edge is parallel to the ray are skipped); ``used = -1`` if the view
+        has no silhouette or a sample on or behind the source plane.
+    """
+    n = len(gradient)
+    expected = {"mesh": (mesh, (len(mesh), 3), np.float64), "faces": (faces, (len(faces), 3), np.uint64),
+                "edges": (edges, (len(edges), 2), np.uint64), "edge_faces": (edge_faces, (len(edges), 2), np.uint64),
+                "source": (source, (3,), np.float64), "projection": (projection, (3, 4), np.float64),
+                "contour": (contour, (len(contour), 2), np.float64),
+                "ray_origins": (ray_origins, (len(contour), 3), np.float64),
+                "ray_directions": (ray_directions, (len(contour), 3), np.float64),
+                "centre": (centre, (3,), np.float64), "hessian": (hessian, (n, n), np.float64),
+                "gradient": (gradient, (n,), np.float64)}
+    for name, (array, shape, dtype) in expected.items():
+        if not isinstance(array, np.ndarray) or array.shape != shape or array.dtype != dtype:
+            raise ValueError(f"{name}: expected a {np.dtype(dtype).name} array of shape {shape}, got "
+                             f"{getattr(array, 'dtype', type(array).__name__)} {np.shape(array)}")
+    if n not in (6, 7):
+        raise ValueError(f"gradient: expected 6 or 7 parameters, got {n}")
+    return _gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, contour, ray_origins,
+                              ray_directions, float(spacing), centre, float(robust_scale), hessian, gradient)
+
+
 @numba.njit(nogil=True, cache=True)
 def _gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, contour, ray_origins, ray_directions,
                        spacing, centre, robust_scale, hessian, gradient):
-    """One view's matching round of :func:`femtrack_core.tracker.refine_pose`.
+    """The compiled round of :func:`gauss_newton_view` (unchecked).
 
     Silhouette samples (as ``match_view`` with ``"contour_edges"``), the
     nearest sample of every contour pixel, its point-to-ray distance ``D_k``

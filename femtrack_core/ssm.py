@@ -43,7 +43,7 @@ from femtrack_core.transform import SimilarityTransform, register_similarity
 #: shaft direction to lock the flexion angle on.
 DISTAL_LENGTH_MM = 100.0
 
-#: File of the embedded default model, built by :mod:`femtrack_core.build_ssm`.
+#: File of the embedded default model, built by :mod:`femtrack_core.datasets.build_ssm`.
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "distal_femur_ssm.npz"
 
 #: Generalised Procrustes analysis stops when the mean moves less than this (mm RMS).

@@ -37,17 +37,18 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array, positive, positive_int
 from femtrack_core.contours import band_edges
-from femtrack_core.cost import (EDGE_SAMPLE_SPACING_MM, ContourObservation, Correspondences, match_view,
-                                silhouette_cost)
-from femtrack_core.ga import GAConfig, minimise_ga
-from femtrack_core.kernels import _gauss_newton_view, nearest_neighbours
+from femtrack_core.cost import ContourObservation, match_views
+from femtrack_core.ga import GAConfig
 from femtrack_core.geometry import XRayView, triangulate
+from femtrack_core.local_optimiser import Refinement, refine_pose
+from femtrack_core.loss_detection import lost_reason as lost_reason_of
+from femtrack_core.pose_search import search_pose_ga
+from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import MeshTopology, contour_outline
-from femtrack_core.transform import EULER_SEQUENCE, SimilarityTransform, refine_similarity_l1, register_similarity
+from femtrack_core.transform import SimilarityTransform, refine_similarity_l1, register_similarity
 
 MODES = ("paper", "default")
 
@@ -302,6 +303,11 @@ class FemurTracker:
         return self._config
 
     @property
+    def model(self):
+        """The shape model tracked (:class:`~femtrack_core.ssm.ShapeModel`)."""
+        return self._model
+
+    @property
     def pose(self) -> SimilarityTransform | None:
         """Pose of the last frame (or the initial pose); ``None`` before initialisation."""
         return self._pose
@@ -535,11 +541,12 @@ class FemurTracker:
         # The local optimiser's last round already matched (at convergence its
         # step is below tolerance); the GA's result is matched once more.
         matches = (refinement.matches if refinement is not None
-                   else _match_all(pose.apply(self._vertices), self._topology, observations, config.silhouette))
+                   else match_views(pose.apply(self._vertices), self._topology, observations, config.silhouette))
         cost = float(sum(m.distances.sum() for m in matches)) if matches else np.inf
         pixels = sum(len(o.contour) for o in observations)
         median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
-        lost_reason = self._lost_reason(views, pose, observations, matches, median_distance)
+        lost_reason = lost_reason_of(pose.apply(self._vertices), views, observations, matches, median_distance,
+                                     config)
         result = FrameResult(self._frame_index, pose, self._weights.copy(), cost, cost / pixels, median_distance,
                              lost_reason, counter.generations, counter.evaluations,
                              tuple(o.contour for o in observations), tuple(matches or ()),
@@ -559,27 +566,6 @@ class FemurTracker:
     @property
     def _robust_scale(self) -> float | None:
         return self._config.robust_scale_mm if self._config.mode == "default" else None
-
-    def _lost_reason(self, views, pose, observations, matches, median_distance) -> str:
-        """Why the frame's pose cannot be trusted, or ``""`` (both modes report; only default recovers)."""
-        world = pose.apply(self._vertices)
-        for view in views:
-            visible = world[view.in_front(world)]
-            inside = float(view.contains(view.project(visible)).mean()) if len(visible) else 0.0
-            if inside < self._config.min_inside_fraction:
-                return (f"the model leaves the image: {100 * (1 - inside):.0f} % of its projected vertices are "
-                        f"outside the {view.image_size[0]} x {view.image_size[1]} view")
-        if not np.isfinite(median_distance):
-            return "no silhouette in a view"
-        for name, match, observation in zip(("a", "b"), matches, observations):
-            support = _support(match, observation, self._config.support_px)
-            if support < self._config.min_support:
-                return (f"view {name}: only {100 * support:.0f} % of the model's silhouette has an image edge "
-                        f"within {self._config.support_px:g} px (min_support {self._config.min_support:g})")
-        if median_distance > self._config.lost_residual_mm:
-            return (f"median silhouette-to-contour distance {median_distance:.2f} mm > lost_residual_mm "
-                    f"{self._config.lost_residual_mm:g} mm after the global search")
-        return ""
 
     def _optimise_pose(self, observations, start, counter, *, global_search: bool):
         """Pose of one frame and, in default mode, its local refinement (None after a bare GA)."""
@@ -611,276 +597,14 @@ class FemurTracker:
         return refinement
 
     def _ga_pose(self, observations, start, counter, *, fit_scale: bool, half_range=None) -> SimilarityTransform:
-        vertices, topology, silhouette = self._vertices, self._topology, self._config.silhouette
-        # A fixed scale keeps its gene at 0 (the GA still draws it, harmlessly).
-        gene_mask = np.array([1, 1, 1, 1, 1, 1, 1 if fit_scale else 0], dtype=float)
-
-        def objective(deltas):
-            deltas = deltas * gene_mask
-            posed, valid = posed_population(vertices, start, deltas)
-            costs = np.full(len(deltas), np.inf)
-            costs[valid] = silhouette_cost(posed[valid], topology, observations, silhouette=silhouette)
-            return costs
-
-        def timed_objective(deltas):
-            started = time.perf_counter()
-            costs = objective(deltas)
-            counter.matching_s += time.perf_counter() - started
-            return costs
-
-        half_range = np.asarray(self._config.ga_half_range if half_range is None else half_range)
-        result = minimise_ga(timed_objective, np.zeros(7), half_range, self._rng, self._config.ga)
-        counter.generations += result.generations
-        counter.evaluations += result.evaluations
-        return start.perturbed(result.best * gene_mask)
-
-
-def posed_population(vertices, start: SimilarityTransform, deltas) -> tuple[np.ndarray, np.ndarray]:
-    """World vertices of a population of poses near ``start``.
-
-    Parameters
-    ----------
-    vertices : (V, 3) float, mm
-        Model-frame vertices.
-    start : SimilarityTransform
-    deltas : (P, 7) float
-        Local increments as in :meth:`SimilarityTransform.perturbed`.
-
-    Returns
-    -------
-    posed : (P, V, 3) float, mm
-    valid : (P,) bool
-        False where the scale would not be positive (those rows are garbage).
-    """
-    deltas = as_array("deltas", deltas, (None, 7))
-    rotations = (start.rotation * Rotation.from_euler(EULER_SEQUENCE, deltas[:, :3], degrees=True)).as_matrix()
-    scales = start.scale + deltas[:, 6]
-    translations = start.translation + deltas[:, 3:6]
-    # Batched matmul (BLAS per individual), several times faster than the equivalent einsum.
-    posed = scales[:, None, None] * (vertices @ rotations.transpose(0, 2, 1)) + translations[:, None, :]
-    return posed, scales > 0
-
-
-@dataclass(frozen=True)
-class Refinement:
-    """Result of :func:`refine_pose`.
-
-    Attributes
-    ----------
-    pose : SimilarityTransform
-    covariance : (6, 6) float
-        Covariance of the pose's translation (mm) and rotation (rad, about the
-        world axes through the model origin), in the order tx, ty, tz, rx, ry,
-        rz (the ROS ``PoseWithCovariance`` order): ``s^2 (J^T W J)^-1`` of the
-        last Gauss--Newton step, inflated by ``correlation_px`` (see
-        :func:`refine_pose`). NaN-free; all zeros if it could not be estimated.
-    matches : list of Correspondences or None
-        The last round's matches (at the pose before its step, which is
-        below ``step_tolerance`` at convergence); ``None`` if no round matched.
-    median_distance : float, mm
-        Median ``D_k`` of those matches (``inf`` without matches).
-    rounds : int
-        Matching rounds run.
-    evaluations : int
-        Residual and Jacobian evaluations.
-    matching_s : float, s
-        Time spent computing silhouettes and matching them.
-    """
-
-    pose: SimilarityTransform
-    covariance: np.ndarray
-    matches: list | None
-    median_distance: float
-    rounds: int
-    evaluations: int
-    matching_s: float
-
-
-def refine_pose(vertices, topology: MeshTopology, observations, start: SimilarityTransform, *,
-                iterations: int = 30, robust_scale_mm: float = 1.0, fit_scale: bool = True,
-                correlation_px: float = 1.0, step_tolerance: float = 1e-2, executor=None) -> Refinement:
-    """Local pose refinement on the point-to-ray distances (default mode).
-
-    ICP-style Gauss--Newton: each round matches every contour pixel to its
-    nearest projected silhouette point (as F_pose does, silhouette sampled
-    along the contour edges) and takes one robust (soft-L1, iteratively
-    reweighted) Gauss--Newton step with an analytic Jacobian, until the step
-    is below ``step_tolerance`` (deg and mm).
-
-    The residual of contour pixel ``k`` is the component of the paper's
-    point-to-ray vector ``S_k - C_k`` normal to the silhouette: along
-    ``m_k = d_k x e_k / |d_k x e_k|`` (``d_k`` the pixel's ray, ``e_k`` the
-    direction of the contour edge its silhouette point lies on). The
-    tangential component only says which sample of the edge was nearest
-    (sampling, not misfit); leaving it out is what makes a round converge
-    like point-to-plane ICP instead of crawling like point-to-point.
-
-    Parameters
-    ----------
-    vertices : (V, 3) float, mm
-        Model-frame vertices of the (fixed) shape.
-    topology : MeshTopology
-    observations : sequence of ContourObservation
-    start : SimilarityTransform
-    iterations : int
-        Maximum matching rounds.
-    robust_scale_mm : float, mm
-        Soft-L1 scale: residuals beyond it count linearly, not quadratically.
-    fit_scale : bool
-        Optimise the scale too (7 parameters) or keep ``start``'s (6).
-    correlation_px : float, px
-        Contour pixels closer than this are not independent (the edge
-        detector's smoothing correlates them): the covariance is multiplied
-        by it.
-    step_tolerance : float, deg and mm
-        Convergence: largest rotation (deg) and translation (mm) of a step.
-    executor : concurrent.futures.Executor, optional
-        Runs the views of a round in parallel (the compiled round releases
-        the GIL); default: one after the other.
-
-    Returns
-    -------
-    Refinement
-    """
-    vertices = as_array("vertices", vertices, (topology.n_vertices, 3))
-    iterations = positive_int("iterations", iterations)
-    robust_scale_mm = positive("robust_scale_mm", robust_scale_mm)
-    correlation_px = positive("correlation_px", correlation_px)
-    if not isinstance(topology, MeshTopology):
-        raise ValueError(f"topology: expected MeshTopology, got {type(topology).__name__}")
-    observations = list(observations)
-    if not observations or not all(isinstance(o, ContourObservation) for o in observations):
-        raise ValueError("observations: expected a non-empty sequence of ContourObservation")
-    if not isinstance(start, SimilarityTransform):
-        raise ValueError(f"start: expected SimilarityTransform, got {type(start).__name__}")
-    n_parameters = 7 if fit_scale else 6
-    mesh_arrays = (topology.faces.astype(np.uint64), topology.edges.astype(np.uint64),
-                   topology.edge_faces.astype(np.uint64))
-    pose, last_round, matching_s = start, None, 0.0
-    for round_index in range(1, iterations + 1):
-        started = time.perf_counter()
-        world = np.ascontiguousarray(pose.apply(vertices))
-
-        def view_round(observation):
-            # One compiled pass per view: silhouette, matching, normal equations.
-            terms = (np.zeros((n_parameters, n_parameters)), np.zeros(n_parameters))
-            return terms, _gauss_newton_view(
-                world, *mesh_arrays, observation.view.source, observation.projection, observation.contour,
-                observation.rays.origins, observation.rays.directions, EDGE_SAMPLE_SPACING_MM,
-                pose.translation, robust_scale_mm, *terms)
-
-        # The kernel releases the GIL: the views run in parallel on an executor.
-        rounds = list(executor.map(view_round, observations) if executor is not None
-                      else map(view_round, observations))
-        matching_s += time.perf_counter() - started
-        if any(view[-1] < 0 for _, view in rounds) or sum(view[-1] for _, view in rounds) <= n_parameters:
-            break
-        hessian = sum(terms[0] for terms, _ in rounds)
-        gradient = sum(terms[1] for terms, _ in rounds)
-        views = [view[:-2] for _, view in rounds]
-        weighted, used = sum(view[-2] for _, view in rounds), sum(view[-1] for _, view in rounds)
-        last_round = (views, hessian, weighted, used)
-        # The damped normal equations of the world-axes rotation omega about the
-        # model origin, the translation tau and the scale factor.
-        damping = 1e-9 * np.trace(hessian) / n_parameters
-        try:
-            step = -np.linalg.solve(hessian + damping * np.eye(n_parameters), gradient)
-        except np.linalg.LinAlgError:
-            break
-        pose = SimilarityTransform(Rotation.from_rotvec(step[0:3]) * pose.rotation, pose.translation + step[3:6],
-                                   pose.scale * (1.0 + (step[6] if fit_scale else 0.0)))
-        if np.degrees(np.abs(step[0:3])).max() < step_tolerance and np.abs(step[3:6]).max() < step_tolerance:
-            break
-    if last_round is None:
-        return Refinement(pose, np.zeros((6, 6)), None, np.inf, round_index, round_index, matching_s)
-    views, hessian, weighted, used = last_round
-    matches = [Correspondences(ends, np.column_stack([1.0 - along, along]), points, pixels, nearest, distances)
-               for ends, along, points, pixels, nearest, distances in views]
-    median = float(np.median(np.concatenate([m.distances for m in matches])))
-    return Refinement(pose, _pose_covariance(hessian, weighted, used, n_parameters, correlation_px), matches,
-                      median, round_index, round_index, matching_s)
-
-
-def _pose_covariance(hessian, weighted, used, n_parameters, correlation_px) -> np.ndarray:
-    """``s^2 H^-1`` reordered to (translation, rotation), 6 x 6 (a fitted scale marginalised out)."""
-    dof = used - n_parameters
-    if dof <= 0:
-        return np.zeros((6, 6))
-    variance = weighted / dof * correlation_px
-    try:
-        inverse = np.linalg.inv(hessian)
-    except np.linalg.LinAlgError:
-        return np.zeros((6, 6))
-    order = [3, 4, 5, 0, 1, 2]
-    covariance = variance * inverse[np.ix_(order, order)]
-    return covariance if np.all(np.isfinite(covariance)) else np.zeros((6, 6))
-
-
-def fit_shape(model, topology: MeshTopology, observations, pose: SimilarityTransform, weights, *,
-              silhouette: str = "contour_vertices", iterations: int = 10, noise_mm: float = 1.0,
-              robust_scale_mm: float | None = None) -> np.ndarray:
-    """SSM weights minimising F_shape (Eq. 6) at a fixed pose.
-
-    Each iteration matches contour pixels to silhouette points as F_shape
-    does, moves every matched silhouette point to the closest point of its
-    contour ray (``C_k``), and solves in closed form for the weights whose
-    instance best reaches those targets under the Gaussian shape prior
-    (ridge regression, prior weight ``noise_mm^2 / variance``). The weights
-    with the lowest F_shape over the iterations are returned.
-
-    Parameters
-    ----------
-    model : ShapeModel
-    topology : MeshTopology
-    observations : sequence of ContourObservation
-    pose : SimilarityTransform
-    weights : (M,) float, mm
-        Start weights.
-    silhouette : {"contour_vertices", "contour_edges"}
-    iterations : int
-    noise_mm : float, mm
-    robust_scale_mm : float or None
-        If given, correspondences are re-weighted by the soft-L1 weight
-        ``1 / sqrt(1 + (D / scale)^2)`` (iteratively reweighted least squares).
-
-    Returns
-    -------
-    weights : (M,) float, mm
-    """
-    weights = as_array("weights", weights, (len(model.variances),))
-    noise = positive("noise_mm", noise_mm)
-    inverse_pose = pose.inverse()
-    modes = np.asarray(model.modes, dtype=float)                 # (M, V, 3)
-    prior = noise ** 2 / np.asarray(model.variances, dtype=float)
-    best_weights, best_cost = weights.copy(), np.inf
-    for _ in range(positive_int("iterations", iterations)):
-        vertices = model.instance(weights)
-        matches = _match_all(pose.apply(vertices), topology, observations, silhouette)
-        if matches is None:
-            break
-        cost = sum(m.distances.sum() for m in matches)
-        if cost < best_cost:
-            best_weights, best_cost = weights.copy(), cost
-        design, target, row_weights = [], [], []
-        for match, observation in zip(matches, observations):
-            ids, mix = match.vertex_ids[match.nearest], match.vertex_weights[match.nearest]
-            points = np.einsum("ki,kij->kj", mix, pose.apply(vertices)[ids])
-            rays = observation.rays
-            along = np.einsum("ij,ij->i", points - rays.origins, rays.directions)
-            closest = inverse_pose.apply(rays.origins + along[:, None] * rays.directions)
-            mean_points = np.einsum("ki,kij->kj", mix, np.asarray(model.mean)[ids])
-            design.append(np.einsum("ki,mkij->kjm", mix, modes[:, ids]).reshape(-1, len(prior)))
-            target.append((closest - mean_points).ravel())
-            scale = 1.0 if robust_scale_mm is None else 1.0 / np.sqrt(1.0 + (match.distances / robust_scale_mm) ** 2)
-            row_weights.append(np.repeat(scale * np.ones(len(ids)), 3))
-        design, target, row_weights = np.concatenate(design), np.concatenate(target), np.concatenate(row_weights)
-        normal = design.T @ (row_weights[:, None] * design) + np.diag(prior)
-        weights = np.linalg.solve(normal, design.T @ (row_weights * target))
-    vertices = model.instance(weights)
-    matches = _match_all(pose.apply(vertices), topology, observations, silhouette)
-    if matches is not None and sum(m.distances.sum() for m in matches) < best_cost:
-        best_weights = weights
-    return best_weights
+        config = self._config
+        search = search_pose_ga(self._vertices, self._topology, observations, start, self._rng, config=config.ga,
+                                half_range=config.ga_half_range if half_range is None else half_range,
+                                silhouette=config.silhouette, fit_scale=fit_scale)
+        counter.generations += search.generations
+        counter.evaluations += search.evaluations
+        counter.matching_s += search.matching_s
+        return search.pose
 
 
 @dataclass
@@ -888,18 +612,6 @@ class _Counter:
     generations: int = 0
     evaluations: int = 0
     matching_s: float = 0.0
-
-
-def _match_all(world_vertices, topology, observations, silhouette) -> list[Correspondences] | None:
-    matches = [match_view(world_vertices, topology, o, silhouette=silhouette) for o in observations]
-    return None if any(m is None for m in matches) else matches
-
-
-def _support(match: Correspondences, observation: ContourObservation, radius_px: float) -> float:
-    """Fraction of the silhouette's projected points with a contour pixel within ``radius_px``."""
-    nearest = nearest_neighbours(observation.contour, match.silhouette_pixels)
-    distances = np.linalg.norm(observation.contour[nearest] - match.silhouette_pixels, axis=1)
-    return float(np.mean(distances <= radius_px))
 
 
 def _z_order(pixels) -> np.ndarray:

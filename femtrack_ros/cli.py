@@ -12,11 +12,11 @@ import sys
 #: command -> (module with ``main(argv) -> int``, one-line help)
 COMMANDS = {
     "node": ("femtrack_ros.node", "run the tracking node (lifecycle; ROS arguments after --ros-args)"),
-    "track": ("femtrack_ros.offline", "track a bag offline (no DDS) into an output bag"),
-    "bag": ("femtrack_ros.bag_commands", "record, play or inspect MCAP bags (rosbag2 layout)"),
-    "topic": ("femtrack_ros.topic_commands", "list, inspect, echo and time live topics"),
-    "import": ("femtrack_ros.import_command", "image folders + calibrations + landmarks to an input bag"),
-    "demo": ("femtrack_ros.demo", "replay the demo bag through the live node and print the pose errors"),
+    "track": ("femtrack_ros.tools.track_command", "track a bag offline (no DDS) into an output bag"),
+    "bag": ("femtrack_ros.tools.bag_commands", "record, play or inspect MCAP bags (rosbag2 layout)"),
+    "topic": ("femtrack_ros.tools.topic_commands", "list, inspect, echo and time live topics"),
+    "import": ("femtrack_ros.tools.import_command", "image folders + calibrations + landmarks to an input bag"),
+    "demo": ("femtrack_ros.benchmarks.demo", "replay the demo bag through the live node and print the pose errors"),
 }
 
 

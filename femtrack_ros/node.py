@@ -22,13 +22,11 @@ import queue
 import sys
 import threading
 import time
-from dataclasses import dataclass
-from pathlib import Path
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
-from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State, TransitionCallbackReturn
@@ -38,97 +36,12 @@ from std_srvs.srv import Trigger
 from visualization_msgs.msg import Marker
 
 from femtrack.msg import Landmarks, Silhouette, TrackerState, XRayCalibration
-from femtrack_core.ssm import ShapeModel, default_model
-from femtrack_core.tracker import MODES, TrackerConfig
 from femtrack_ros import topics
 from femtrack_ros.conversions import ConversionError
+from femtrack_ros.parameters import PARAMETERS, NodeConfig
 from femtrack_ros.processing import FrameOutputs, FrameProcessor, InputAssembler, PairedFrame
 
 NODE_NAME = "femtrack_node"
-
-
-@dataclass(frozen=True)
-class NodeConfig:
-    """The node's parameters, validated (see :data:`PARAMETERS` for their meaning)."""
-
-    mode: str
-    model_path: str
-    seed: int
-    sync_slop: float
-    sync_queue_size: int
-    image_qos: str
-    calibration_type: str
-    calibration_durability: str
-    camera_info_pixel_spacing: float
-    band_px: float
-    edge_sigma_px: float
-    edge_low_threshold: float
-    edge_high_threshold: float
-    lost_residual_mm: float
-    min_support: float
-    max_pending_frames: int
-    publish_overlays: bool
-    world_frame: str
-
-    def __post_init__(self):
-        choices = {"mode": MODES, "image_qos": tuple(topics.IMAGE_QOS_CHOICES),
-                   "calibration_type": ("xray", "camera_info"),
-                   "calibration_durability": ("transient_local", "volatile")}
-        for name, allowed in choices.items():
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"{name}: expected one of {list(allowed)}, got {getattr(self, name)!r}")
-        if self.model_path and not Path(self.model_path).is_file():
-            raise ValueError(f"model_path: expected an existing .npz model file, got {self.model_path!r}")
-        if self.edge_high_threshold < self.edge_low_threshold:
-            raise ValueError(f"edge_high_threshold: expected >= edge_low_threshold={self.edge_low_threshold}, "
-                             f"got {self.edge_high_threshold}")
-        if not self.world_frame:
-            raise ValueError("world_frame: expected a non-empty frame id")
-
-    def tracker_config(self) -> TrackerConfig:
-        return TrackerConfig(mode=self.mode, seed=self.seed, band_px=self.band_px,
-                             edge_sigma_px=self.edge_sigma_px, edge_low_threshold=self.edge_low_threshold,
-                             edge_high_threshold=self.edge_high_threshold, lost_residual_mm=self.lost_residual_mm,
-                             min_support=self.min_support)
-
-
-def _floats(low, high, step=0.0):
-    return {"floating_point_range": [FloatingPointRange(from_value=low, to_value=high, step=step)]}
-
-
-def _ints(low, high):
-    return {"integer_range": [IntegerRange(from_value=low, to_value=high, step=1)]}
-
-
-#: name -> (default, description, range keywords of ParameterDescriptor)
-PARAMETERS = {
-    "mode": ("default", "Tracking mode: 'default' (fast local refinement, GA at t = 0 and on loss) or "
-             "'paper' (the published GA every frame)", {}),
-    "model_path": ("", "Shape model (.npz written by femtrack_core.build_ssm); empty: the embedded default", {}),
-    "seed": (0, "Seed of the GA's random generator (same seed, same input: same poses)", _ints(0, 2 ** 31 - 1)),
-    "sync_slop": (0.01, "Largest stamp difference of the two views' images in a pair, s", _floats(0.0, 10.0)),
-    "sync_queue_size": (10, "Unpaired images kept per view while waiting for the other view", _ints(1, 1000)),
-    "image_qos": ("sensor_data", "QoS of the image subscriptions: 'sensor_data' (best effort) or 'reliable'", {}),
-    "calibration_type": ("xray", "Calibration messages: 'xray' (femtrack/XRayCalibration) or 'camera_info' "
-                         "(sensor_msgs/CameraInfo, p in the world frame; see the README)", {}),
-    "calibration_durability": ("transient_local", "Durability of the calibration subscriptions: "
-                               "'transient_local' (latched calibrations) or 'volatile'", {}),
-    "camera_info_pixel_spacing": (0.0003, "Detector pitch for camera_info calibrations, m", _floats(1e-6, 0.01)),
-    "band_px": (25.0, "Edges are kept within this distance of the predicted silhouette, px", _floats(1.0, 500.0)),
-    "edge_sigma_px": (2.0, "Canny smoothing, px", _floats(0.1, 20.0)),
-    "edge_low_threshold": (0.02, "Canny low hysteresis threshold (image scaled to [0, 1])", _floats(0.0, 1.0)),
-    "edge_high_threshold": (0.05, "Canny high hysteresis threshold (image scaled to [0, 1])", _floats(0.0, 1.0)),
-    "lost_residual_mm": (1.5, "A frame is lost if the median silhouette-to-contour distance stays above this "
-                         "after the global search, mm", _floats(0.01, 100.0)),
-    "min_support": (0.4, "A frame is lost if less than this fraction of the model's silhouette has an image "
-                    "edge within 8 px (lower it for implants, whose inner folds show no edge)", _floats(0.0, 1.0)),
-    "max_pending_frames": (100, "Paired frames waiting for the tracker before new ones are refused "
-                           "(each refused frame still gets a LOST state)", _ints(1, 100000)),
-    "publish_overlays": (False, "Publish overlay images (X-ray, contour green, silhouette red): for inspection; "
-                         "about 8 ms and 6 MB per 1024^2 frame", {}),
-    "world_frame": ("world", "frame_id of poses, the mesh and the calibrations' geometry", {}),
-    "autostart": (True, "Configure and activate at start-up (otherwise wait for lifecycle transitions)", {}),
-}
 
 
 class FemtrackNode(LifecycleNode):
@@ -158,15 +71,12 @@ class FemtrackNode(LifecycleNode):
         try:
             values = {name: self.get_parameter(name).value for name in PARAMETERS if name != "autostart"}
             self._config = NodeConfig(**values)
-            model = ShapeModel.load(self._config.model_path) if self._config.model_path else default_model()
-            self._processor = FrameProcessor(model, self._config.tracker_config(),
-                                             world_frame=self._config.world_frame,
-                                             publish_overlays=self._config.publish_overlays)
+            self._processor = FrameProcessor.from_config(self._config)
         except (ValueError, OSError) as error:
             self.get_logger().error(f"configure failed: {error}")
             return TransitionCallbackReturn.FAILURE
-        self._inputs = InputAssembler(int(round(self._config.sync_slop * 1e9)), self._config.sync_queue_size,
-                                      self._config.camera_info_pixel_spacing)
+        self._inputs = InputAssembler.from_config(self._config)
+        model = self._processor.tracker.model
         self._create_entities()
         self._worker = threading.Thread(target=self._work_loop, name="femtrack-tracker", daemon=True)
         self._worker.start()

@@ -20,12 +20,13 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from femtrack.msg import Landmarks, TrackerState, XRayCalibration
-from femtrack_core.ssm import ShapeModel
-from femtrack_core.tracker import FemurTracker, FrameResult, TrackerConfig
+from femtrack_core.ssm import ShapeModel, default_model
+from femtrack_core.tracker import FemurTracker, FrameResult, InitialPose, TrackerConfig
 from femtrack_ros.conversions import (MM_PER_M, ConversionError, array_to_image, calibration_to_view,
                                       camera_info_to_view, covariance_to_msg, image_to_array, landmarks_to_arrays,
                                       mesh_to_marker, msg_to_pose, ns_to_stamp, overlay_image, pose_to_msg,
                                       silhouette_to_msg, stamp_to_ns)
+from femtrack_ros.parameters import NodeConfig
 from femtrack_ros.sync import CalibrationBuffer, PairSynchroniser
 
 VIEW_NAMES = ("view_a", "view_b")
@@ -61,6 +62,11 @@ class InputAssembler:
         self.synchroniser = PairSynchroniser(slop_ns, queue_size)
         self._calibrations = (CalibrationBuffer(), CalibrationBuffer())
         self._pixel_spacing = camera_info_pixel_spacing_m
+
+    @classmethod
+    def from_config(cls, config: NodeConfig) -> "InputAssembler":
+        """The assembler the node's parameters describe (``sync_slop``, ``sync_queue_size``, ...)."""
+        return cls(int(round(config.sync_slop * 1e9)), config.sync_queue_size, config.camera_info_pixel_spacing)
 
     def add_calibration(self, view: int, message) -> None:
         """Store a calibration (XRayCalibration or CameraInfo); raises ConversionError if unusable."""
@@ -133,6 +139,24 @@ class FrameProcessor:
         self.counters = ProcessorCounters()
         #: The tracker's result of the last processed frame (None if it was not tracked).
         self.last_result: FrameResult | None = None
+        #: The last landmark initialisation (triangulated landmarks, ray gaps, residuals), if any.
+        self.last_initialisation: InitialPose | None = None
+
+    @classmethod
+    def from_config(cls, config: NodeConfig, model: ShapeModel | None = None) -> "FrameProcessor":
+        """The processor the node's parameters describe.
+
+        Parameters
+        ----------
+        config : NodeConfig
+        model : ShapeModel, optional
+            The shape model to track; default: the one ``config.model_path``
+            names (the embedded default model if empty).
+        """
+        if model is None:
+            model = ShapeModel.load(config.model_path) if config.model_path else default_model()
+        return cls(model, config.tracker_config(), world_frame=config.world_frame,
+                   publish_overlays=config.publish_overlays)
 
     @property
     def tracker(self) -> FemurTracker:
@@ -237,7 +261,7 @@ class FrameProcessor:
                 outside = [self._model.landmark_names[i] for i in np.flatnonzero(~inside)]
                 raise ConversionError(f"landmarks: {outside} lie outside the {name} image "
                                       f"({view.image_size[0]} x {view.image_size[1]})")
-        self._tracker.initialise(views, pixels_a, pixels_b)
+        self.last_initialisation = self._tracker.initialise(views, pixels_a, pixels_b)
         return True
 
     def refused(self, frame: PairedFrame, reason: str) -> FrameOutputs:

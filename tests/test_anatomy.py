@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from femtrack_core.anatomy import (LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, find_landmarks,
                                    locate_landmarks, model_anatomical_frame)
-from femtrack_core.shared_data import lower_limb_dir
+from femtrack_core.datasets.shared_data import lower_limb_dir
 from femtrack_core.ssm import default_model
 from femtrack_core.transform import SimilarityTransform
 

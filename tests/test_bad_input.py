@@ -23,7 +23,7 @@ from _ros_env import loopback_process_environment
 
 from femtrack.msg import Landmark, TrackerState
 from femtrack_core.ga import GAConfig
-from femtrack_core.simulate import simulate_sequence
+from femtrack_core.validation.simulate import simulate_sequence
 from femtrack_core.ssm import default_model
 from femtrack_core.tracker import TrackerConfig
 from femtrack_ros import topics
@@ -31,7 +31,7 @@ from femtrack_ros.bag import BagWriter
 from femtrack_ros.conversions import (MAX_IMAGE_PIXELS, ConversionError, array_to_image, arrays_to_landmarks,
                                       image_to_array, ns_to_stamp, view_to_calibration)
 from femtrack_ros.processing import FrameProcessor, InputAssembler
-from femtrack_ros.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
+from femtrack_ros.tools.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
 
 BAD = TrackerState.STATUS_BAD_INPUT
 WAITING = TrackerState.STATUS_WAITING_FOR_LANDMARKS
@@ -428,7 +428,7 @@ def _copy(source, target, *, skip=(), retype=None):
 
 
 def _unknown_schema(source, target):
-    import femtrack_ros.bag as bag_module
+    import femtrack_ros.bag.writer as bag_module
     original = bag_module.message_definition
     with pytest.MonkeyPatch.context() as patch:  # let the writer store a type that is not installed
         patch.setattr(bag_module, "message_definition",

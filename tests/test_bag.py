@@ -25,7 +25,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Header, String
 
 from femtrack.msg import Landmark, Landmarks, Silhouette, TrackerState, XRayCalibration
-from femtrack_ros import bag_commands
+from femtrack_ros.tools import bag_commands
 from femtrack_ros.bag import (
     BagError,
     BagReader,
@@ -445,7 +445,7 @@ def test_writer_rejects_existing_bag_and_wrong_types(test_bag, tmp_path):
 def test_info_command_on_bad_input_one_line_no_traceback(tmp_path):
     (tmp_path / "junk.mcap").write_bytes(b"junk" * 100)
     result = subprocess.run(
-        [sys.executable, "-m", "femtrack_ros.bag_commands", "info", str(tmp_path / "junk.mcap")],
+        [sys.executable, "-m", "femtrack_ros.tools.bag_commands", "info", str(tmp_path / "junk.mcap")],
         capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, cwd=REPO, env=ros_env(),
     )  # fmt: skip
     assert result.returncode == 1
@@ -515,7 +515,7 @@ def processes():
 
     def start(*args, log: Path) -> subprocess.Popen:
         process = subprocess.Popen(
-            [sys.executable, "-m", "femtrack_ros.bag_commands", *args],
+            [sys.executable, "-m", "femtrack_ros.tools.bag_commands", *args],
             stdout=open(log.with_suffix(".out"), "w"),
             stderr=open(log.with_suffix(".err"), "w"),
             cwd=REPO,
@@ -535,7 +535,7 @@ def record_while_playing(processes, source: Path, target: Path, record_args: lis
     """Record into ``target`` while ``source`` is played; returns the recorder's output."""
     recorder = processes("record", "-o", str(target), *record_args, log=target.with_name(target.name + "_record"))
     play = subprocess.run(
-        [sys.executable, "-m", "femtrack_ros.bag_commands", "play", str(source),
+        [sys.executable, "-m", "femtrack_ros.tools.bag_commands", "play", str(source),
          "--wait-for-subscribers", "1", "--wait-timeout", "15", *play_args],
         capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, cwd=REPO, env=ros_env(),
     )  # fmt: skip

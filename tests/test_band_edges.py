@@ -17,7 +17,7 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from femtrack_core.contours import band_edges, extract_edges, mask_outline, silhouette_band
-from femtrack_core.drr import Volume, render_drr, to_radiograph
+from femtrack_core.validation.drr import Volume, render_drr, to_radiograph
 from femtrack_core.geometry import XRayView
 
 SIZE = 256

@@ -5,7 +5,7 @@ import pytest
 
 from femtrack_core import calibration_formats as cf
 from femtrack_core.geometry import XRayView
-from femtrack_core.shared_data import jtml_dir
+from femtrack_core.datasets.shared_data import jtml_dir
 
 K = np.array([[4500.0, 0.0, 400.0], [0.0, 4520.0, 580.0], [0.0, 0.0, 1.0]])
 ANGLES = np.radians([20.0, -35.0, 10.0])
@@ -119,7 +119,7 @@ def test_jtml_camcal_files_read():
 @pytest.mark.skipif(jtml_dir() is None, reason="../shared/data/jtml-biplane-tka is absent")
 def test_jtml_reference_positions_agree_between_cameras():
     """Both cameras' JT_EULER_312 translations are the same world point (the camera-frame convention)."""
-    from femtrack_core import jtml
+    from femtrack_core.datasets.jtml import data as jtml
 
     views = tuple(cf.read_camcal(jtml_dir() / "Camcal" / f"Camcal{i}.txt") for i in (1, 2))
     poses = np.stack([jtml.read_jts(jtml_dir() / f"Cam{i}" / "fem_poses.jts")[:40] for i in (1, 2)])

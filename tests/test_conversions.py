@@ -7,7 +7,7 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from femtrack.msg import Landmark, Landmarks
-from femtrack_core.simulate import rig_view
+from femtrack_core.validation.simulate import rig_view
 from femtrack_core.transform import SimilarityTransform
 from femtrack_ros.conversions import (ConversionError, array_to_image, arrays_to_landmarks, calibration_to_view,
                                       camera_info_to_view, image_to_array, landmarks_to_arrays, msg_to_pose,

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from femtrack_core.drr import (MU_WATER_PER_MM, Volume, read_dicom_series, read_nifti, read_nrrd,
+from femtrack_core.validation.drr import (MU_WATER_PER_MM, Volume, read_dicom_series, read_nifti, read_nrrd,
                                render_drr, to_radiograph)
 from femtrack_core.geometry import XRayView
 

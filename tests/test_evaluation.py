@@ -1,11 +1,11 @@
-"""Known answers for the benchmark statistics (femtrack_core.evaluation)."""
+"""Known answers for the benchmark statistics (femtrack_core.validation.evaluation)."""
 
 import numpy as np
 import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from femtrack_core.evaluation import (anatomical_error, kruskal_between, precision, signed_surface_distances,
+from femtrack_core.validation.evaluation import (pose_error, kruskal_between, precision, signed_surface_distances,
                                       summarise_distances, summarise_errors)
 from femtrack_core.transform import SimilarityTransform
 
@@ -16,8 +16,8 @@ def test_anatomical_error_reads_a_known_offset_in_the_true_frame():
     # Move the anatomical frame by 2 deg about its own X and 1.5 mm along its own Y.
     offset = SimilarityTransform(Rotation.from_euler("x", 2, degrees=True), np.array([0.0, 1.5, 0.0]))
     tracked = truth * frame * offset * frame.inverse()
-    np.testing.assert_allclose(anatomical_error(tracked, frame, truth, frame), [2, 0, 0, 0, 1.5, 0], atol=1e-9)
-    np.testing.assert_allclose(anatomical_error(truth, frame, truth, frame), np.zeros(6), atol=1e-9)
+    np.testing.assert_allclose(pose_error(tracked, truth, estimate_frame=frame, truth_frame=frame), [2, 0, 0, 0, 1.5, 0], atol=1e-9)
+    np.testing.assert_allclose(pose_error(truth, truth, estimate_frame=frame, truth_frame=frame), np.zeros(6), atol=1e-9)
 
 
 def test_precision_of_a_constant_offset_per_sequence_is_zero():

@@ -10,7 +10,7 @@ from femtrack_core.pose_export import write_landmarks
 from femtrack_core.ssm import default_model
 from femtrack_ros import topics
 from femtrack_ros.bag import BagReader
-from femtrack_ros.import_command import main
+from femtrack_ros.tools.import_command import main
 
 SIZE = (48, 32)  # width, height
 

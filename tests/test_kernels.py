@@ -7,9 +7,10 @@ from scipy.spatial import cKDTree
 from femtrack_core.cost import ContourObservation, match_view, silhouette_cost
 from femtrack_core.kernels import nearest_neighbours, population_costs
 from femtrack_core.silhouette import MeshTopology, contour_vertices
-from femtrack_core.simulate import simulate_sequence
+from femtrack_core.validation.simulate import simulate_sequence
 from femtrack_core.ssm import default_model
-from femtrack_core.tracker import PAPER_HALF_RANGE, posed_population
+from femtrack_core.pose_search import posed_population
+from femtrack_core.tracker import PAPER_HALF_RANGE
 
 
 @pytest.fixture(scope="module")

@@ -22,13 +22,14 @@ from _ros_env import loopback_process_environment
 
 from femtrack.msg import TrackerState
 from femtrack_core.anatomy import model_anatomical_frame
-from femtrack_core.simulate import simulate_sequence
+from femtrack_core.validation.simulate import simulate_sequence
 from femtrack_core.ssm import default_model
 from femtrack_ros import topics
 from femtrack_ros.bag import BagReader
 from femtrack_ros.node import FemtrackNode
-from femtrack_ros.offline import config_from_overrides, track_bag
-from femtrack_ros.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
+from femtrack_ros.parameters import config_from_overrides
+from femtrack_ros.tools.track_command import track_bag
+from femtrack_ros.tools.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
 
 N_FRAMES = 3
 INPUT_TOPICS = (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS)
@@ -120,7 +121,7 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
             assert [info.topic_type for info in infos] == [type_name]
             assert infos[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
         # The node's inputs only (nobody listens to the ground truth), once the node subscribes to them.
-        processes.append(subprocess.Popen([sys.executable, "-m", "femtrack_ros.bag_commands", "play",
+        processes.append(subprocess.Popen([sys.executable, "-m", "femtrack_ros.tools.bag_commands", "play",
                                            str(input_bag), "--topics", *INPUT_TOPICS, "--wait-for-subscribers", "1",
                                            "--wait-timeout", "30", "--wait-for-all-acked", "5000"], env=environment))
         # Frame 0 runs the GA and the shape fit: generous on a loaded machine.
@@ -180,7 +181,7 @@ def test_offline_track_of_a_truncated_bag_leaves_no_output(input_bag, tmp_path):
     with pytest.raises(BagError):
         track_bag(broken, output, config_from_overrides([]))
     assert not output.exists()
-    result = subprocess.run([sys.executable, "-m", "femtrack_ros.offline", str(broken), "-o", str(output)],
+    result = subprocess.run([sys.executable, "-m", "femtrack_ros.tools.track_command", str(broken), "-o", str(output)],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 1 and "Traceback" not in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and not output.exists()

@@ -5,11 +5,11 @@ import pytest
 import trimesh
 from skimage.draw import polygon
 
-from femtrack_core.drr import render_drr
+from femtrack_core.validation.drr import render_drr
 from femtrack_core.geometry import XRayView
-from femtrack_core.phantom import (axial_clearance, build_knee_phantom, flexion_transform,
+from femtrack_core.validation.phantom import (axial_clearance, build_knee_phantom, flexion_transform,
                                    load_subject_meshes, surface_distance)
-from femtrack_core.shared_data import lower_limb_dir
+from femtrack_core.datasets.shared_data import lower_limb_dir
 
 pytestmark = pytest.mark.skipif(lower_limb_dir() is None,
                                 reason="needs ../shared/data/llp26-lower-limb (see shared/data/README.md)")

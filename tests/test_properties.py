@@ -12,7 +12,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
 
 from femtrack.msg import Landmark, Landmarks, XRayCalibration
-from femtrack_core.simulate import rig_view
+from femtrack_core.validation.simulate import rig_view
 from femtrack_core.transform import SimilarityTransform
 from femtrack_ros.bag import MCAP_MAGIC, BagError, BagReader, BagWriter
 from femtrack_ros.conversions import (IMAGE_ENCODINGS, ConversionError, calibration_to_view, camera_info_to_view,

@@ -1,4 +1,4 @@
-"""The paper's protocol (femtrack_core.protocol) and a small end-to-end benchmark run.
+"""The paper's protocol (femtrack_core.validation.protocol) and a small end-to-end benchmark run.
 
 Small images (512 px) and coarse voxels (1 mm) keep this to well under a
 minute; the full protocol is ``make benchmark``. Skipped without the llp26 data.
@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from femtrack_core.shared_data import lower_limb_dir
+from femtrack_core.datasets.shared_data import lower_limb_dir
 
 pytestmark = pytest.mark.skipif(lower_limb_dir() is None, reason="../shared/data/llp26-lower-limb is absent")
 
@@ -17,19 +17,19 @@ PATIENT = "S05"
 
 @pytest.fixture(scope="module")
 def ssm(tmp_path_factory):
-    from femtrack_core.benchmark import benchmark_ssm
+    from femtrack_core.validation.protocol import benchmark_ssm
     return benchmark_ssm(["S05", "S13", "S21"], tmp_path_factory.mktemp("ssm"))
 
 
 @pytest.fixture(scope="module")
 def patient(ssm):
-    from femtrack_core.protocol import load_patient
+    from femtrack_core.validation.protocol import load_patient
     return load_patient(PATIENT, ssm)
 
 
 @pytest.fixture(scope="module")
 def config():
-    from femtrack_core.protocol import ProtocolConfig
+    from femtrack_core.validation.protocol import ProtocolConfig
     return ProtocolConfig(n_frames=2, image_size=512, voxel_mm=(1.0, 1.0, 1.0))
 
 
@@ -40,12 +40,12 @@ def cache(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def static(patient, config, cache):
-    from femtrack_core.protocol import record
+    from femtrack_core.validation.protocol import record
     return record(patient, "static", config, cache_dir=cache)
 
 
 def test_patient_is_held_out_and_its_ct_shape_is_the_cropped_femur(ssm, patient):
-    from femtrack_core.protocol import load_patient
+    from femtrack_core.validation.protocol import load_patient
     assert PATIENT not in ssm.subjects
     assert patient.ct_model.n_modes == 0 and np.array_equal(patient.ct_model.faces, ssm.faces)
     kept = np.asarray(ssm.metadata["crop"]["kept_vertex_ids"])
@@ -84,14 +84,14 @@ def test_static_variant_turns_the_views_about_the_ml_axis_and_keeps_the_femur(pa
 
 
 def test_cache_returns_the_same_images(patient, config, cache, static):
-    from femtrack_core.protocol import record
+    from femtrack_core.validation.protocol import record
     again = record(patient, "static", config, cache_dir=cache)
     for name in static.images:
         np.testing.assert_array_equal(again.images[name], static.images[name])
 
 
 def test_flexion_variant_moves_the_knee_in_a_static_rig(patient, config, cache):
-    from femtrack_core.protocol import record
+    from femtrack_core.validation.protocol import record
     flexion = record(patient, "flexion", config, cache_dir=cache)
     sequence = flexion.sequence("L0-L10")
     views = [f.views for f in sequence.frames]
@@ -102,9 +102,12 @@ def test_flexion_variant_moves_the_knee_in_a_static_rig(patient, config, cache):
     assert not np.array_equal(sequence.frames[0].images[0], sequence.frames[1].images[0])
 
 
-def test_small_end_to_end_run_tracks_the_ct_shape(ssm, static):
-    from femtrack_core.benchmark import aggregate, track_sequence
-    run = track_sequence(static.sequence("L0-F"), ssm, "CT", "default")
+def test_small_end_to_end_run_tracks_the_ct_shape(patient, static):
+    from femtrack_core.validation.report import aggregate
+    from femtrack_ros.benchmarks.driver import run_sequence
+    from femtrack_ros.parameters import default_config
+    run = run_sequence(static.sequence("L0-F"), patient.ct_model, default_config())
+    run.update(patient=PATIENT, variant="static", setup="L0-F", shape="CT", mode="default")
     errors = np.abs(np.array(run["errors"]))
     # Loose: 0.6 mm pixels and 1 mm voxels, 2-3x coarser than the benchmark.
     assert errors[:, :3].max() < 3.0 and errors[:, 3:].max() < 3.0

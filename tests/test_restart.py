@@ -6,7 +6,8 @@ from geometry_msgs.msg import PoseWithCovarianceStamped
 from std_msgs.msg import Header
 
 from femtrack.msg import TrackerState
-from femtrack_core.simulate import pose_error, simulate_sequence
+from femtrack_core.validation.evaluation import pose_error
+from femtrack_core.validation.simulate import simulate_sequence
 from femtrack_core.ssm import default_model
 from femtrack_core.tracker import TrackerConfig
 from femtrack_ros.conversions import array_to_image, arrays_to_landmarks, ns_to_stamp, pose_to_msg, view_to_calibration
@@ -67,7 +68,7 @@ def _landmarks(model, sequence):
 def _assert_resumed(pose, reference):
     # The shape and scale are refitted at the re-initialisation, from a later
     # frame: the resumed track agrees with the uninterrupted one within 0.5 deg / 0.5 mm.
-    rotation, translation = pose_error(pose, reference)
+    rotation, translation = np.split(pose_error(pose, reference), 2)
     assert np.abs(rotation).max() < 0.5 and np.abs(translation).max() < 0.5
 
 

@@ -3,12 +3,12 @@
 No landmarks are published, so the node pairs, checks and reports every frame
 (WAITING_FOR_LANDMARKS) without tracking: the pipeline (DDS, pairing, queue,
 state publishing) is soaked while the CPU stays moderate. The 10-minute run with
-tracking is ``python -m femtrack_ros.soak --minutes 10``.
+tracking is ``python -m femtrack_ros.benchmarks.soak --minutes 10``.
 """
 
 import os
 
-from femtrack_ros.soak import run_soak
+from femtrack_ros.benchmarks.soak import run_soak
 
 
 def test_short_soak_loses_nothing_and_keeps_memory_flat(monkeypatch):

@@ -22,7 +22,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import String
 
 from femtrack.msg import TrackerState
-from femtrack_ros.topic_commands import RateStatistics, message_to_yaml
+from femtrack_ros.tools.topic_commands import RateStatistics, message_to_yaml
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = str(1 + (os.getpid() + 53) % 97)  # this test run's own DDS domain
@@ -101,7 +101,7 @@ def results(talker):
     """Run every command concurrently once the talker is up; name -> CompletedProcess."""
     processes = {
         name: subprocess.Popen(
-            [sys.executable, "-m", "femtrack_ros.topic_commands", *args],
+            [sys.executable, "-m", "femtrack_ros.tools.topic_commands", *args],
             stdout=subprocess.PIPE,
             stderr=subprocess.PIPE,
             text=True,

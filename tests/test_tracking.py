@@ -1,7 +1,7 @@
 """Known answers for the cost, the GA and the tracker on silhouette-only scenes.
 
 The scenes are the default SSM's mesh rendered at a known pose in the paper's
-L0--F rig (:func:`femtrack_core.simulate.simulate_sequence`), so the exact
+L0--F rig (:func:`femtrack_core.validation.simulate.simulate_sequence`), so the exact
 answer is known and the contour has no edge-detection error.
 """
 
@@ -12,9 +12,11 @@ from femtrack_core.contours import render_mask
 from femtrack_core.cost import ContourObservation, match_view, silhouette_cost
 from femtrack_core.ga import GAConfig, minimise_ga
 from femtrack_core.silhouette import MeshTopology
-from femtrack_core.simulate import pose_error, rig_view, simulate_sequence
+from femtrack_core.validation.evaluation import pose_error
+from femtrack_core.validation.simulate import rig_view, simulate_sequence
 from femtrack_core.ssm import default_model
-from femtrack_core.tracker import FemurTracker, TrackerConfig, posed_population
+from femtrack_core.pose_search import posed_population
+from femtrack_core.tracker import FemurTracker, TrackerConfig
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +96,7 @@ def test_paper_ga_recovers_known_pose(model, sequence):
     start = np.array([4.0, -3.0, 3.0, 3.0, -4.0, 2.0, 0.03])
     tracker = known_shape_tracker(model, sequence, "paper", start)
     result = tracker.track(sequence.frames[0].views, sequence.frames[0].contours)
-    rotation, translation = pose_error(result.pose, sequence.frames[0].true_pose)
+    rotation, translation = np.split(pose_error(result.pose, sequence.frames[0].true_pose), 2)
     # Stated tolerance: the GA ends within 2.5 deg, 1.5 mm and 3 % scale of the truth.
     assert np.abs(rotation).max() < 2.5
     assert np.abs(translation).max() < 1.5
@@ -107,7 +109,7 @@ def test_default_mode_tracks_known_shape_accurately(model, sequence):
     tracker = known_shape_tracker(model, sequence, "default", np.array([4.0, -3.0, 3.0, 3.0, -4.0, 2.0, 0.0]))
     for frame in sequence.frames:
         result = tracker.track(frame.views, frame.contours)
-        rotation, translation = pose_error(result.pose, frame.true_pose)
+        rotation, translation = np.split(pose_error(result.pose, frame.true_pose), 2)
         assert np.abs(rotation).max() < 0.2 and np.abs(translation).max() < 0.2
         assert not result.lost
 
@@ -130,7 +132,7 @@ def test_tracker_requires_initialisation_and_checks_input(model, sequence):
 def test_landmark_initialisation_is_close(model, sequence):
     tracker = FemurTracker(model, shape_weights=sequence.true_weights)
     initial = tracker.initialise(sequence.frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
-    rotation, translation = pose_error(initial.pose, sequence.frames[0].true_pose)
+    rotation, translation = np.split(pose_error(initial.pose, sequence.frames[0].true_pose), 2)
     # 2 px click noise: a few degrees and millimetres, inside the GA's +-10 deg / +-10 mm.
     assert np.abs(rotation).max() < 5.0 and np.abs(translation).max() < 5.0
     assert initial.ray_gaps.shape == (7,) and np.all(initial.residuals < 5.0)
@@ -144,7 +146,7 @@ def test_default_mode_recovers_from_a_jump_beyond_the_band(model, sequence):
     jumped = frame.true_pose.perturbed(np.array([0, 0, 0, 0, 0, 40.0, 0]))
     images = tuple(render_mask(jumped.apply(sequence.true_vertices), model.faces, view) for view in frame.views)
     result = tracker.track_images(frame.views, images)
-    rotation, translation = pose_error(result.pose, jumped)
+    rotation, translation = np.split(pose_error(result.pose, jumped), 2)
     assert not result.lost, result.lost_reason
     # Canny edges of a 512^2 image with 0.6 mm pixels: within 0.5 deg and 0.5 mm.
     assert np.abs(rotation).max() < 0.5 and np.abs(translation).max() < 0.5
@@ -161,7 +163,7 @@ def test_a_frame_without_the_bone_is_lost_and_the_last_good_pose_kept(model, seq
     assert tracker.pose is good  # the next frame starts from the last good pose, not a drifted one
     result = tracker.track_images(frame.views, frame.images)
     assert not result.lost
-    assert np.abs(np.concatenate(pose_error(result.pose, frame.true_pose))).max() < 0.5
+    assert np.abs(pose_error(result.pose, frame.true_pose)).max() < 0.5
 
 
 def test_a_bone_leaving_the_field_of_view_is_reported(model):

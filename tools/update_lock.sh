@@ -34,14 +34,15 @@ TOP_LEVEL=(
   numpy
   scipy
   trimesh
+  fast-simplification  # trimesh's quadric mesh decimation
   scikit-image
   matplotlib
   pyyaml
   mcap
   mcap-ros2-support
   tqdm
-  numba            # femtrack_core.drr ray marcher
-  pydicom          # CT readers in femtrack_core.drr (DICOM, NRRD, NIfTI)
+  numba            # femtrack_core.validation.drr ray marcher
+  pydicom          # CT readers in femtrack_core.validation.drr (DICOM, NRRD, NIfTI)
   pynrrd
   nibabel
   # tests

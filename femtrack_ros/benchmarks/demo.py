@@ -17,7 +17,6 @@ import os
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import rclpy
@@ -26,14 +25,15 @@ from rclpy.executors import SingleThreadedExecutor
 
 from femtrack.msg import TrackerState
 from femtrack_core.anatomy import model_anatomical_frame
-from femtrack_core.simulate import pose_error
+from femtrack_core.datasets.shared_data import REPO_ROOT
+from femtrack_core.validation.evaluation import pose_error
 from femtrack_core.ssm import ShapeModel
 from femtrack_ros import topics
 from femtrack_ros.bag import BagReader
 from femtrack_ros.conversions import msg_to_pose, stamp_to_ns
-from femtrack_ros.sequence_bag import DEMO_MODEL
+from femtrack_ros.tools.sequence_bag import DEMO_MODEL
 
-DEMO_BAG = Path(__file__).resolve().parent.parent / "bags" / "demo"
+DEMO_BAG = REPO_ROOT / "bags" / "demo"
 DEMO_DOMAIN_ID = "42"
 STATUS_NAMES = {value: name[len("STATUS_"):] for name, value in vars(TrackerState).items()
                 if name.startswith("STATUS_")}
@@ -53,7 +53,7 @@ def state_errors(state: TrackerState, truth, model) -> np.ndarray:
     """(6,) errors (deg, deg, deg, mm, mm, mm) of a state's pose, in the true anatomical frame."""
     weights = np.asarray(state.shape_weights, dtype=float)
     tracked = msg_to_pose(state.pose, state.scale) * model_anatomical_frame(model, weights)
-    rotation, translation = pose_error(tracked, truth)
+    rotation, translation = np.split(pose_error(tracked, truth), 2)
     return np.concatenate([rotation, translation])
 
 
@@ -113,7 +113,7 @@ def run_live(bag_path, *, mode: str, model_path, timeout_s: float) -> list:
         print(f"femtrack demo: node up in domain {environment['ROS_DOMAIN_ID']}; replaying {bag_path} "
               f"({expected} frames, {mode} mode)", flush=True)
         processes.append(subprocess.Popen(
-            [sys.executable, "-m", "femtrack_ros.bag_commands", "play", str(bag_path),
+            [sys.executable, "-m", "femtrack_ros.tools.bag_commands", "play", str(bag_path),
              "--topics", topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS,
              "--wait-for-subscribers", "1", "--wait-timeout", "30", "--wait-for-all-acked", "5000"], env=environment))
         deadline = time.monotonic() + timeout_s

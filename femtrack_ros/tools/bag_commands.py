@@ -13,9 +13,9 @@ Examples
 --------
 ::
 
-    python -m femtrack_ros.bag_commands record -o run1 /tracker/state /xray/landmarks
-    python -m femtrack_ros.bag_commands play run1 --rate 2 --clock
-    python -m femtrack_ros.bag_commands info run1
+    python -m femtrack_ros.tools.bag_commands record -o run1 /tracker/state /xray/landmarks
+    python -m femtrack_ros.tools.bag_commands play run1 --rate 2 --clock
+    python -m femtrack_ros.tools.bag_commands info run1
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ views, L0 (lateral), L10 (L0 rotated 10 deg) and F (frontal, 90 deg); over
 ``t = 0..10`` the sources and detectors rotate 8 deg per step about the femur,
 i.e. 80 deg of simulated flexion; the set-ups L0--L10 and L0--F share L0.
 
-Here the CT is a :func:`~femtrack_core.phantom.build_knee_phantom` of a
+Here the CT is a :func:`~femtrack_core.validation.phantom.build_knee_phantom` of a
 subject held out of the SSM, and two variants are generated:
 
 ``"static"`` (as published)
@@ -14,13 +14,13 @@ subject held out of the SSM, and two variants are generated:
     medio-lateral axis (the true anatomical X axis, transepicondylar, see
     :mod:`femtrack_core.anatomy`) through the knee centre (the centre of the
     bounding box of the femur's distal 30 mm, the point
-    :func:`~femtrack_core.phantom.flexion_transform` rotates about). The
+    :func:`~femtrack_core.validation.phantom.flexion_transform` rotates about). The
     rotation sign makes the femur, seen from the rig, flex (its shaft tilts
     posteriorly). The tracker is given the rotated views as its calibrations,
     so the true femur pose is the same at every step.
 ``"flexion"``
     A static rig; at step ``t`` the tibia+fibula flexes by ``8 t`` deg about
-    the knee axis (:func:`~femtrack_core.phantom.flexion_transform`; the
+    the knee axis (:func:`~femtrack_core.validation.phantom.flexion_transform`; the
     patella stays with the femur) and the phantom is re-voxelised, so the
     overlap of the bones changes from frame to frame; on top, the whole knee
     moves a little out of plane: a seeded rigid motion ``K_t`` of all bones
@@ -37,7 +37,7 @@ with the benchmark SSM's kept vertex ids (a zero-mode :class:`ShapeModel`
 sharing the SSM's faces and landmark ids, model frame = data frame shifted to
 the crop's centroid). Its anatomical frame uses those landmarks and the long
 axis from the epicondylar midpoint to the femoral-head centre of the
-subject's *whole* femur (the SSM's own rule, :mod:`femtrack_core.build_ssm`),
+subject's *whole* femur (the SSM's own rule, :mod:`femtrack_core.datasets.build_ssm`),
 stored as ``metadata["anatomy"]["long_axis"]`` so that
 :func:`~femtrack_core.anatomy.model_anatomical_frame` works on it as on the
 SSM. True poses map the CT shape's model frame to the world.
@@ -63,11 +63,12 @@ from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array, positive, positive_int
 from femtrack_core.anatomy import analyse_whole_femur, model_anatomical_frame
-from femtrack_core.drr import render_drr, to_radiograph
+from femtrack_core.validation.drr import render_drr, to_radiograph
 from femtrack_core.geometry import XRayView
-from femtrack_core.phantom import build_knee_phantom, flexion_transform, load_subject_meshes
-from femtrack_core.shared_data import REPO_ROOT
-from femtrack_core.simulate import rig_view
+from femtrack_core.validation.phantom import build_knee_phantom, flexion_transform, knee_centre, load_subject_meshes
+from femtrack_core.datasets.build_ssm import build_distal_femur_model
+from femtrack_core.datasets.shared_data import lower_limb_dir
+from femtrack_core.validation.simulate import rig_view
 from femtrack_core.ssm import ShapeModel
 from femtrack_core.transform import SimilarityTransform
 
@@ -82,12 +83,8 @@ VARIANTS = ("static", "flexion")
 #: Subjects held out of the benchmark SSM: the three "patients".
 DEFAULT_PATIENTS = ("S05", "S13", "S21")
 
-#: Where rendered sequences are cached (git-ignored).
-DEFAULT_CACHE_DIR = REPO_ROOT / "out" / "protocol"
-
-#: Height of the distal femur whose bounding-box centre is the knee centre, mm
-#: (the same rule as :func:`femtrack_core.phantom.flexion_transform`).
-_KNEE_CENTRE_DISTAL_MM = 30.0
+#: Where rendered sequences are cached by default: under the current directory.
+DEFAULT_CACHE_DIR = Path("out") / "protocol"
 
 
 @dataclass(frozen=True)
@@ -107,7 +104,7 @@ class ProtocolConfig:
     voxel_mm : (3,) float, mm
         Phantom voxel pitch (about the paper's CT: 0.35 x 0.35 x 0.5).
     photons_per_pixel : float or None
-        Poisson noise level of :func:`~femtrack_core.drr.to_radiograph`
+        Poisson noise level of :func:`~femtrack_core.validation.drr.to_radiograph`
         (``None``: noiseless, as the paper's DRRs).
     blur_sigma_px : float, px
         Detector blur (0: none).
@@ -176,7 +173,7 @@ class Patient:
     whole_femur : trimesh.Trimesh, mm
         The subject's whole femur in the data frame (the true surface).
     meshes : dict of str to trimesh.Trimesh
-        :func:`~femtrack_core.phantom.load_subject_meshes` output.
+        :func:`~femtrack_core.validation.phantom.load_subject_meshes` output.
     knee_centre : (3,) float, mm
         Centre of rotation of the protocol (module docstring).
     anatomical_frame : SimilarityTransform
@@ -278,6 +275,23 @@ class ProtocolRecording:
         return Sequence(self.patient, self.variant, setup, frames, tuple(self.clicks[n] for n in names))
 
 
+def benchmark_ssm(patients, work_dir) -> ShapeModel:
+    """The SSM built without ``patients`` (built once, then cached in ``work_dir``).
+
+    Raises
+    ------
+    ValueError
+        If it is not cached and the LLP26 data are absent.
+    """
+    path = Path(work_dir) / f"ssm_excluding_{'_'.join(sorted(patients))}.npz"
+    if not path.is_file():
+        if lower_limb_dir() is None:
+            raise ValueError("patients: the llp26 data (../shared/data/llp26-lower-limb) is needed to build the SSM")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        build_distal_femur_model(lower_limb_dir(), exclude=sorted(patients)).save(path)
+    return ShapeModel.load(path)
+
+
 def load_patient(subject: str, ssm: ShapeModel, data_dir=None) -> Patient:
     """The CT shape and truth of ``subject`` (see the module docstring).
 
@@ -288,7 +302,7 @@ def load_patient(subject: str, ssm: ShapeModel, data_dir=None) -> Patient:
     ssm : ShapeModel
         The benchmark SSM (its crop ids, faces and landmark ids are reused).
     data_dir : path, optional
-        llp26 folder (default: :func:`~femtrack_core.shared_data.lower_limb_dir`).
+        llp26 folder (default: :func:`~femtrack_core.datasets.shared_data.lower_limb_dir`).
 
     Returns
     -------
@@ -299,7 +313,7 @@ def load_patient(subject: str, ssm: ShapeModel, data_dir=None) -> Patient:
     try:
         kept_ids = np.asarray(ssm.metadata["crop"]["kept_vertex_ids"], dtype=np.int64)
     except (KeyError, TypeError):
-        raise ValueError("ssm: expected metadata['crop']['kept_vertex_ids'] (built by femtrack_core.build_ssm)") \
+        raise ValueError("ssm: expected metadata['crop']['kept_vertex_ids'] (built by femtrack_core.datasets.build_ssm)") \
             from None
     meshes = load_subject_meshes(subject, data_dir)
     whole = np.asarray(meshes["femur"].vertices, dtype=float)
@@ -318,9 +332,7 @@ def load_patient(subject: str, ssm: ShapeModel, data_dir=None) -> Patient:
                             "femoral_head_centre_mm": (head_centre - centroid).tolist()}}
     ct_model = ShapeModel(cropped - centroid, np.zeros((0, len(cropped), 3)), np.zeros(0), ssm.faces,
                           ssm.landmark_names, ssm.landmark_vertices, (subject,), metadata)
-    distal = whole[whole[:, 2] < whole[:, 2].min() + _KNEE_CENTRE_DISTAL_MM]
-    knee_centre = 0.5 * (distal.min(axis=0) + distal.max(axis=0))
-    return Patient(subject, ct_model, centroid, meshes["femur"], meshes, knee_centre,
+    return Patient(subject, ct_model, centroid, meshes["femur"], meshes, knee_centre(whole),
                    model_anatomical_frame(ct_model))
 
 

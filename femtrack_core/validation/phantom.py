@@ -2,8 +2,8 @@
 
 The phantom is the CT stand-in of paper section 2.4.1: the bones of one llp26
 subject (``../shared/data/llp26-lower-limb``) voxelised into a
-:class:`~femtrack_core.drr.Volume` of linear attenuation, which
-:func:`~femtrack_core.drr.render_drr` projects like a real CT.
+:class:`~femtrack_core.validation.drr.Volume` of linear attenuation, which
+:func:`~femtrack_core.validation.drr.render_drr` projects like a real CT.
 
 Frame and placement rule
 ------------------------
@@ -59,8 +59,8 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array, positive
-from femtrack_core.drr import MU_WATER_PER_MM, Volume
-from femtrack_core.shared_data import lower_limb_dir
+from femtrack_core.validation.drr import MU_WATER_PER_MM, Volume
+from femtrack_core.datasets.shared_data import lower_limb_dir
 
 #: CT numbers (HU) of the phantom's tissues.
 TISSUE_HOUNSFIELD = {"soft_tissue": 40.0, "cancellous": 300.0, "cortical": 1500.0}
@@ -144,12 +144,32 @@ def load_subject_meshes(subject: str = "S05", data_dir=None) -> dict:
     return meshes
 
 
+#: Height of the distal femur whose bounding-box centre is the knee centre, mm.
+KNEE_CENTRE_DISTAL_MM = 30.0
+
+
+def knee_centre(femur_vertices) -> np.ndarray:
+    """The knee centre: the centre of the bounding box of the femur's distal 30 mm, (3,) mm.
+
+    Roughly the centre of the condyles' posterior arcs; the point
+    :func:`flexion_transform` rotates about and the protocol moves the knee
+    about.
+
+    Parameters
+    ----------
+    femur_vertices : (V, 3) float, mm
+        The whole femur, in a frame whose ``z`` is proximal.
+    """
+    vertices = as_array("femur_vertices", femur_vertices, (None, 3))
+    distal = vertices[vertices[:, 2] < vertices[:, 2].min() + KNEE_CENTRE_DISTAL_MM]
+    return (distal.min(axis=0) + distal.max(axis=0)) / 2.0
+
+
 def flexion_transform(femur: trimesh.Trimesh, angle_deg: float) -> np.ndarray:
     """Rigid (4, 4) flexion of the tibia about an approximate knee axis.
 
     The axis is parallel to the frame's ``x`` (medial–lateral) axis through the
-    centre of the femur's distal 30 mm (the centre of its bounding box there),
-    roughly the centre of the condyles' posterior arcs. Positive angles swing
+    :func:`knee_centre`. Positive angles swing
     the tibia's distal end posteriorly (+y): knee flexion. The rotation is an
     approximation: check the clearance of the result if it matters.
 
@@ -161,9 +181,7 @@ def flexion_transform(femur: trimesh.Trimesh, angle_deg: float) -> np.ndarray:
     angle = float(angle_deg)
     if not np.isfinite(angle):
         raise ValueError(f"angle_deg: expected a finite angle, got {angle_deg!r}")
-    vertices = np.asarray(femur.vertices)
-    distal = vertices[vertices[:, 2] < vertices[:, 2].min() + 30.0]
-    centre = (distal.min(axis=0) + distal.max(axis=0)) / 2.0
+    centre = knee_centre(femur.vertices)
     rotation = Rotation.from_euler("x", angle, degrees=True).as_matrix()
     transform = np.eye(4)
     transform[:3, :3] = rotation

@@ -2,7 +2,7 @@
 
 Usage::
 
-    python -m femtrack_core.build_ssm [--data DIR] [--exclude S01 S02 ...] [--output PATH]
+    python -m femtrack_core.datasets.build_ssm [--data DIR] [--exclude S01 S02 ...] [--output PATH]
 
 Steps: (1) load every ``Sxx_femur.ply`` (vertex order kept: vertex i
 corresponds across subjects); (2) rigid GPA of the whole femurs, and on their
@@ -28,7 +28,7 @@ import numpy as np
 import trimesh
 
 from femtrack_core.anatomy import LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, locate_landmarks
-from femtrack_core.shared_data import lower_limb_dir
+from femtrack_core.datasets.shared_data import lower_limb_dir
 from femtrack_core.ssm import DEFAULT_MODEL_PATH, DISTAL_LENGTH_MM, ShapeModel, crop_distal, procrustes_align
 from femtrack_core.transform import register_similarity
 
@@ -110,7 +110,7 @@ def build_distal_femur_model(data_dir, *, exclude=(), length_mm: float = DISTAL_
         "units": "mm",
         "model_frame": ("origin at the centroid of the mean shape; axes of the LLP26 data: "
                         "+x lateral, +y posterior, +z proximal (LPS)"),
-        "build_command": "python -m femtrack_core.build_ssm" + (" --exclude " + " ".join(sorted(exclude)) if exclude else "")
+        "build_command": "python -m femtrack_core.datasets.build_ssm" + (" --exclude " + " ".join(sorted(exclude)) if exclude else "")
                          + ("" if length_mm == DISTAL_LENGTH_MM else f" --length-mm {length_mm:g}"),
         "build": {"excluded_subjects": sorted(exclude), "n_modes": n_modes,
                   "whole_femur_gpa_iterations": whole_iterations},
@@ -139,7 +139,7 @@ def build_distal_femur_model(data_dir, *, exclude=(), length_mm: float = DISTAL_
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m femtrack_core.build_ssm", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m femtrack_core.datasets.build_ssm", description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, default=lower_limb_dir(),
                         help="folder of the LLP26 Sxx_femur.ply files (default: ../shared/data/llp26-lower-limb)")
     parser.add_argument("--exclude", nargs="*", default=[], metavar="SUBJECT",

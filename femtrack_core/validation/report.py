@@ -1,41 +1,24 @@
-"""The paper's DRR benchmark (issue 3): protocol, tracking, errors and report.
+"""The validation benchmark's report: statistics of tracked runs, the paper's tables beside ours, boxplots.
 
-``python -m femtrack_core.benchmark [--patients S05 S13 S21] [--frames 11]
-[--modes paper default] [--variants static flexion] [--resume]``
-(``make benchmark`` runs it all).
-
-Runs 3 patients (subjects held out of the SSM) x {CT shape, SSM shape} x
-{L0--L10, L0--F} x {paper, default mode} x {static (as published), flexion
-variant} through :mod:`femtrack_core.protocol` and the tracker, and writes
-``docs/benchmark/README.md`` (tables in the paper's Table 1 layout with the
-paper's numbers beside them, per-axis medians, precision, Kruskal--Wallis
-p-values, the issue's targets), boxplots like the paper's Fig. 8--9 and the
-raw numbers as JSON. The benchmark SSM is built without the patients
-(``build_ssm --exclude``) into ``out/benchmark``. Each tracked sequence is
-saved as it ends (``out/benchmark/runs``) so that ``--resume`` continues an
-interrupted run and ``--report-only`` rebuilds the report from what finished.
-Everything is seeded: the same command gives the same numbers.
+Pure: it reads run records (the dicts
+:func:`femtrack_ros.benchmarks.driver.run_sequence` returns, with ``patient``,
+``variant``, ``setup``, ``shape`` and ``mode`` added) and writes
+``README.md`` (tables in the paper's Table 1 layout with the paper's numbers
+beside them, per-axis medians, precision, Kruskal--Wallis p-values, the
+issue's targets), boxplots like the paper's Fig. 8--9 and the raw numbers as
+JSON. ``python -m femtrack_ros.benchmarks.validation`` (``make benchmark``)
+runs the benchmark and calls it.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
-import platform
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
-from femtrack_core.anatomy import model_anatomical_frame
-from femtrack_core.build_ssm import build_distal_femur_model
-from femtrack_core.evaluation import (AXES, UNITS, anatomical_error, kruskal_between, remeaned,
-                                      signed_surface_distances, summarise_distances, summarise_errors)
-from femtrack_core.protocol import DEFAULT_PATIENTS, SETUPS, VARIANTS, ProtocolConfig, load_patient, record
-from femtrack_core.shared_data import REPO_ROOT, lower_limb_dir
-from femtrack_core.ssm import ShapeModel
-from femtrack_core.tracker import MODES, FemurTracker, TrackerConfig
+from femtrack_core.validation.evaluation import AXES, UNITS, kruskal_between, remeaned, summarise_errors
+from femtrack_core.validation.protocol import SETUPS
 
 SHAPES = ("CT", "SSM")
 
@@ -49,73 +32,6 @@ PAPER_SUMMARY = {"CT": "all median translation errors < 1 mm; rotations not quan
 
 #: The issue's targets for the default mode: median |error| per axis (deg, mm) and SSM mean |d| (mm).
 TARGETS = {"CT": (0.5, 0.5), "SSM": (1.5, 1.0), "surface_mean_abs_mm": 1.5}
-
-DEFAULT_OUTPUT = REPO_ROOT / "docs" / "benchmark"
-DEFAULT_WORK = REPO_ROOT / "out" / "benchmark"
-
-
-def benchmark_ssm(patients, work_dir=DEFAULT_WORK) -> ShapeModel:
-    """The SSM built without ``patients`` (cached in ``work_dir``)."""
-    path = Path(work_dir) / f"ssm_excluding_{'_'.join(sorted(patients))}.npz"
-    if not path.is_file():
-        if lower_limb_dir() is None:
-            raise ValueError("patients: the llp26 data (../shared/data/llp26-lower-limb) is needed to build the SSM")
-        build_distal_femur_model(lower_limb_dir(), exclude=sorted(patients)).save(path)
-    return ShapeModel.load(path)
-
-
-def track_sequence(sequence, model: ShapeModel, shape: str, mode: str, seed: int = 0, progress=None) -> dict:
-    """Track one set-up's sequence with one shape and mode; errors and surface statistics.
-
-    Parameters
-    ----------
-    sequence : femtrack_core.protocol.Sequence
-    model : ShapeModel
-        The SSM (used when ``shape == "SSM"``; the CT shape is the patient's).
-    shape : {"CT", "SSM"}
-    mode : {"paper", "default"}
-    seed : int
-    progress : callable, optional
-        Called after every frame.
-
-    Returns
-    -------
-    run : dict (JSON-serialisable)
-        ``errors`` (T, 6) (deg, deg, deg, mm, mm, mm), ``initial_error`` (6,),
-        ``elapsed_s``, ``lost``, ``mean_distance_mm`` per frame, ``surface``
-        (:func:`summarise_distances` at t = 0), ``scale`` per frame.
-    """
-    if shape not in SHAPES:
-        raise ValueError(f"shape: expected one of {SHAPES}, got {shape!r}")
-    patient = sequence.patient
-    tracked_model = patient.ct_model if shape == "CT" else model
-    tracker = FemurTracker(tracked_model, TrackerConfig(mode=mode, seed=seed))
-    first = sequence.frames[0]
-    initial = tracker.initialise(first.views, *sequence.clicks)
-    frame_of = model_anatomical_frame(tracked_model, tracker.shape_weights)
-    initial_error = anatomical_error(initial.pose, frame_of, first.true_pose, patient.anatomical_frame)
-    errors, elapsed, lost, distances, scales, surface = [], [], [], [], [], None
-    for frame in sequence.frames:
-        result = tracker.track_images(frame.views, frame.images)
-        if frame.index == 0:
-            # The shape is fitted at t = 0 and then fixed (paper Sect. 2.3).
-            frame_of = model_anatomical_frame(tracked_model, result.shape_weights)
-            fitted = result.pose.apply(tracked_model.instance(result.shape_weights))
-            truth = patient.whole_femur.copy()
-            truth.apply_transform((frame.true_pose * patient.rest_pose.inverse()).as_matrix())
-            surface = summarise_distances(signed_surface_distances(fitted, truth))
-        errors.append(anatomical_error(result.pose, frame_of, frame.true_pose, patient.anatomical_frame))
-        elapsed.append(result.elapsed)
-        lost.append(bool(result.lost))
-        distances.append(result.mean_distance)
-        scales.append(result.pose.scale)
-        if progress is not None:
-            progress()
-    return {"patient": patient.subject, "variant": sequence.variant, "setup": sequence.setup, "shape": shape,
-            "mode": mode, "errors": np.array(errors).tolist(), "initial_error": initial_error.tolist(),
-            "elapsed_s": elapsed, "lost": lost, "mean_distance_mm": distances, "scale": scales,
-            "surface": surface}
-
 
 def aggregate(runs: list) -> dict:
     """Statistics of finished runs, grouped by variant, mode, shape and set-up (the report's numbers)."""
@@ -221,7 +137,7 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict) -> 
         {"command": command, "settings": settings, "summary": summary, "targets": targets, "runs": runs},
         indent=1) + "\n")
     lines = ["# DRR benchmark of the femur tracker (paper protocol, issue 3)", "",
-             "Generated by `femtrack_core.benchmark`; do not edit by hand. Command:", "",
+             "Generated by `femtrack_core.validation.report`; do not edit by hand. Command:", "",
              f"    {command}", "",
              f"Settings: {json.dumps(settings)}", "",
              "Protocol (see `femtrack_core/protocol.py`): knee phantoms of llp26 subjects held out of the SSM, "
@@ -286,69 +202,3 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict) -> 
     readme = output_dir / "README.md"
     readme.write_text("\n".join(lines))
     return readme
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m femtrack_core.benchmark", description=__doc__.split("\n")[0])
-    parser.add_argument("--patients", nargs="+", default=list(DEFAULT_PATIENTS), metavar="SUBJECT")
-    parser.add_argument("--frames", type=int, default=11, help="time steps per sequence (paper: 11)")
-    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
-    parser.add_argument("--setups", nargs="+", default=list(SETUPS), choices=list(SETUPS))
-    parser.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=SHAPES)
-    parser.add_argument("--image-size", type=int, default=1024, help="detector side, px")
-    parser.add_argument("--voxel-mm", type=float, nargs=3, default=(0.35, 0.35, 0.5))
-    parser.add_argument("--photons", type=float, default=None, help="Poisson noise: photons per pixel (default none)")
-    parser.add_argument("--blur-px", type=float, default=0.0, help="detector blur sigma, px")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT, help="report folder")
-    parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="SSM, image cache and finished runs")
-    parser.add_argument("--resume", action="store_true", help="skip sequences already finished in --work")
-    parser.add_argument("--report-only", action="store_true", help="only rebuild the report from finished runs")
-    arguments = parser.parse_args(argv)
-    if lower_limb_dir() is None:
-        parser.error("the llp26 data (../shared/data/llp26-lower-limb) was not found")
-    from tqdm import tqdm
-
-    config = ProtocolConfig(n_frames=arguments.frames, image_size=arguments.image_size,
-                            field_mm=ProtocolConfig().field_mm, voxel_mm=tuple(arguments.voxel_mm),
-                            photons_per_pixel=arguments.photons, blur_sigma_px=arguments.blur_px,
-                            seed=arguments.seed)
-    settings = {"patients": sorted(arguments.patients), "frames": arguments.frames,
-                "image_size": arguments.image_size, "voxel_mm": list(arguments.voxel_mm),
-                "photons_per_pixel": arguments.photons, "blur_sigma_px": arguments.blur_px,
-                "seed": arguments.seed, "python": platform.python_version()}
-    runs_dir = arguments.work / "runs" / config.digest()
-    runs_dir.mkdir(parents=True, exist_ok=True)
-    ssm = benchmark_ssm(arguments.patients, arguments.work)
-    jobs = [(patient, variant, setup, shape, mode) for patient in arguments.patients for variant in arguments.variants
-            for setup in arguments.setups for shape in arguments.shapes for mode in arguments.modes]
-    command = "python -m femtrack_core.benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
-    if not arguments.report_only:
-        todo = [job for job in jobs if not (arguments.resume and (runs_dir / ("_".join(job) + ".json")).is_file())]
-        bar = tqdm(total=len(todo) * arguments.frames, unit="frame", desc="benchmark")
-        recordings = {}
-        for job in todo:
-            patient_id, variant, setup, shape, mode = job
-            if (patient_id, variant) not in recordings:
-                recordings.clear()  # one patient variant's images in memory at a time
-                bar.set_postfix_str(f"{patient_id} {variant}: images")
-                recordings[(patient_id, variant)] = record(load_patient(patient_id, ssm), variant, config,
-                                                           cache_dir=arguments.work / "images")
-            bar.set_postfix_str(" ".join(job))
-            started = time.perf_counter()
-            run = track_sequence(recordings[(patient_id, variant)].sequence(setup), ssm, shape, mode,
-                                 seed=arguments.seed, progress=lambda: bar.update(1))
-            run["wall_s"] = time.perf_counter() - started
-            (runs_dir / ("_".join(job) + ".json")).write_text(json.dumps(run) + "\n")
-        bar.close()
-    runs = [json.loads(path.read_text()) for job in jobs if (path := runs_dir / ("_".join(job) + ".json")).is_file()]
-    if not runs:
-        parser.error("no finished runs to report")
-    readme = write_report(runs, arguments.output, command, settings)
-    print(f"wrote {readme} ({len(runs)} of {len(jobs)} sequences)")
-    return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 
 #: Repository root (the folder holding ``package.xml``) when run from a checkout.
-REPO_ROOT = Path(__file__).resolve().parent.parent
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def shared_data_dir() -> Path | None:

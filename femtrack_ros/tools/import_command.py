@@ -5,7 +5,7 @@ Pairs the image files of two folders (view a, view b) by sorted file name
 number), reads one calibration per view (:mod:`femtrack_core.calibration_formats`)
 and the frame-0 landmark clicks (:func:`femtrack_core.pose_export.read_landmarks`,
 names of the shape model: ``--model`` or the embedded default), and writes the
-node's input bag (:func:`femtrack_ros.sequence_bag.write_sequence_bag`): images
+node's input bag (:func:`femtrack_ros.tools.sequence_bag.write_sequence_bag`): images
 stamped ``--frame-period`` apart, the calibrations latched, the landmarks at
 frame 0. ``femtrack track BAG -o OUT`` then tracks it.
 
@@ -90,7 +90,7 @@ def import_sequence(folder_a, folder_b, calibration_a, calibration_b, landmarks,
     """
     from femtrack_core.pose_export import read_landmarks
     from femtrack_core.ssm import ShapeModel, default_model
-    from femtrack_ros.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
+    from femtrack_ros.tools.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
 
     if not frame_period_s > 0:
         raise ImportInputError(f"--frame-period: expected a time > 0 s, got {frame_period_s}")

@@ -7,10 +7,10 @@ Examples
 --------
 ::
 
-    python -m femtrack_ros.topic_commands list -t
-    python -m femtrack_ros.topic_commands info /tracker/state -v
-    python -m femtrack_ros.topic_commands echo /tracker/state --once --field pose.position
-    python -m femtrack_ros.topic_commands hz /xray/image_a --window 50 -n 5
+    python -m femtrack_ros.tools.topic_commands list -t
+    python -m femtrack_ros.tools.topic_commands info /tracker/state -v
+    python -m femtrack_ros.tools.topic_commands echo /tracker/state --once --field pose.position
+    python -m femtrack_ros.tools.topic_commands hz /xray/image_a --window 50 -n 5
 """
 
 from __future__ import annotations

@@ -1,16 +1,13 @@
 """Speed benchmark (issue 5): per-stage timings, frames/s and accuracy of both modes.
 
-``python -m femtrack_ros.speed_benchmark [--patients S05 S13 S21] [--setups L0-L10 L0-F]
+``python -m femtrack_ros.benchmarks.speed [--patients S05 S13 S21] [--setups L0-L10 L0-F]
 [--shapes CT SSM] [--modes default paper]`` (``make benchmark-speed``).
 
-Each sequence of the validation protocol (:mod:`femtrack_core.protocol`,
+Each sequence of the validation protocol (:mod:`femtrack_core.validation.protocol`,
 flexion variant: a static rig and a moving knee, as a live session sees it;
-1024 x 1024 DRRs) is fed frame by frame through the node's own path, without
-DDS: ``sensor_msgs/Image`` messages in -> :class:`~femtrack_ros.processing.InputAssembler`
--> :class:`~femtrack_ros.processing.FrameProcessor` (image conversion,
-contours, tracking, output messages) -> every output message serialised as
-``publish`` would (CDR). The end-to-end time of a frame runs from its two
-images being handed over to the last output serialised. Stages:
+1024 x 1024 DRRs) is fed frame by frame through the node's own path without
+DDS (:func:`femtrack_ros.benchmarks.driver.run_sequence`, the node's default
+parameters but ``mode``). Stages:
 
 * ``contours``: edge extraction in both images;
 * ``matching``: model silhouettes and their matching to the contours (every
@@ -24,7 +21,7 @@ Frame 0 (landmarks, global search, shape fit) is an initialisation reported
 on its own; the frame rates are over frames 1..T-1. Accuracy is the pose
 error in the true anatomical frame (as the validation benchmark), both
 modes on the same frames. Peak memory is the process's maximum resident set.
-Writes ``docs/benchmark/SPEED.md`` and ``speed.json``.
+Writes ``SPEED.md`` and ``speed.json`` to ``--output``.
 """
 
 from __future__ import annotations
@@ -35,95 +32,23 @@ import os
 import platform
 import resource
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
-from rclpy.serialization import serialize_message
-from std_msgs.msg import Header
 
-from femtrack_core.anatomy import model_anatomical_frame
-from femtrack_core.benchmark import DEFAULT_OUTPUT, DEFAULT_WORK, SHAPES, benchmark_ssm
-from femtrack_core.evaluation import AXES, UNITS, anatomical_error, precision
-from femtrack_core.protocol import DEFAULT_PATIENTS, SETUPS, ProtocolConfig, load_patient, record
-from femtrack_core.shared_data import lower_limb_dir
-from femtrack_core.tracker import MODES, TrackerConfig
-from femtrack_ros.conversions import (IMAGE_ENCODINGS, array_to_image, arrays_to_landmarks, ns_to_stamp,
-                                      view_to_calibration)
-from femtrack_ros.processing import FrameProcessor, InputAssembler
+from femtrack_core.datasets.shared_data import lower_limb_dir
+from femtrack_core.tracker import MODES
+from femtrack_core.validation.evaluation import AXES, UNITS, precision
+from femtrack_core.validation.protocol import DEFAULT_PATIENTS, SETUPS, ProtocolConfig, benchmark_ssm, load_patient, record
+from femtrack_core.validation.report import SHAPES
+from femtrack_ros.benchmarks.driver import STAGES, run_sequence
+from femtrack_ros.parameters import default_config
 
-STAGES = ("contours", "matching", "optimiser", "messages", "publish")
+#: Default folders, under the current directory.
+DEFAULT_OUTPUT = Path("out") / "benchmark" / "report"
+DEFAULT_WORK = Path("out") / "benchmark"
 #: The issue's targets: default median and p95 end-to-end ms per frame; paper frames/s.
 TARGETS = {"default_median_ms": 33.0, "default_p95_ms": 50.0, "paper_fps": 1.0, "memory_mib": 1024.0}
-_ENCODING = {dtype: name for name, dtype in IMAGE_ENCODINGS.items()}
-
-
-def run_sequence(sequence, model, mode: str, *, publish_overlays: bool, seed: int = 0) -> dict:
-    """Feed one sequence through the node's processing path; timings and errors per frame.
-
-    Parameters
-    ----------
-    sequence : femtrack_core.protocol.Sequence
-    model : ShapeModel
-        The tracked model (the patient's CT shape or the SSM).
-    mode : {"default", "paper"}
-    publish_overlays : bool
-        Build the overlay images too (the node's ``publish_overlays``).
-    seed : int
-
-    Returns
-    -------
-    run : dict
-        ``end_to_end_s`` (T,), ``stages`` {stage: (T,) s}, ``errors`` (T, 6)
-        (deg, deg, deg, mm, mm, mm), ``lost`` (T,), ``predicted_sd`` (T, 6)
-        (mm, mm, mm, deg, deg, deg; 0 where not estimated).
-    """
-    processor = FrameProcessor(model, TrackerConfig(mode=mode, seed=seed), publish_overlays=publish_overlays)
-    assembler = InputAssembler(slop_ns=1_000_000, queue_size=4)
-    first = sequence.frames[0]
-    stamp0 = 1_000_000_000
-    for index, view in enumerate(first.views):
-        assembler.add_calibration(index, view_to_calibration(view, Header(stamp=ns_to_stamp(0), frame_id="world")))
-    processor.set_landmarks(arrays_to_landmarks(model.landmark_names, *sequence.clicks,
-                                                Header(stamp=ns_to_stamp(stamp0), frame_id="world")))
-    patient = sequence.patient
-    run = {"end_to_end_s": [], "stages": {stage: [] for stage in STAGES}, "errors": [], "lost": [],
-           "predicted_sd": []}
-    for frame in sequence.frames:
-        header = Header(stamp=ns_to_stamp(stamp0 + int(round(frame.stamp * 1e9))), frame_id="view")
-        messages = [array_to_image(image, _ENCODING[np.dtype(image.dtype)], header) for image in frame.images]
-        # Step 1: two images in (as the subscriptions hand them over).
-        started = time.perf_counter()
-        paired = assembler.add_image(0, messages[0], time.monotonic())
-        paired += assembler.add_image(1, messages[1], time.monotonic())
-        if len(paired) != 1:
-            raise RuntimeError(f"frame {frame.index}: expected one paired frame, got {len(paired)}")
-        # Step 2: the node's processing (conversion, contours, tracking, output messages).
-        outputs = processor.process(paired[0])
-        processed = time.perf_counter()
-        # Step 3: what publish() costs on top: CDR serialisation of every output.
-        for message in (outputs.state, outputs.pose, outputs.pose_with_covariance, *outputs.silhouettes,
-                        *outputs.overlays, outputs.mesh):
-            if message is not None:
-                serialize_message(message)
-        finished = time.perf_counter()
-        result = processor.last_result
-        if result is None:
-            raise RuntimeError(f"frame {frame.index}: not tracked: {outputs.state.message}")
-        timings = result.timings
-        run["end_to_end_s"].append(finished - started)
-        run["stages"]["contours"].append(timings["contours"])
-        run["stages"]["matching"].append(timings["matching"])
-        run["stages"]["optimiser"].append(timings["optimiser"])
-        run["stages"]["messages"].append(processed - started - timings["contours"] - result.elapsed)
-        run["stages"]["publish"].append(finished - processed)
-        frame_of = model_anatomical_frame(model, result.shape_weights)
-        run["errors"].append(anatomical_error(result.pose, frame_of, frame.true_pose,
-                                              patient.anatomical_frame).tolist())
-        run["lost"].append(result.lost)
-        sd = np.sqrt(np.clip(np.diag(result.covariance), 0.0, None))
-        run["predicted_sd"].append(np.concatenate([sd[:3], np.degrees(sd[3:])]).tolist())
-    return run
 
 
 def summarise(runs: list) -> dict:
@@ -220,7 +145,7 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m femtrack_ros.speed_benchmark",
+    parser = argparse.ArgumentParser(prog="python -m femtrack_ros.benchmarks.speed",
                                      description=__doc__.split("\n")[0])
     parser.add_argument("--patients", nargs="+", default=list(DEFAULT_PATIENTS), metavar="SUBJECT")
     parser.add_argument("--setups", nargs="+", default=list(SETUPS), choices=list(SETUPS))
@@ -245,7 +170,7 @@ def main(argv=None) -> int:
             for shape in arguments.shapes:
                 model = patient.ct_model if shape == "CT" else ssm
                 for mode in arguments.modes:
-                    run = run_sequence(sequence, model, mode, publish_overlays=arguments.overlays)
+                    run = run_sequence(sequence, model, default_config(mode=mode, publish_overlays=arguments.overlays))
                     run.update(patient=patient_id, setup=setup, shape=shape, mode=mode)
                     runs.append(run)
                     times = np.array(run["end_to_end_s"][1:]) * 1e3
@@ -256,7 +181,7 @@ def main(argv=None) -> int:
                 "machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
                 "load_before": load_before, "load_after": " ".join(f"{v:.2f}" for v in os.getloadavg()),
                 "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
-    command = "python -m femtrack_ros.speed_benchmark " + " ".join(argv if argv is not None else sys.argv[1:])
+    command = "python -m femtrack_ros.benchmarks.speed " + " ".join(argv if argv is not None else sys.argv[1:])
     readme = write_report(runs, summary, arguments.output, command.strip(), settings)
     print(readme.read_text())
     return 0

@@ -43,31 +43,40 @@ UNITS = ("deg", "deg", "deg", "mm", "mm", "mm")
 _CANDIDATE_TRIANGLES = 24
 
 
-def anatomical_error(tracked_pose: SimilarityTransform, tracked_frame: SimilarityTransform,
-                     true_pose: SimilarityTransform, true_frame: SimilarityTransform) -> np.ndarray:
-    """Pose error in the true anatomical frame (module docstring).
+def pose_error(estimate: SimilarityTransform, truth: SimilarityTransform, *,
+               estimate_frame: SimilarityTransform | None = None,
+               truth_frame: SimilarityTransform | None = None) -> np.ndarray:
+    """Error of a pose in the true body frame (module docstring).
+
+    The error is the motion taking the true body frame to the estimated one,
+    read in the true frame's axes.
 
     Parameters
     ----------
-    tracked_pose, true_pose : SimilarityTransform
+    estimate, truth : SimilarityTransform
         Model frame -> world of the tracked and the true shape.
-    tracked_frame, true_frame : SimilarityTransform
-        Anatomical frame -> model frame of each shape
-        (:func:`~femtrack_core.anatomy.model_anatomical_frame`).
+    estimate_frame, truth_frame : SimilarityTransform, optional
+        Body frame -> model frame of each shape, e.g. the anatomical frames
+        (:func:`~femtrack_core.anatomy.model_anatomical_frame`); default: the
+        model frame itself.
 
     Returns
     -------
     error : (6,) float
-        Rotations about X, Y, Z (deg), then translations along X, Y, Z (mm).
-        A tracked pose's scale moves the tracked origin (counted in the
-        translation) but is not a rotation.
+        Rotations about X, Y, Z (deg, extrinsic ``"xyz"`` Euler angles), then
+        the displacement of the origin along X, Y, Z (mm). A tracked pose's
+        scale moves the tracked origin (counted in the translation) but is
+        not a rotation.
     """
-    for name, value in (("tracked_pose", tracked_pose), ("tracked_frame", tracked_frame),
-                        ("true_pose", true_pose), ("true_frame", true_frame)):
+    identity = SimilarityTransform.identity()
+    estimate_frame = identity if estimate_frame is None else estimate_frame
+    truth_frame = identity if truth_frame is None else truth_frame
+    for name, value in (("estimate", estimate), ("truth", truth), ("estimate_frame", estimate_frame),
+                        ("truth_frame", truth_frame)):
         if not isinstance(value, SimilarityTransform):
             raise ValueError(f"{name}: expected SimilarityTransform, got {type(value).__name__}")
-    true_axes = true_pose * true_frame
-    tracked_axes = tracked_pose * tracked_frame
+    true_axes = truth * truth_frame
+    tracked_axes = estimate * estimate_frame
     rotation = true_axes.rotation.inv() * tracked_axes.rotation
     translation = true_axes.rotation.inv().apply(tracked_axes.translation - true_axes.translation)
     return np.concatenate([rotation.as_euler("xyz", degrees=True), translation])
@@ -79,7 +88,7 @@ def precision(errors, sequence_ids) -> np.ndarray:
     Parameters
     ----------
     errors : (N, C) float
-        Per-frame errors (e.g. the six of :func:`anatomical_error`).
+        Per-frame errors (e.g. the six of :func:`pose_error`).
     sequence_ids : (N,) hashable
         Sequence (patient) of each row.
 
@@ -113,7 +122,7 @@ def summarise_errors(errors, sequence_ids) -> dict:
     Parameters
     ----------
     errors : (N, 6) float
-        :func:`anatomical_error` rows (deg, deg, deg, mm, mm, mm).
+        :func:`pose_error` rows (deg, deg, deg, mm, mm, mm).
     sequence_ids : (N,) hashable
 
     Returns

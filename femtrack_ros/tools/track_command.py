@@ -14,11 +14,10 @@ import argparse
 import sys
 import time
 
-from femtrack_core.ssm import ShapeModel, default_model
 from femtrack_ros import topics
 from femtrack_ros.bag import BagError, BagReader, BagWriter
 from femtrack_ros.conversions import ConversionError
-from femtrack_ros.node import PARAMETERS, NodeConfig
+from femtrack_ros.parameters import NodeConfig, config_from_overrides
 from femtrack_ros.processing import FrameOutputs, FrameProcessor, InputAssembler
 
 _IMAGES = {topics.IMAGE_A: 0, topics.IMAGE_B: 1}
@@ -61,11 +60,8 @@ def track_bag(input_path, output_path, config: NodeConfig, *, progress=None) -> 
     for name, type_name in expected.items():
         if name in available and available[name].type_name != type_name:
             raise BagError(f"{input_path}: topic {name} has type {available[name].type_name}, expected {type_name}")
-    model = ShapeModel.load(config.model_path) if config.model_path else default_model()
-    processor = FrameProcessor(model, config.tracker_config(), world_frame=config.world_frame,
-                               publish_overlays=config.publish_overlays)
-    inputs = InputAssembler(int(round(config.sync_slop * 1e9)), config.sync_queue_size,
-                            config.camera_info_pixel_spacing)
+    processor = FrameProcessor.from_config(config)
+    inputs = InputAssembler.from_config(config)
     inputs_topics = {*_IMAGES, *_CALIBRATIONS, topics.LANDMARKS, topics.INITIAL_POSE}
     bag = BagWriter(output_path)
     try:
@@ -139,26 +135,6 @@ def main(argv=None) -> int:
         return 1
     print("\n" + ", ".join(f"{key} {value}" for key, value in counts.items()))
     return 0
-
-
-def config_from_overrides(overrides) -> NodeConfig:
-    """The node's default parameters with ``NAME:=VALUE`` overrides (typed like the defaults)."""
-    values = {name: default for name, (default, _, _) in PARAMETERS.items() if name != "autostart"}
-    for override in overrides:
-        name, separator, text = override.partition(":=")
-        if not separator or name not in values:
-            raise ValueError(f"--param: expected NAME:=VALUE with NAME one of {sorted(values)}, got {override!r}")
-        default = values[name]
-        if isinstance(default, bool):
-            if text.lower() not in ("true", "false"):
-                raise ValueError(f"--param {name}: expected true or false, got {text!r}")
-            values[name] = text.lower() == "true"
-        else:
-            try:
-                values[name] = type(default)(text)
-            except ValueError:
-                raise ValueError(f"--param {name}: expected a {type(default).__name__}, got {text!r}") from None
-    return NodeConfig(**values)
 
 
 if __name__ == "__main__":

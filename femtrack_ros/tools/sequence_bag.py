@@ -1,8 +1,8 @@
 """Write a simulated biplane sequence as an input bag of the node, with its ground truth.
 
-``python -m femtrack_ros.sequence_bag -o bags/demo`` makes the committed demo
+``python -m femtrack_ros.tools.sequence_bag -o bags/demo`` makes the committed demo
 bag, tracked with :data:`DEMO_MODEL` (an SSM that has not seen the patient):
-the flexion variant of the validation protocol (:mod:`femtrack_core.protocol`)
+the flexion variant of the validation protocol (:mod:`femtrack_core.validation.protocol`)
 for subject S05's knee phantom (femur, tibia+fibula, patella, soft tissue), view
 pair L0--F of a static rig, 6 frames of 1024 x 1024 DRRs, landmark clicks at
 t = 0 with 2 px noise.
@@ -26,14 +26,14 @@ from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 from dataclasses import dataclass
 
 from geometry_msgs.msg import PoseStamped
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from std_msgs.msg import Header
 
-from femtrack_core.protocol import ProtocolConfig, load_patient, record
+from femtrack_core.datasets.shared_data import REPO_ROOT
+from femtrack_core.validation.protocol import ProtocolConfig, load_patient, record
 from femtrack_core.ssm import ShapeModel
 from femtrack_core.transform import SimilarityTransform
 from femtrack_ros import topics
@@ -41,8 +41,8 @@ from femtrack_ros.bag import BagWriter
 from femtrack_ros.conversions import arrays_to_landmarks, array_to_image, ns_to_stamp, pose_to_msg, view_to_calibration
 
 #: The demo's shape model: the LLP26 SSM built without the demo's patient, S05
-#: (``python -m femtrack_core.build_ssm --exclude S05 --output bags/ssm_without_S05.npz``).
-DEMO_MODEL = Path(__file__).resolve().parent.parent / "bags" / "ssm_without_S05.npz"
+#: (``python -m femtrack_core.datasets.build_ssm --exclude S05 --output bags/ssm_without_S05.npz``).
+DEMO_MODEL = REPO_ROOT / "bags" / "ssm_without_S05.npz"
 
 LATCHED = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL)
 #: First stamp of a generated sequence (any fixed value; rosbag2 needs > 0).
@@ -123,7 +123,7 @@ def _encoding(image) -> str:
 def demo_sequence(*, n_frames: int = 6, subject: str = "S05", seed: int = 0):
     """The demo scene: the flexion variant of the validation protocol, view pair L0--F.
 
-    :mod:`femtrack_core.protocol`'s flexion variant: a static rig, the tibia
+    :mod:`femtrack_core.validation.protocol`'s flexion variant: a static rig, the tibia
     flexing 8 deg per frame, the whole knee moving a little out of plane,
     1024 x 1024 DRRs, 2 px landmark clicks. Returns ``(views, frames,
     landmark names, clicks_a, clicks_b)`` for :func:`write_sequence_bag`.
@@ -138,7 +138,7 @@ def demo_sequence(*, n_frames: int = 6, subject: str = "S05", seed: int = 0):
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m femtrack_ros.sequence_bag", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m femtrack_ros.tools.sequence_bag", description=__doc__.splitlines()[0])
     parser.add_argument("-o", "--output", required=True, help="new bag directory")
     parser.add_argument("--frames", type=int, default=6)
     parser.add_argument("--seed", type=int, default=0)

@@ -6,7 +6,7 @@ rotated about the world z axis (L10: 10 deg, F: 90 deg). The world frame is
 the shape data's knee frame (x lateral, y posterior, z proximal), so L0, a
 *lateral* view, has its beam along world +x and F along world +y. Images are the mesh's projected coverage, so the contour is
 exactly the model's outline: the test of the optimiser itself, free of edge
-detection errors. DRR-based scenes live in :mod:`femtrack_core.drr`.
+detection errors. DRR-based scenes live in :mod:`femtrack_core.validation.drr`.
 """
 
 from __future__ import annotations
@@ -168,33 +168,3 @@ def _sample_segments(starts, ends, spacing_mm: float) -> np.ndarray:
     counts = np.maximum(np.ceil(np.linalg.norm(ends - starts, axis=1) / spacing_mm).astype(int), 1) + 1
     fraction = np.concatenate([np.linspace(0.0, 1.0, count) for count in counts])[:, None]
     return np.repeat(starts, counts, axis=0) * (1 - fraction) + np.repeat(ends, counts, axis=0) * fraction
-
-
-def pose_error(estimate: SimilarityTransform, truth: SimilarityTransform,
-               frame: SimilarityTransform | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Rotation and translation error of a pose, expressed in a body frame.
-
-    The error is the motion taking the true body frame to where the
-    estimated pose puts it, ``E = (truth * frame)^-1 * (estimate * frame)``,
-    read in the true body frame's axes.
-
-    Parameters
-    ----------
-    estimate, truth : SimilarityTransform
-        Model frame to world.
-    frame : SimilarityTransform, optional
-        Body frame to model frame, e.g. the femur's anatomical frame
-        (:func:`femtrack_core.anatomy.model_anatomical_frame`); default: the
-        model frame itself.
-
-    Returns
-    -------
-    rotation_deg : (3,) float
-        Euler angles of ``E`` about the frame's x, y, z axes (extrinsic
-        ``"xyz"``; for errors of a few degrees the order hardly matters).
-    translation_mm : (3,) float
-        Displacement of the frame's origin along its x, y, z axes.
-    """
-    frame = SimilarityTransform.identity() if frame is None else frame
-    error = (truth * frame).inverse() * (estimate * frame)
-    return error.rotation.as_euler("xyz", degrees=True), error.translation

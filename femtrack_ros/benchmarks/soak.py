@@ -1,6 +1,6 @@
 """Soak benchmark: image pairs at a fixed rate through the live node for a long time.
 
-``python -m femtrack_ros.soak --minutes 10`` starts the node in a process of its
+``python -m femtrack_ros.benchmarks.soak --minutes 10`` starts the node in a process of its
 own (``image_qos:=reliable``, overlays off), publishes a simulated biplane
 sequence (the default SSM's silhouettes, ``--frames`` frames 8 deg of flexion
 apart, ``--image-size`` px, 128 by default) forwards and backwards (so that
@@ -105,12 +105,12 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
     from std_msgs.msg import Header
 
     from femtrack.msg import Landmarks, TrackerState, XRayCalibration
-    from femtrack_core.simulate import simulate_sequence
+    from femtrack_core.validation.simulate import simulate_sequence
     from femtrack_core.ssm import default_model
     from femtrack_ros import topics
     from femtrack_ros.conversions import array_to_image, arrays_to_landmarks, ns_to_stamp, stamp_to_ns, \
         view_to_calibration
-    from femtrack_ros.sequence_bag import START_NS
+    from femtrack_ros.tools.sequence_bag import START_NS
 
     environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     environment.setdefault("ROS_DOMAIN_ID", str(1 + (os.getpid() + 37) % 99))
@@ -229,7 +229,7 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m femtrack_ros.soak", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m femtrack_ros.benchmarks.soak", description=__doc__.splitlines()[0])
     parser.add_argument("--minutes", type=float, default=10.0, help="how long to publish (default 10)")
     parser.add_argument("--rate", type=float, default=30.0, help="image pairs per second (default 30)")
     parser.add_argument("--no-landmarks", action="store_true",
