@@ -215,6 +215,10 @@ def dilate_runs(runs, radius, extend, width):
 def masked_window(window, lowest, inverse_span, user_mask, band, radius):
     """The [0, 1]-scaled window and the region's indicator (band and mask), zero outside.
 
+    ``(value - lowest) * inverse_span`` clipped to [-0.25, 1.25]: headroom for
+    the tails beyond a robust window, while an outlier (a hot pixel) stays a
+    bounded step; a negative ``inverse_span`` (``lowest`` the bright end) inverts.
+
     Both are padded by ``radius`` zero columns on each side for the row
     smoothing; ``region`` (band and mask) is unpadded.
     """
@@ -233,7 +237,8 @@ def masked_window(window, lowest, inverse_span, user_mask, band, radius):
                 member = inside[c] != 0
                 out_region[c] = member
                 out_weight[c] = np.float32(member)
-                out_scaled[c] = np.float32(member) * np.float32((np.float64(values[c]) - lowest) * inverse_span)
+                value = min(max((np.float64(values[c]) - lowest) * inverse_span, -0.25), 1.25)
+                out_scaled[c] = np.float32(member) * np.float32(value)
     return scaled, weight, region
 
 

@@ -286,7 +286,7 @@ def locate_landmarks(vertices, faces, *, head_centre, long_axis, medial, max_ite
     return new_ids, long_axis
 
 
-def anatomical_frame(landmarks, long_axis) -> SimilarityTransform:
+def anatomical_frame(landmarks, long_axis, side: str = "left") -> SimilarityTransform:
     """Rigid transform from the femur's anatomical frame to the landmarks' frame.
 
     Parameters
@@ -296,18 +296,25 @@ def anatomical_frame(landmarks, long_axis) -> SimilarityTransform:
     long_axis : (3,) float
         Long axis in the same frame, pointing proximally (e.g.
         ``metadata["anatomy"]["long_axis"]`` for the model frame).
+    side : {"left", "right"}
+        The knee. X points to the subject's right on both: lateral -> medial
+        on a left femur, medial -> lateral on a right one, so that Y = Z x X
+        is anterior on both.
 
     Returns
     -------
     SimilarityTransform
-        Scale 1; maps anatomical coordinates (X right = lateral -> medial for a
-        left femur, Y anterior, Z proximal; origin mid-epicondylar) to the
-        landmarks' frame. Its rotation's columns are X, Y, Z.
+        Scale 1; maps anatomical coordinates (X to the subject's right, Y
+        anterior, Z proximal; origin mid-epicondylar) to the landmarks' frame.
+        Its rotation's columns are X, Y, Z.
     """
     landmarks = as_array("landmarks", landmarks, (len(LANDMARK_NAMES), 3))
+    if side not in ("left", "right"):
+        raise ValueError(f"side: expected 'left' or 'right', got {side!r}")
     lateral = landmarks[LANDMARK_NAMES.index("lateral_epicondyle")]
     medial = landmarks[LANDMARK_NAMES.index("medial_epicondyle")]
-    z_axis, x_axis = _orthonormal_pair(long_axis, medial - lateral, "long_axis", "landmarks")
+    across = medial - lateral if side == "left" else lateral - medial
+    z_axis, x_axis = _orthonormal_pair(long_axis, across, "long_axis", "landmarks")
     rotation_matrix = np.column_stack([x_axis, np.cross(z_axis, x_axis), z_axis])
     return SimilarityTransform(Rotation.from_matrix(rotation_matrix), 0.5 * (lateral + medial), 1.0)
 
@@ -315,7 +322,8 @@ def anatomical_frame(landmarks, long_axis) -> SimilarityTransform:
 def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
     """:func:`anatomical_frame` of a :class:`~femtrack_core.ssm.ShapeModel` instance, in the model frame.
 
-    Uses the instance's landmarks and the long axis stored at build time.
+    Uses the instance's landmarks, the long axis stored at build time and the
+    model's side (a model of unknown side is taken as a left one).
     """
     if tuple(model.landmark_names) != LANDMARK_NAMES:
         raise ValueError(f"model: expected landmarks {LANDMARK_NAMES}, got {tuple(model.landmark_names)}")
@@ -324,7 +332,7 @@ def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
     except (KeyError, TypeError):
         raise ValueError("model: expected metadata['anatomy']['long_axis'] (built by femtrack_core.datasets.build_ssm)") \
             from None
-    return anatomical_frame(model.landmarks(weights), long_axis)
+    return anatomical_frame(model.landmarks(weights), long_axis, model.side or "left")
 
 
 def _orthonormal_pair(primary, secondary, primary_name: str, secondary_name: str):

@@ -184,7 +184,7 @@ _KERNEL_DTYPES = (np.uint8, np.uint16, np.int16, np.int32, np.float32, np.float6
 
 def band_edges(image, silhouette_pixels, silhouette_normals=None, *, band_px: float = 25.0,
                sigma: float = 2.0, low_threshold: float = 0.02, high_threshold: float = 0.05,
-               min_cosine: float | None = None, mask=None) -> tuple[np.ndarray, np.ndarray]:
+               min_cosine: float | None = None, mask=None, intensity_window=None) -> tuple[np.ndarray, np.ndarray]:
     """Canny edges within a band around a predicted silhouette, fast (numba, GIL released).
 
     Without the polarity test, the same edge pixels as ``extract_edges(image,
@@ -211,9 +211,9 @@ def band_edges(image, silhouette_pixels, silhouette_normals=None, *, band_px: fl
     Parameters
     ----------
     image : (H, W) array
-        Grey image, bones bright (any real dtype). Scaled to [0, 1] by its
-        minimum and maximum over the whole image (as :func:`extract_edges`), so
-        the thresholds are in units of that range.
+        Grey image (any real dtype), scaled to [0, 1] by ``intensity_window``
+        (default: its minimum and maximum over the whole image, as
+        :func:`extract_edges`), so the thresholds are in units of that range.
     silhouette_pixels : (J, 2) float, px
         Predicted silhouette ``(u, v)`` = (column, row), e.g. the projected
         contour of the model at the previous frame's pose, about one point per
@@ -244,6 +244,13 @@ def band_edges(image, silhouette_pixels, silhouette_normals=None, *, band_px: fl
     mask : (H, W) bool, optional
         Further region of interest (e.g. the circular field of view); pixels
         outside it are neither returned nor used for smoothing.
+    intensity_window : (2,) float, optional
+        ``(zero, one)``: the grey levels mapped to 0 and 1, values beyond
+        clipped to [-0.25, 1.25] (e.g.
+        :meth:`femtrack_core.imaging.IntensityWindow.as_endpoints`).
+        ``zero > one`` inverts the image (a bone-dark image seen bone bright:
+        the polarity test and the gradient directions then refer to the
+        inverted image).
 
     Returns
     -------
@@ -303,6 +310,10 @@ def band_edges(image, silhouette_pixels, silhouette_normals=None, *, band_px: fl
     empty = np.zeros((0, 2)), np.zeros((0, 2))
     if highest <= lowest:
         return empty  # a flat image has no gradient
+    if intensity_window is not None:
+        lowest, highest = (float(v) for v in as_array("intensity_window", intensity_window, (2,)))
+        if lowest == highest:
+            raise ValueError(f"intensity_window: expected two different grey levels, got {lowest!r} twice")
 
     # A band wider than the image diagonal is the whole image (and its square must not overflow).
     band_px = min(band_px, math.hypot(*image.shape) + 2.0)

@@ -52,7 +52,8 @@ class Refinement:
 
 def refine_pose(vertices, topology: MeshTopology, observations, start: SimilarityTransform, *,
                 iterations: int = 30, robust_scale_mm: float = 1.0, fit_scale: bool = True,
-                correlation_px: float = 1.0, step_tolerance: float = 1e-2, executor=None) -> Refinement:
+                correlation_px: float = 1.0, step_tolerance: float = 1e-2, executor=None,
+                edge_masks=None) -> Refinement:
     """Local pose refinement on the point-to-ray distances (default mode).
 
     ICP-style Gauss--Newton: each round matches every contour pixel to its
@@ -91,6 +92,10 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
     executor : concurrent.futures.Executor, optional
         Runs the views of a round in parallel (the compiled round releases
         the GIL); default: one after the other.
+    edge_masks : sequence of (E,) bool or None, optional
+        Per observation, the interior edges of ``topology`` whose contour
+        edges may be silhouette points (e.g. the outer outline of a solid
+        object); default: all.
 
     Returns
     -------
@@ -108,8 +113,16 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
     if not isinstance(start, SimilarityTransform):
         raise ValueError(f"start: expected SimilarityTransform, got {type(start).__name__}")
     n_parameters = 7 if fit_scale else 6
-    mesh_arrays = (topology.faces.astype(np.uint64), topology.edges.astype(np.uint64),
-                   topology.edge_faces.astype(np.uint64))
+    faces = topology.faces.astype(np.uint64)
+    edge_masks = [None] * len(observations) if edge_masks is None else list(edge_masks)
+    if len(edge_masks) != len(observations):
+        raise ValueError(f"edge_masks: expected one per observation ({len(observations)}), got {len(edge_masks)}")
+    view_edges = {}
+    for index, mask in enumerate(edge_masks):
+        kept = slice(None) if mask is None else as_array(f"edge_masks[{index}]", mask, (len(topology.edges),),
+                                                         dtype=bool)
+        view_edges[id(observations[index])] = (faces, topology.edges[kept].astype(np.uint64),
+                                               topology.edge_faces[kept].astype(np.uint64))
     pose, last_round, matching_s = start, None, 0.0
     for round_index in range(1, iterations + 1):
         started = time.perf_counter()
@@ -119,7 +132,7 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
             # One compiled pass per view: silhouette, matching, normal equations.
             terms = (np.zeros((n_parameters, n_parameters)), np.zeros(n_parameters))
             return terms, gauss_newton_view(
-                world, *mesh_arrays, observation.view.source, observation.projection, observation.contour,
+                world, *view_edges[id(observation)], observation.view.source, observation.projection, observation.contour,
                 observation.rays.origins, observation.rays.directions, EDGE_SAMPLE_SPACING_MM,
                 pose.translation, robust_scale_mm, *terms)
 

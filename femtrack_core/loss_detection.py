@@ -1,27 +1,104 @@
 """When a tracked pose cannot be trusted: the tests behind a LOST frame.
 
-A frame is lost (:attr:`~femtrack_core.tracker.FrameResult.lost_reason`)
-when the posed model leaves an image, a view has no silhouette, too little
-of the model's silhouette has an image edge near it, or the median
-point-to-ray distance stays too large. Both modes report it; the default
-mode then re-searches the frame (:class:`~femtrack_core.tracker.FemurTracker`).
+A pose with status OK is the product's promise, so it must be supported in
+*both* views by image evidence a wrong pose does not have:
+
+1. the posed model lies in each image (a bone leaving the field of view);
+2. each view has a silhouette;
+3. **support**: enough of the model's projected *outer* outline has an image
+   edge close to it *with the right polarity*: an edge whose gradient points
+   into the model (bone bright inside, dark outside, once the image is read
+   bone-bright). A pose beside the bone, or on the wrong bone, finds edges
+   of other structures near its outline, but they are as often of the other
+   polarity, and rarely along most of the outline;
+4. **region agreement**: along the outer outline the inside is brighter than
+   the outside (bone-bright reading) at most points. This also re-checks the
+   image polarity on every frame.
+
+Tests 3 and 4 use the outer outline of the projection
+(:func:`~femtrack_core.silhouette.outer_contour_edges`): every radiograph
+shows it (where the femur overlaps another bone the total attenuation still
+steps across it), whereas the folds inside the projection show on some
+images (a bone's cortex) and not on others (solid metal, a silhouette), so
+``min_support`` means the same for a bone and an implant;
+5. the median point-to-ray distance of the final matches is small.
+
+Both modes report a lost frame; the default mode then re-searches it
+(:class:`~femtrack_core.tracker.FemurTracker`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
-from femtrack_core.cost import ContourObservation, Correspondences
+from femtrack_core.imaging import bright_fraction, outline_contrast
 from femtrack_core.kernels import nearest_neighbours
+from femtrack_core.silhouette import contour_outline, outer_contour_edges
+
+#: Outline points compared by the region test below which it cannot judge a view (it then passes).
+MIN_REGION_POINTS = 20
 
 
-def lost_reason(world_vertices, views, observations, matches, median_distance: float, config) -> str:
-    """Why a frame's pose cannot be trusted, or ``""``.
+@dataclass(frozen=True)
+class ViewEvidence:
+    """What one view's image says, for the image-based tests (3, 4).
+
+    Attributes
+    ----------
+    image : (H, W) array
+        The radiograph as received.
+    field_of_view : (H, W) bool
+        Where its pixels may be used.
+    polarity : {"bright", "dark"}
+        How ``image`` shows bone.
+    directions : (K, 2) float or None
+        Unit gradient of the bone-bright reading at each contour pixel (the
+        direction of increasing bone-bright intensity), aligned with the
+        observation's contour; ``None``: unknown (support then counts any edge).
+    """
+
+    image: np.ndarray
+    field_of_view: np.ndarray
+    polarity: str
+    directions: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class PoseCheck:
+    """Outcome of :func:`check_pose`.
+
+    Attributes
+    ----------
+    reason : str
+        One sentence naming the first failed test and its numbers; ``""`` if the pose can be trusted.
+    support : (2,) float
+        Per view, the fraction of the outline with a polarity-consistent edge within ``support_px``
+        (NaN where not measured).
+    region_agreement : (2,) float
+        Per view, the fraction of outline points whose inside/outside contrast has the polarity's
+        sign (NaN where not measured or too few points).
+    """
+
+    reason: str
+    support: tuple
+    region_agreement: tuple
+
+    @property
+    def lost(self) -> bool:
+        return bool(self.reason)
+
+
+def check_pose(world_vertices, topology, views, observations, matches, median_distance: float, config,
+               evidence=None) -> PoseCheck:
+    """Test whether a frame's pose can be trusted (module docstring).
 
     Parameters
     ----------
     world_vertices : (V, 3) float, mm
         The model posed in the world.
+    topology : MeshTopology
     views : (XRayView, XRayView)
     observations : sequence of ContourObservation
     matches : sequence of Correspondences or None
@@ -29,34 +106,111 @@ def lost_reason(world_vertices, views, observations, matches, median_distance: f
     median_distance : float, mm
         Median point-to-ray distance of the matches (``inf`` without matches).
     config : TrackerConfig
-        ``min_inside_fraction``, ``min_support``, ``support_px``, ``lost_residual_mm``.
+        ``min_inside_fraction``, ``min_support``, ``support_px``,
+        ``edge_polarity_min_cosine``, ``min_region_agreement``, ``lost_residual_mm``.
+    evidence : (ViewEvidence, ViewEvidence), optional
+        The images; without them (contours given directly) tests 3 and 4
+        only use what the contours show: support counts any edge and the
+        region test is skipped.
 
     Returns
     -------
-    reason : str
-        One sentence naming the failed test and its numbers; ``""`` if none failed.
+    PoseCheck
     """
+    nan2 = (float("nan"), float("nan"))
     for view in views:
         visible = world_vertices[view.in_front(world_vertices)]
         inside = float(view.contains(view.project(visible)).mean()) if len(visible) else 0.0
         if inside < config.min_inside_fraction:
-            return (f"the model leaves the image: {100 * (1 - inside):.0f} % of its projected vertices are "
-                    f"outside the {view.image_size[0]} x {view.image_size[1]} view")
-    if not np.isfinite(median_distance):
-        return "no silhouette in a view"
-    for name, match, observation in zip(("a", "b"), matches, observations):
-        support = silhouette_support(match, observation, config.support_px)
-        if support < config.min_support:
-            return (f"view {name}: only {100 * support:.0f} % of the model's silhouette has an image edge "
-                    f"within {config.support_px:g} px (min_support {config.min_support:g})")
+            return PoseCheck(f"the model leaves the image: {100 * (1 - inside):.0f} % of its projected vertices "
+                             f"are outside the {view.image_size[0]} x {view.image_size[1]} view", nan2, nan2)
+    if matches is None or not np.isfinite(median_distance):
+        return PoseCheck("no silhouette in a view", nan2, nan2)
+    evidence = (None, None) if evidence is None else tuple(evidence)
+    outlines = [contour_outline(world_vertices, topology, view, outer_contour_edges(world_vertices, topology, view))
+                for view in views]
+    support = tuple(silhouette_support(pixels, normals, observation.contour,
+                                       None if e is None else e.directions, config.support_px,
+                                       config.edge_polarity_min_cosine or 0.0)
+                    for (pixels, normals), observation, e in zip(outlines, observations, evidence))
+    agreement = tuple(region_agreement(e.image, pixels, normals, e.field_of_view, e.polarity) if e is not None
+                      else float("nan") for (pixels, normals), e in zip(outlines, evidence))
+    # The region test first: when it fails, its message says more (e.g. the polarity is the other one).
+    for name, value, e in zip("ab", agreement, evidence):
+        if value < config.min_region_agreement:  # NaN (not measured) passes
+            other = "dark" if e.polarity == "bright" else "bright"
+            hint = (f"; the image looks bone-{other} here: check image_polarity (now {e.polarity})" if value < 0.3
+                    else "; a wrong pose, or the wrong model")
+            return PoseCheck(f"view {name}: only {100 * value:.0f} % of the model's outline has the inside "
+                             f"{'brighter' if e.polarity == 'bright' else 'darker'} than the outside "
+                             f"(min_region_agreement {config.min_region_agreement:g}){hint}", support, agreement)
+    for name, value, e in zip("ab", support, evidence):
+        if not value >= config.min_support:
+            kind = "an image edge of the model's polarity" if e is not None and e.directions is not None \
+                else "an image edge"
+            return PoseCheck(f"view {name}: only {100 * value:.0f} % of the model's outline has {kind} within "
+                             f"{config.support_px:g} px (min_support {config.min_support:g})", support, agreement)
     if median_distance > config.lost_residual_mm:
-        return (f"median silhouette-to-contour distance {median_distance:.2f} mm > lost_residual_mm "
-                f"{config.lost_residual_mm:g} mm after the global search")
+        return PoseCheck(f"median silhouette-to-contour distance {median_distance:.2f} mm > lost_residual_mm "
+                         f"{config.lost_residual_mm:g} mm after the global search", support, agreement)
+    return PoseCheck("", support, agreement)
+
+
+def polarity_hint(world_vertices, topology, views, evidence) -> str:
+    """``"; ... check image_polarity"`` if the image around the model's outline has the other polarity, else ``""``.
+
+    For a frame lost before any pose test (e.g. no edge of the expected
+    polarity near the prediction): says whether the polarity is the reason.
+    """
+    if evidence is None:
+        return ""
+    for name, view, e in zip("ab", views, evidence):
+        pixels, normals = contour_outline(world_vertices, topology, view,
+                                          outer_contour_edges(world_vertices, topology, view))
+        if region_agreement(e.image, pixels, normals, e.field_of_view, e.polarity) < 0.3:
+            other = "dark" if e.polarity == "bright" else "bright"
+            return f"; view {name} looks bone-{other} around the model: check image_polarity (now {e.polarity})"
     return ""
 
 
-def silhouette_support(match: Correspondences, observation: ContourObservation, radius_px: float) -> float:
-    """Fraction of the silhouette's projected points with a contour pixel within ``radius_px``."""
-    nearest = nearest_neighbours(observation.contour, match.silhouette_pixels)
-    distances = np.linalg.norm(observation.contour[nearest] - match.silhouette_pixels, axis=1)
-    return float(np.mean(distances <= radius_px))
+def silhouette_support(outline_pixels, outline_normals, contour, directions, radius_px: float,
+                       min_cosine: float = 0.0) -> float:
+    """Fraction of outline points with a contour pixel within ``radius_px`` of the right polarity.
+
+    Parameters
+    ----------
+    outline_pixels, outline_normals : (J, 2) float
+        The model's projected outline and its unit outward normals.
+    contour : (K, 2) float, px
+        Image edge pixels.
+    directions : (K, 2) float or None
+        Their unit gradients (bone-bright reading); the nearest edge pixel of
+        an outline point counts only if its gradient points into the model
+        (``g . -n > min_cosine``). ``None``: any edge counts.
+    radius_px : float, px
+    min_cosine : float
+
+    Returns
+    -------
+    fraction : float
+        In [0, 1]; 0 without outline points or contour pixels.
+    """
+    if len(outline_pixels) == 0 or len(contour) == 0:
+        return 0.0
+    nearest = nearest_neighbours(contour, outline_pixels)
+    near = np.linalg.norm(contour[nearest] - outline_pixels, axis=1) <= radius_px
+    if directions is not None:
+        near &= -np.einsum("ij,ij->i", directions[nearest], outline_normals) > min_cosine
+    return float(np.mean(near))
+
+
+def region_agreement(image, outline_pixels, outline_normals, field_of_view, polarity: str) -> float:
+    """Fraction of outline points whose inside is brighter (``"bright"``) or darker (``"dark"``) than the outside.
+
+    NaN if fewer than :data:`MIN_REGION_POINTS` points could be compared
+    (:func:`~femtrack_core.imaging.outline_contrast`).
+    """
+    fraction, count = bright_fraction(outline_contrast(image, outline_pixels, outline_normals, mask=field_of_view))
+    if count < MIN_REGION_POINTS:
+        return float("nan")
+    return fraction if polarity == "bright" else 1.0 - fraction

@@ -180,7 +180,7 @@ def sample_contour_edges(vertices, topology: MeshTopology, source, spacing_mm: f
     return edges[edge_of], step / np.repeat(segments, counts)
 
 
-def contour_outline(vertices, topology: MeshTopology, view) -> tuple[np.ndarray, np.ndarray]:
+def contour_outline(vertices, topology: MeshTopology, view, edge_mask=None) -> tuple[np.ndarray, np.ndarray]:
     """Coarse projected outline: the midpoint of every contour edge and its outward image normal.
 
     One point per contour edge is enough for what needs only the outline's
@@ -197,6 +197,8 @@ def contour_outline(vertices, topology: MeshTopology, view) -> tuple[np.ndarray,
         World vertex positions.
     topology : MeshTopology
     view : femtrack_core.geometry.XRayView
+    edge_mask : (E,) bool, optional
+        Only these interior edges (e.g. :func:`outer_contour_edges`).
 
     Returns
     -------
@@ -208,11 +210,65 @@ def contour_outline(vertices, topology: MeshTopology, view) -> tuple[np.ndarray,
     vertices, _ = _as_vertices(vertices, topology)
     vertices = vertices[0]
     contour = np.flatnonzero(contour_edge_mask(vertices, topology, view.source))
+    if edge_mask is not None:
+        contour = contour[np.asarray(edge_mask, dtype=bool)[contour]]
     edges = topology.edges[contour]
     middle = 0.5 * (vertices[edges[:, 0]] + vertices[edges[:, 1]])
-    front = view.in_front(middle)
-    contour, middle = contour[front], middle[front]
-    normals = face_normals(vertices[topology.faces[topology.edge_faces[contour]]])      # (J, 2, 3)
+    contour = contour[view.in_front(middle)]
+    return _edge_outline(vertices, topology, view, contour)
+
+
+def outer_contour_edges(vertices, topology: MeshTopology, view, *, probe_px: float = 1.5) -> np.ndarray:
+    """The contour edges on the *outer* outline of the projection (not folds inside it).
+
+    A contour edge is a fold of the surface as seen from the source; only
+    those on the boundary of the projected mesh outline the shadow of a solid
+    object (a metal implant shows no folds inside its shadow). An edge is
+    outer when the pixel ``probe_px`` beyond its projected midpoint, along
+    its outward normal, is covered by no triangle of the projected mesh.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+        World vertex positions.
+    topology : MeshTopology
+    view : femtrack_core.geometry.XRayView
+    probe_px : float, px
+
+    Returns
+    -------
+    outer : (E,) bool
+        True for the interior edges of ``topology`` that are outer contour edges.
+    """
+    from femtrack_core import _coverage
+
+    vertices, _ = _as_vertices(vertices, topology)
+    vertices = vertices[0]
+    probe_px = positive("probe_px", probe_px)
+    contour = np.flatnonzero(contour_edge_mask(vertices, topology, view.source))
+    outer = np.zeros(len(topology.edges), dtype=bool)
+    front = view.in_front(vertices)
+    if len(contour) == 0 or not np.all(front):
+        return outer
+    pixels, normals = _edge_outline(vertices, topology, view, contour)
+    corners = view.project(vertices)[topology.faces]                 # (F, 3, 2)
+    top, left = np.floor(corners[..., 1].min()) - 2, np.floor(corners[..., 0].min()) - 2
+    height = int(np.ceil(corners[..., 1].max() - top)) + 3
+    width = int(np.ceil(corners[..., 0].max() - left)) + 3
+    grid = _coverage.covered(np.ascontiguousarray(corners), float(top), float(left), height, width)
+    probes = np.rint(pixels + probe_px * normals - [left, top]).astype(np.int64)
+    inside = (probes[:, 0] >= 0) & (probes[:, 0] < width) & (probes[:, 1] >= 0) & (probes[:, 1] < height)
+    uncovered = np.ones(len(contour), dtype=bool)
+    uncovered[inside] = grid[probes[inside, 1], probes[inside, 0]] == 0
+    outer[contour[uncovered]] = True
+    return outer
+
+
+def _edge_outline(vertices, topology: MeshTopology, view, edges) -> tuple[np.ndarray, np.ndarray]:
+    """Projected midpoints and unit outward image normals of the given interior edges."""
+    pairs = topology.edges[edges]
+    middle = 0.5 * (vertices[pairs[:, 0]] + vertices[pairs[:, 1]])
+    normals = face_normals(vertices[topology.faces[topology.edge_faces[edges]]])      # (J, 2, 3)
     normals /= np.maximum(np.linalg.norm(normals, axis=2, keepdims=True), 1e-300)
     pixels = view.project(middle)
     step = view.project(middle + normals.sum(axis=1)) - pixels

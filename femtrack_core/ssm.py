@@ -46,6 +46,12 @@ DISTAL_LENGTH_MM = 100.0
 #: File of the embedded default model, built by :mod:`femtrack_core.datasets.build_ssm`.
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "distal_femur_ssm.npz"
 
+#: The knees a model can be of.
+SIDES = ("left", "right")
+
+#: Surface mesh files :meth:`ShapeModel.from_mesh` reads (a model file is ``.npz``).
+MESH_SUFFIXES = (".stl", ".ply", ".obj")
+
 #: Generalised Procrustes analysis stops when the mean moves less than this (mm RMS).
 GPA_TOLERANCE_MM = 1e-10
 GPA_MAX_ITERATIONS = 100
@@ -221,6 +227,118 @@ class ShapeModel:
         """(M,) float: each mode's share of the total variance kept in the model."""
         return self.variances / np.sum(self.variances)
 
+    @property
+    def side(self) -> str | None:
+        """``"left"`` or ``"right"``: the knee the model is of (``metadata["anatomy"]["side"]``); ``None`` if unknown."""
+        anatomy = self.metadata.get("anatomy")
+        side = anatomy.get("side") if isinstance(anatomy, dict) else None
+        return side if side in SIDES else None
+
+    @property
+    def source_frame(self) -> SimilarityTransform:
+        """Model frame -> the coordinates of the file the model was made from.
+
+        The identity for an SSM. A model made from a surface mesh
+        (:meth:`from_mesh`) is centred on its vertex centroid, so that the
+        optimisers turn it about itself; its poses are reported in the mesh
+        file's own coordinates through this transform
+        (``pose_of_file = pose * source_frame.inverse()``).
+        """
+        offset = self.metadata.get("source_offset_mm", (0.0, 0.0, 0.0))
+        return SimilarityTransform.from_params(np.concatenate([[0.0, 0.0, 0.0], np.asarray(offset, float), [1.0]]))
+
+    def mirrored(self) -> "ShapeModel":
+        """The model reflected across its sagittal plane: a left knee's model becomes a right knee's.
+
+        Vertices and modes have their model-frame ``x`` negated (the LLP26
+        model frame's medio-lateral axis; any plane gives the same shape up
+        to a rotation), the faces are re-oriented so that their normals point
+        outwards again, and the landmarks keep their names (the lateral
+        epicondyle stays lateral). The anatomy metadata (long axis, side)
+        follow; the variances and weights are unchanged, so an instance of
+        the mirrored model is the mirror image of the same instance of this one.
+
+        Raises
+        ------
+        ValueError
+            If the model's side is unknown (``metadata["anatomy"]["side"]``).
+        """
+        if self.side is None:
+            raise ValueError("model: expected metadata['anatomy']['side'] ('left' or 'right') to mirror it, got none")
+        reflect = np.array([-1.0, 1.0, 1.0])
+        metadata = json.loads(json.dumps(self.metadata))
+        anatomy = metadata["anatomy"]
+        anatomy["side"] = "right" if self.side == "left" else "left"
+        for key in ("long_axis", "anterior_axis", "medial_axis", "shaft_axis", "femoral_head_centre_mm"):
+            if key in anatomy:
+                anatomy[key] = (np.asarray(anatomy[key], dtype=float) * reflect).tolist()
+        if "source_offset_mm" in metadata:
+            metadata["source_offset_mm"] = (np.asarray(metadata["source_offset_mm"], dtype=float) * reflect).tolist()
+        metadata["mirrored"] = f"mirror image (model x negated) of a {self.side} model"
+        return ShapeModel(self.mean * reflect, self.modes * reflect, self.variances, self.faces[:, [0, 2, 1]],
+                          self.landmark_names, self.landmark_vertices, self.subjects, metadata)
+
+    @classmethod
+    def from_mesh(cls, path, landmarks, *, max_faces: int = 12000) -> "ShapeModel":
+        """A known shape from a surface mesh file: a model with no modes (``.stl``, ``.ply``, ``.obj``).
+
+        The mesh's duplicate vertices are merged and, if it has more than
+        ``max_faces`` triangles, it is reduced by trimesh's quadric decimation
+        (``fast-simplification``): the tracker's cost grows with the outline's
+        length, not with the detail of a CAD surface. The model is centred on
+        its vertex centroid (:attr:`source_frame` maps back to the file's
+        coordinates, in which poses are reported).
+
+        Parameters
+        ----------
+        path : path
+            Mesh file, in mm.
+        landmarks : mapping of str to (3,) float, mm
+            Named landmark positions in the mesh file's coordinates (e.g.
+            read from a YAML ``name: [x, y, z]`` file by
+            :func:`read_model_landmarks`); each becomes the nearest vertex.
+        max_faces : int
+
+        Raises
+        ------
+        ValueError
+            If the file cannot be read as a triangle mesh, a landmark is not
+            a finite 3-vector, or a landmark lies farther than 5 mm from the surface.
+        """
+        path = Path(path)
+        max_faces = positive_int("max_faces", max_faces)
+        if not path.is_file():
+            raise ValueError(f"path: expected an existing mesh file (.stl, .ply, .obj), got {str(path)!r}")
+        try:
+            mesh = trimesh.load(path, force="mesh", process=True)
+        except Exception as error:  # noqa: BLE001 - trimesh raises many kinds on a bad file
+            raise ValueError(f"path: {str(path)!r} is not a readable triangle mesh ({error})") from None
+        if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+            raise ValueError(f"path: expected a triangle mesh in {str(path)!r}, got no triangles")
+        original_faces = len(mesh.faces)
+        if original_faces > max_faces:
+            mesh = mesh.simplify_quadric_decimation(face_count=max_faces)
+        vertices, faces = np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int64)
+        names, ids = [], []
+        for name, point in dict(landmarks).items():
+            point = as_array(f"landmarks[{name!r}]", point, (3,))
+            distances = np.linalg.norm(vertices - point, axis=1)
+            nearest = int(np.argmin(distances))
+            if distances[nearest] > 5.0:
+                raise ValueError(f"landmarks[{name!r}]: expected a point on the surface of {path.name}, got one "
+                                 f"{distances[nearest]:.1f} mm from its nearest vertex")
+            names.append(str(name))
+            ids.append(nearest)
+        centroid = vertices.mean(axis=0)
+        metadata = {"description": f"known shape from the surface mesh {path.name}",
+                    "source": str(path), "source_offset_mm": centroid.tolist(),
+                    "model_frame": "the mesh file's axes, origin at the vertex centroid (source_offset_mm in the file)",
+                    "decimation": (f"trimesh quadric decimation from {original_faces} to {len(faces)} triangles"
+                                   if original_faces > max_faces else f"{original_faces} triangles, not decimated"),
+                    "units": "mm"}
+        return cls(vertices - centroid, np.zeros((0, len(vertices), 3)), np.zeros(0), faces, tuple(names),
+                   np.asarray(ids, dtype=np.int64), (path.stem,), metadata)
+
     # ---------------------------------------------------------------- instances
     def instance(self, weights=None) -> np.ndarray:
         """Shape of Eq. 2: ``mean + sum_o weights[o] * modes[o]``.
@@ -354,6 +472,56 @@ class ShapeModel:
 def default_model() -> ShapeModel:
     """The embedded distal-femur SSM (23 LLP26 subjects; see ``data/NOTICE.md``)."""
     return ShapeModel.load(DEFAULT_MODEL_PATH)
+
+
+def load_model(path, landmarks_path=None, *, max_faces: int = 12000) -> ShapeModel:
+    """A model file (``.npz``, :meth:`ShapeModel.save`) or a surface mesh with its landmarks YAML.
+
+    Parameters
+    ----------
+    path : path
+        ``.npz`` shape model, or ``.stl`` / ``.ply`` / ``.obj`` mesh (mm).
+    landmarks_path : path, optional
+        For a mesh: YAML of ``name: [x, y, z]`` (mm, the mesh's coordinates),
+        required; for an ``.npz``: must be ``None``.
+    max_faces : int
+        For a mesh: see :meth:`ShapeModel.from_mesh`.
+    """
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".npz":
+        if landmarks_path:
+            raise ValueError(f"landmarks_path: a .npz model carries its landmarks; expected none, got {str(landmarks_path)!r}")
+        return ShapeModel.load(path)
+    if suffix in MESH_SUFFIXES:
+        if not landmarks_path:
+            raise ValueError(f"landmarks_path: a mesh model ({path.name}) needs its landmarks (YAML name: [x, y, z] mm), "
+                             "got none")
+        return ShapeModel.from_mesh(path, read_model_landmarks(landmarks_path), max_faces=max_faces)
+    raise ValueError(f"path: expected a .npz shape model or a {'/'.join(MESH_SUFFIXES)} mesh, got {str(path)!r}")
+
+
+def read_model_landmarks(path) -> dict:
+    """Named 3D landmarks from a YAML file of ``name: [x, y, z]`` (mm), in file order.
+
+    Raises
+    ------
+    ValueError
+        If the file is missing or not such a mapping.
+    """
+    import yaml
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"landmarks_path: expected an existing YAML file, got {str(path)!r}")
+    try:
+        document = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (yaml.YAMLError, UnicodeDecodeError) as error:
+        raise ValueError(f"landmarks_path: {str(path)!r} is not YAML ({' '.join(str(error).split())})") from None
+    if not isinstance(document, dict) or not document:
+        raise ValueError(f"landmarks_path: expected a mapping name: [x, y, z] in {str(path)!r}, got "
+                         f"{type(document).__name__}")
+    return {str(name): as_array(f"landmarks_path {name!r}", value, (3,)) for name, value in document.items()}
 
 
 def procrustes_align(shapes, *, tolerance_mm: float = GPA_TOLERANCE_MM, max_iterations: int = GPA_MAX_ITERATIONS):

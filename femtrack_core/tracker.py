@@ -27,6 +27,12 @@ Two modes share every step but the optimiser:
   size: the scale is fitted with the shape at t = 0 and then fixed (a known
   shape keeps scale 1), so frames are tracked with the 6 rigid degrees of
   freedom. Each pose comes with a covariance (:class:`Refinement`).
+
+Around both: the images are read as real radiographs need
+(:mod:`femtrack_core.imaging`: field of view, intensity window, bone-bright
+or bone-dark polarity), a right knee is tracked with the mirrored model
+(``side``), and every pose is checked against its images before it is
+trusted (:mod:`femtrack_core.loss_detection`).
 """
 
 from __future__ import annotations
@@ -38,145 +44,21 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from femtrack_core._checks import as_array, positive, positive_int
+from femtrack_core._checks import as_array
 from femtrack_core.contours import band_edges
 from femtrack_core.cost import ContourObservation, match_views
-from femtrack_core.ga import GAConfig
 from femtrack_core.geometry import XRayView, triangulate
+from femtrack_core.imaging import ImagePreparation
 from femtrack_core.local_optimiser import Refinement, refine_pose
-from femtrack_core.loss_detection import lost_reason as lost_reason_of
+from femtrack_core.loss_detection import ViewEvidence, check_pose, polarity_hint
 from femtrack_core.pose_search import search_pose_ga
 from femtrack_core.shape_fit import fit_shape
-from femtrack_core.silhouette import MeshTopology, contour_outline
+from femtrack_core.silhouette import MeshTopology, contour_outline, outer_contour_edges
+from femtrack_core.tracker_config import MODES, PAPER_HALF_RANGE, TrackerConfig
 from femtrack_core.transform import SimilarityTransform, refine_similarity_l1, register_similarity
 
-MODES = ("paper", "default")
-
-#: The paper's initial GA spread: +-10 deg, +-10 mm, +-0.1 scale.
-PAPER_HALF_RANGE = (10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.1)
-
-
-@dataclass(frozen=True)
-class TrackerConfig:
-    """Settings of :class:`FemurTracker`.
-
-    Attributes
-    ----------
-    mode : {"paper", "default"}
-        See the module docstring.
-    ga : GAConfig
-        Genetic algorithm (the paper's 40 x 100 by default).
-    ga_half_range : (7,) float
-        Initial GA spread around the start pose: deg, deg, deg, mm, mm, mm, scale.
-    optimise_shape : bool
-        Fit the SSM weights at t = 0 (False: track the mean or given shape).
-    shape_iterations : int
-        Closed-form shape updates (correspondences re-matched each time).
-    shape_noise_mm : float, mm
-        Expected contour noise; the shape prior's weight is ``noise^2``, i.e.
-        the MAP estimate with weights ~ N(0, variances).
-    refine_iterations : int
-        Default mode: maximum ICP rounds of the local optimiser.
-    robust_scale_mm : float, mm
-        Default mode: soft-L1 loss scale: residuals beyond it (edges of other
-        bones, noise) count linearly, not quadratically.
-    lost_residual_mm : float, mm
-        Median point-to-ray distance (robust to clutter edges) above which a
-        frame is lost; default mode then re-searches it with the GA.
-    recovery_range_factor : float
-        Default mode: a frame lost by the local optimiser is re-searched by
-        the GA with ``ga_half_range`` times this (a wider global search).
-    min_inside_fraction : float
-        A pose whose projected vertices lie less than this fraction inside
-        either image is lost (the bone leaves the field of view).
-    min_contour_pixels : int
-        A view with fewer contour pixels than this makes the frame lost
-        without optimisation (the pose is not moved).
-    min_support, support_px : float, float px
-        A pose is lost if less than ``min_support`` of its projected
-        silhouette in a view has an image contour pixel within
-        ``support_px`` (a pose beside the bone can match the few edges of
-        its band closely, so the distances alone do not show it). Parts of
-        a true silhouette have no edge (folds inside the projection, weak
-        or occluded outline), hence a fraction well below 1.
-    edge_sigma_px : float, px
-        :meth:`FemurTracker.track_images`: Canny smoothing.
-    edge_low_threshold, edge_high_threshold : float or None
-        Canny hysteresis thresholds on the [0, 1]-scaled image (``None``:
-        scikit-image's defaults).
-    band_px : float, px
-        :meth:`FemurTracker.track_images`: edges are kept within this distance
-        of the silhouette predicted by the previous pose (both modes).
-    recovery_band_px : float, px
-        Default mode, :meth:`FemurTracker.track_images`: the band of the
-        second attempt at a lost frame.
-    edge_polarity_min_cosine : float or None
-        Default mode, :meth:`FemurTracker.track_images`: keep only edges whose
-        image gradient agrees in direction and sign (cosine above this) with
-        the inward normal of the nearest predicted outline point
-        (:func:`~femtrack_core.silhouette.contour_outline`), i.e. dark
-        outside, bright inside (bones-bright images); drops the inner cortical edge and
-        crossing edges of other bones. ``None``: no test (paper mode never
-        tests: the published pipeline takes every Canny edge in the band).
-    seed : int
-        Seed of the GA's random generator: a given seed gives identical tracks.
-    """
-
-    mode: str = "default"
-    ga: GAConfig = field(default_factory=GAConfig)
-    ga_half_range: tuple = PAPER_HALF_RANGE
-    optimise_shape: bool = True
-    shape_iterations: int = 10
-    shape_noise_mm: float = 1.0
-    refine_iterations: int = 30
-    robust_scale_mm: float = 1.0
-    lost_residual_mm: float = 1.5
-    recovery_range_factor: float = 2.0
-    min_inside_fraction: float = 0.5
-    min_contour_pixels: int = 20
-    min_support: float = 0.4
-    support_px: float = 8.0
-    edge_sigma_px: float = 2.0
-    edge_low_threshold: float | None = 0.02
-    edge_high_threshold: float | None = 0.05
-    band_px: float = 25.0
-    recovery_band_px: float = 100.0
-    edge_polarity_min_cosine: float | None = 0.5
-    seed: int = 0
-
-    def __post_init__(self):
-        if self.mode not in MODES:
-            raise ValueError(f"mode: expected one of {MODES}, got {self.mode!r}")
-        if not isinstance(self.ga, GAConfig):
-            raise ValueError(f"ga: expected GAConfig, got {type(self.ga).__name__}")
-        half_range = as_array("ga_half_range", self.ga_half_range, (7,))
-        if np.any(half_range <= 0):
-            raise ValueError(f"ga_half_range: expected values > 0, got {half_range.tolist()}")
-        object.__setattr__(self, "ga_half_range", tuple(half_range))
-        positive_int("shape_iterations", self.shape_iterations)
-        positive("shape_noise_mm", self.shape_noise_mm)
-        positive_int("refine_iterations", self.refine_iterations)
-        positive("robust_scale_mm", self.robust_scale_mm)
-        positive("lost_residual_mm", self.lost_residual_mm)
-        if not self.recovery_range_factor >= 1.0:
-            raise ValueError(f"recovery_range_factor: expected a number >= 1, got {self.recovery_range_factor!r}")
-        positive("support_px", self.support_px)
-        positive_int("min_contour_pixels", self.min_contour_pixels)
-        if not 0.0 <= self.min_support <= 1.0:
-            raise ValueError(f"min_support: expected a number in [0, 1], got {self.min_support!r}")
-        if not 0.0 <= self.min_inside_fraction <= 1.0:
-            raise ValueError(f"min_inside_fraction: expected a number in [0, 1], got {self.min_inside_fraction!r}")
-        positive("edge_sigma_px", self.edge_sigma_px)
-        positive("band_px", self.band_px)
-        positive("recovery_band_px", self.recovery_band_px)
-        if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:
-            raise ValueError(f"edge_polarity_min_cosine: expected None or a number in (-1, 1), "
-                             f"got {self.edge_polarity_min_cosine!r}")
-
-    @property
-    def silhouette(self) -> str:
-        """Silhouette rule of the mode: ``"contour_vertices"`` (paper) or ``"contour_edges"``."""
-        return "contour_vertices" if self.mode == "paper" else "contour_edges"
+__all__ = ["MODES", "PAPER_HALF_RANGE", "FemurTracker", "FrameResult", "InitialPose", "Refinement",
+           "TrackerConfig"]
 
 
 @dataclass(frozen=True)
@@ -193,12 +75,18 @@ class InitialPose:
         Shortest distance between each landmark's two rays (click consistency).
     residuals : (L,) float, mm
         Distance of each registered model landmark to its triangulated point.
+    side : str or None
+        The knee of the model now tracked (``None``: a model of unknown side).
+    side_note : str
+        How the side was chosen, e.g. ``"right (side auto: landmark RMS 1.2 mm; left model 9.8 mm)"``.
     """
 
     pose: SimilarityTransform
     landmarks_3d: np.ndarray
     ray_gaps: np.ndarray
     residuals: np.ndarray
+    side: str | None = None
+    side_note: str = ""
 
 
 @dataclass(frozen=True)
@@ -218,10 +106,8 @@ class FrameResult:
     median_distance : float, mm
         Median ``D_k`` over both views (robust to edges of other objects).
     lost_reason : str
-        Why the pose cannot be trusted (``""`` if it can): the model leaves
-        an image (less than ``min_inside_fraction`` of its projected vertices
-        inside), no silhouette in a view, or the median distance above
-        ``lost_residual_mm`` even after the global search. See :attr:`lost`.
+        Why the pose cannot be trusted (``""`` if it can):
+        :func:`~femtrack_core.loss_detection.check_pose`. See :attr:`lost`.
     generations : int
         GA generations plus local-optimiser rounds run for this frame.
     evaluations : int
@@ -242,6 +128,12 @@ class FrameResult:
         their matching to the contours: every cost or residual evaluation),
         ``"optimiser"`` (the rest of :attr:`elapsed`: GA operators, solves,
         shape fit) and, from :meth:`FemurTracker.track_images`, ``"contours"``.
+    support, region_agreement : (2,) float
+        The loss tests' measures per view
+        (:class:`~femtrack_core.loss_detection.PoseCheck`; NaN where not measured).
+    image_notes : tuple of str
+        Per view, how its image was read (from :meth:`FemurTracker.track_images`):
+        polarity, field of view and intensity window.
     """
 
     frame_index: int
@@ -258,6 +150,9 @@ class FrameResult:
     covariance: np.ndarray
     elapsed: float
     timings: dict = field(default_factory=dict)
+    support: tuple = (float("nan"), float("nan"))
+    region_agreement: tuple = (float("nan"), float("nan"))
+    image_notes: tuple = ()
 
     @property
     def lost(self) -> bool:
@@ -276,14 +171,18 @@ class FemurTracker:
     shape_weights : (M,) float, optional
         A known shape (then not optimised); default: the mean shape, optimised
         at t = 0 if ``config.optimise_shape``.
+
+    Raises
+    ------
+    ValueError
+        If ``config.side`` names a knee but the model's side is unknown.
     """
 
     def __init__(self, model, config: TrackerConfig = TrackerConfig(), *, shape_weights=None):
         if not isinstance(config, TrackerConfig):
             raise ValueError(f"config: expected TrackerConfig, got {type(config).__name__}")
-        self._model = model
         self._config = config
-        self._topology = MeshTopology.from_faces(model.faces, len(model.mean))
+        self._candidates = _side_candidates(model, config.side)
         n_modes = len(model.variances)
         if shape_weights is None:
             self._weights = np.zeros(n_modes)
@@ -292,11 +191,14 @@ class FemurTracker:
             self._weights = as_array("shape_weights", shape_weights, (n_modes,))
             self._shape_fixed = True
         self._shape_known = self._shape_fixed
-        self._vertices = model.instance(self._weights)
+        self._use_model(next(iter(self._candidates.values())))
+        self._imaging = ImagePreparation(config.image_polarity, config.field_of_view)
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
         self._frame_index = 0
         self._executor: ThreadPoolExecutor | None = None
+        # Per view, the interior edges the local optimiser fits this frame (None: all).
+        self._edge_masks: list = [None, None]
 
     @property
     def config(self) -> TrackerConfig:
@@ -304,7 +206,7 @@ class FemurTracker:
 
     @property
     def model(self):
-        """The shape model tracked (:class:`~femtrack_core.ssm.ShapeModel`)."""
+        """The shape model tracked (:class:`~femtrack_core.ssm.ShapeModel`; mirrored for the other knee)."""
         return self._model
 
     @property
@@ -326,16 +228,21 @@ class FemurTracker:
         return self._topology
 
     def reset(self) -> None:
-        """Forget the pose (and a fitted shape): the next frame needs :meth:`initialise`."""
+        """Forget the pose, a fitted shape, the polarity and field-of-view decisions: the next frame needs :meth:`initialise`."""
         self._pose = None
         self._frame_index = 0
         self._rng = np.random.default_rng(self._config.seed)
+        self._imaging.reset()
         if not self._shape_fixed:
             self._weights = np.zeros(len(self._model.variances))
             self._vertices = self._model.instance(self._weights)
 
     def initialise(self, views, landmarks_a, landmarks_b) -> InitialPose:
         """Landmark initialisation (paper Sect. 2.2, Eq. 3--4).
+
+        With ``side="auto"`` and a model of known side, both the model and
+        its mirror image are registered to the landmarks and the one with
+        the smaller residual is tracked from then on.
 
         Parameters
         ----------
@@ -348,30 +255,46 @@ class FemurTracker:
         Returns
         -------
         InitialPose
+
+        Raises
+        ------
+        ValueError
+            If the clicks are implausible (``max_ray_gap_mm``,
+            ``max_landmark_rms_mm``, ``max_landmark_residual_mm``): the
+            message names the landmarks and, where the mirrored model would
+            fit them, says so (the other knee, or medial/lateral swapped).
+            The tracker's state is left as it was.
         """
         view_a, view_b = _check_views(views)
         n_landmarks = len(self._model.landmark_vertices)
         pixels_a = as_array("landmarks_a", landmarks_a, (n_landmarks, 2))
         pixels_b = as_array("landmarks_b", landmarks_b, (n_landmarks, 2))
         points, gaps = triangulate(view_a.back_project(pixels_a), view_b.back_project(pixels_b))
-        model_landmarks = self._vertices[self._model.landmark_vertices]
         # Closed form (Umeyama) first, then the paper's sum-of-distances Eq. 3.
         # Default mode keeps a known shape's scale at 1 (the paper always fits it).
         with_scale = self._config.mode == "paper" or not self._shape_known
-        pose = refine_similarity_l1(model_landmarks, points,
-                                    register_similarity(model_landmarks, points, with_scale=with_scale),
-                                    with_scale=with_scale)
+        fits = {}
+        for side, candidate in self._candidates.items():
+            model_landmarks = candidate.instance(self._weights)[candidate.landmark_vertices]
+            pose = refine_similarity_l1(model_landmarks, points,
+                                        register_similarity(model_landmarks, points, with_scale=with_scale),
+                                        with_scale=with_scale)
+            fits[side] = (pose, np.linalg.norm(pose.apply(model_landmarks) - points, axis=1))
+        side = min(fits, key=lambda s: float(np.sqrt(np.mean(fits[s][1] ** 2))))
+        pose, residuals = fits[side]
+        self._check_clicks(gaps / _footprints(points, (view_a, view_b)), residuals, side)
+        self._use_model(self._candidates[side])
         self.reset()
         self._pose = pose
-        residuals = np.linalg.norm(pose.apply(model_landmarks) - points, axis=1)
-        return InitialPose(pose, points, gaps, residuals)
+        return InitialPose(pose, points, gaps, residuals, side, _side_note(side, fits, self._config.side))
 
     def initialise_from_pose(self, pose: SimilarityTransform) -> None:
         """Initialise from a known pose instead of landmarks.
 
         E.g. the last good pose of an interrupted session or a reference
         tracker's pose. The next frame is treated as frame 0 (global search
-        around ``pose`` and, if enabled, the shape fit).
+        around ``pose`` and, if enabled, the shape fit). The side stays the
+        one tracked last (the model's own at first).
 
         Parameters
         ----------
@@ -383,45 +306,33 @@ class FemurTracker:
         self.reset()
         self._pose = pose
 
-    def predicted_silhouettes(self, views) -> tuple:
-        """Outline of the current pose in each view: contour-edge midpoints ``(u, v)``, ((J_a, 2), (J_b, 2)).
+    def track_images(self, views, images, masks=(None, None)) -> FrameResult:
+        """Track one frame from its two radiographs.
 
-        The coarse outline the edge band is built around
-        (:func:`~femtrack_core.silhouette.contour_outline`).
-        """
-        views = _check_views(views)
-        if self._pose is None:
-            raise RuntimeError("predicted_silhouettes: the tracker is not initialised")
-        world = self._pose.apply(self._vertices)
-        return tuple(contour_outline(world, self._topology, view)[0] for view in views)
-
-    def extract_contours(self, views, images, masks=(None, None), *, band_px: float | None = None) -> tuple:
-        """Edge pixels of each image within ``band_px`` of the predicted silhouette.
-
-        Canny edges (:func:`femtrack_core.contours.band_edges`) in a band
-        around the silhouette of the current pose; in default mode only those
-        whose gradient agrees with the outline's predicted polarity (bright
-        inside). The two views run in two threads (the edge kernel releases
-        the GIL).
+        Each image is read as :mod:`femtrack_core.imaging` describes (field
+        of view, this frame's intensity window, the view's polarity, decided
+        at frame 0 when ``image_polarity`` is ``"auto"``); Canny edges in a
+        band around the outline predicted by the last pose are the contours
+        (default mode: only those of the outline's polarity). In default
+        mode a frame lost within the band (the bone moved further than
+        ``band_px``, or a wrong local minimum) is tried once more with the
+        edges of the wider ``recovery_band_px`` band and the wider global
+        search; if that is lost too, the first attempt's result is returned
+        (flagged lost).
 
         Parameters
         ----------
         views : (XRayView, XRayView)
         images : ((H, W) array, (H, W) array)
+            The radiographs, any real dtype, either polarity.
         masks : ((H, W) bool or None, (H, W) bool or None)
-            Optional extra regions of interest (e.g. the field of view).
-        band_px : float, px, optional
-            Half-width of the band (default: the configuration's ``band_px``).
+            Fields of view given by the user (``None``: by ``field_of_view``).
 
         Returns
         -------
-        contours : ((K_a, 2) float, (K_b, 2) float)
-            Edge pixels ``(u, v)`` in Z (Morton) order.
+        FrameResult
         """
         views = _check_views(views)
-        config = self._config
-        band_px = positive("band_px", config.band_px if band_px is None else band_px)
-        test_polarity = config.mode == "default" and config.edge_polarity_min_cosine is not None
         images, masks = tuple(images), tuple(masks)
         if len(images) != 2 or len(masks) != 2:
             raise ValueError(f"images, masks: expected two of each (view a, view b), got {len(images)}, {len(masks)}")
@@ -429,59 +340,44 @@ class FemurTracker:
             if np.shape(image) != (view.image_size[1], view.image_size[0]):
                 raise ValueError(f"images: expected shape {(view.image_size[1], view.image_size[0])} "
                                  f"(the calibration's height x width), got {np.shape(image)}")
-
         if self._pose is None:
-            raise RuntimeError("extract_contours: the tracker is not initialised")
-        world = self._pose.apply(self._vertices)
-
-        def edges(view_index):
-            # Each view in its thread: its outline, then its edges (the kernel releases the GIL).
-            pixels, normals = contour_outline(world, self._topology, views[view_index])
-            found, _ = band_edges(images[view_index], pixels, normals if test_polarity else None, band_px=band_px,
-                                  sigma=config.edge_sigma_px, low_threshold=config.edge_low_threshold,
-                                  high_threshold=config.edge_high_threshold,
-                                  min_cosine=config.edge_polarity_min_cosine if test_polarity else None,
-                                  mask=masks[view_index])
-            # Z-order: neighbouring pixels mostly adjacent, so that the matching
-            # kernels' first candidate (the previous pixel's match) is close.
-            return found[_z_order(found)]
-
-        return tuple(self._views_executor().map(edges, range(2)))
-
-    def track_images(self, views, images, masks=(None, None)) -> FrameResult:
-        """Track one frame from its two images (contours by :meth:`extract_contours`).
-
-        In default mode a frame lost within the band around the predicted
-        silhouette (the bone moved further than ``band_px``, or a wrong
-        local minimum) is tried once more with the edges of the wider
-        ``recovery_band_px`` band and the wider global search; if that is
-        lost too, the first attempt's result is returned (flagged lost).
-        """
+            raise RuntimeError("track_images: the tracker is not initialised; call initialise() first")
         started = time.perf_counter()
-        contours = self.extract_contours(views, images, masks)
+        if self._frame_index == 0:
+            world = self._pose.apply(self._vertices)
+            for index, (view, image) in enumerate(zip(views, images)):
+                pixels, normals = contour_outline(world, self._topology, view,
+                                                  outer_contour_edges(world, self._topology, view))
+                self._imaging.decide_polarity(index, image, pixels, normals,
+                                              self._imaging.field_of_view(index, image, masks[index]))
+        prepared = tuple(self._imaging.prepare(index, image, mask)
+                         for index, (image, mask) in enumerate(zip(images, masks)))
+        edges = self._edges(views, images, prepared)
         extracted = time.perf_counter() - started
-        result = self._solve(views, contours)
+        result = self._solve(views, edges, images, prepared)
         if result.lost and self._config.mode == "default" and self._frame_index > 0:
             started = time.perf_counter()
-            wider = self.extract_contours(views, images, masks, band_px=self._config.recovery_band_px)
-            retry = self._solve(views, wider)
+            wider = self._edges(views, images, prepared, band_px=self._config.recovery_band_px)
+            retry = self._solve(views, wider, images, prepared)
             # Confirm in the normal band around the recovered pose: the wide band
             # around the last good pose need not cover the whole outline.
             last_good, self._pose = self._pose, retry.pose
-            contours = self.extract_contours(views, images, masks)
+            edges = self._edges(views, images, prepared)
             self._pose = last_good
             extracted += time.perf_counter() - started - retry.elapsed
-            confirmed = _combined(result, retry, self._solve(views, contours))
+            confirmed = _combined(result, retry, self._solve(views, edges, images, prepared))
             # Still lost: keep the first attempt (near the prediction), flagged
             # lost, rather than a far pose the wider search settled on.
             result = confirmed if not confirmed.lost else dataclasses.replace(
                 result, **{name: getattr(confirmed, name) for name in ("generations", "evaluations", "elapsed",
                                                                       "timings")})
         self._commit(result)
-        return dataclasses.replace(result, timings={**result.timings, "contours": extracted})
+        notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
+                      f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
+        return dataclasses.replace(result, timings={**result.timings, "contours": extracted}, image_notes=notes)
 
     def track(self, views, contours) -> FrameResult:
-        """Track one frame from its two views' contour pixels.
+        """Track one frame from its two views' contour pixels (no images: the loss tests use the contours only).
 
         Parameters
         ----------
@@ -498,42 +394,120 @@ class FemurTracker:
         RuntimeError
             If the tracker has not been initialised.
         """
-        result = self._solve(views, contours)
+        views = _check_views(views)
+        contours = tuple(contours)
+        if len(contours) != 2:
+            raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
+        result = self._solve(views, tuple((contour, None) for contour in contours))
         self._commit(result)
         return result
 
     # ------------------------------------------------------------- internals
+    def _use_model(self, model) -> None:
+        self._model = model
+        self._topology = MeshTopology.from_faces(model.faces, len(model.mean))
+        self._vertices = model.instance(self._weights)
+
+    def _check_clicks(self, gaps_px, residuals, side) -> None:
+        """Refuse implausible clicks (see :meth:`initialise`); ray gaps in pixel footprints."""
+        config, names = self._config, self._candidates[side].landmark_names
+        worst = [names[i] for i in np.argsort(gaps_px)[::-1] if gaps_px[i] > config.max_ray_gap_px]
+        if worst:
+            raise ValueError(f"landmarks: the two views' clicks of {', '.join(worst)} do not meet in 3D (ray gap "
+                             f"{gaps_px.max():.0f} px > max_ray_gap_px {config.max_ray_gap_px:g}): a mis-click in "
+                             "one view?")
+        rms = float(np.sqrt(np.mean(residuals ** 2)))
+        if rms <= config.max_landmark_rms_mm and residuals.max() <= config.max_landmark_residual_mm:
+            return
+        worst = [names[i] for i in np.argsort(residuals)[::-1][:2]]
+        text = (f"landmarks: the clicks do not fit the model (RMS {rms:.1f} mm, "
+                f"{', '.join(f'{n} {residuals[names.index(n)]:.1f} mm' for n in worst)}; limits "
+                f"{config.max_landmark_rms_mm:g} / {config.max_landmark_residual_mm:g} mm)")
+        if side is not None and self._config.side != "auto":
+            text += f"; a {side} knee's model on the other knee? (side {self._config.side})"
+        elif side is not None:
+            text += "; a medial/lateral pair swapped?"
+        raise ValueError(text)
+
     def _views_executor(self) -> ThreadPoolExecutor:
         """Two threads for per-view work whose compiled kernels release the GIL (made on first use)."""
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="femtrack-views")
         return self._executor
 
-    def _solve(self, views, contours) -> FrameResult:
-        """One frame's pose (and shape at t = 0); the pose and frame index are left to :meth:`_commit`."""
+    def _outline_edges(self, world, view):
+        """The interior edges the default mode fits in ``view`` (``None``: all; see ``TrackerConfig.silhouette``)."""
+        if self._config.silhouette == "all":
+            return None
+        # The outer outline at this pose, and the edges near it, where it may move within a frame.
+        outer = outer_contour_edges(world, self._topology, view)
+        for _ in range(2):
+            near = np.zeros(self._topology.n_vertices, dtype=bool)
+            near[self._topology.edges[outer].ravel()] = True
+            outer = near[self._topology.edges].any(axis=1)
+        return outer
+
+    def _edges(self, views, images, prepared, *, band_px: float | None = None) -> tuple:
+        """Each view's edge pixels ``(u, v)`` (Z order) and their unit gradients, in a band around the prediction.
+
+        Canny edges (:func:`femtrack_core.contours.band_edges`) of the
+        bone-bright reading of each image inside its field of view, within
+        ``band_px`` of the outline of the current pose; in default mode only
+        those whose gradient agrees with the outline's (bright inside). The
+        two views run in two threads (the edge kernel releases the GIL).
+        """
+        config = self._config
+        band_px = config.band_px if band_px is None else band_px
+        test_polarity = config.mode == "default" and config.edge_polarity_min_cosine is not None
+        world = self._pose.apply(self._vertices)
+
+        def edges(index):
+            pixels, normals = contour_outline(world, self._topology, views[index],
+                                              self._outline_edges(world, views[index]))
+            found, directions = band_edges(
+                images[index], pixels, normals if test_polarity else None, band_px=band_px,
+                sigma=config.edge_sigma_px, low_threshold=config.edge_low_threshold,
+                high_threshold=config.edge_high_threshold,
+                min_cosine=config.edge_polarity_min_cosine if test_polarity else None,
+                mask=prepared[index].field_of_view.mask, intensity_window=prepared[index].window.as_endpoints())
+            # Z-order: neighbouring pixels mostly adjacent, so that the matching
+            # kernels' first candidate (the previous pixel's match) is close.
+            order = _z_order(found)
+            return found[order], directions[order]
+
+        return tuple(self._views_executor().map(edges, range(2)))
+
+    def _solve(self, views, edges, images=None, prepared=None) -> FrameResult:
+        """One frame's pose (and shape at t = 0); the pose and frame index are left to :meth:`_commit`.
+
+        ``edges`` holds ``(contour, directions or None)`` per view; with
+        ``images`` and ``prepared`` the loss tests use the images too.
+        """
         if self._pose is None:
             raise RuntimeError("track: the tracker is not initialised; call initialise() with landmarks first")
-        views = _check_views(views)
-        contours = tuple(contours)
-        if len(contours) != 2:
-            raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
-        contours = tuple(as_array(f"contours[{i}]", contour, (None, 2)) for i, contour in enumerate(contours))
+        contours = tuple(as_array(f"contours[{i}]", contour, (None, 2)) for i, (contour, _) in enumerate(edges))
+        evidence = None if images is None else tuple(
+            ViewEvidence(image, p.field_of_view.mask, p.window.polarity, directions)
+            for image, p, (_, directions) in zip(images, prepared, edges))
         for name, contour in zip(("a", "b"), contours):
             if len(contour) < self._config.min_contour_pixels:
                 # Nothing to fit (the bone left the band or the image): report, do not move.
+                hint = polarity_hint(self._pose.apply(self._vertices), self._topology, views, evidence)
                 return FrameResult(self._frame_index, self._pose, self._weights.copy(), np.inf, np.inf, np.inf,
                                    f"view {name}: only {len(contour)} contour pixels near the predicted silhouette "
-                                   f"(min_contour_pixels {self._config.min_contour_pixels})", 0, 0, contours, (),
-                                   np.zeros((6, 6)), 0.0, {"matching": 0.0, "optimiser": 0.0})
+                                   f"(min_contour_pixels {self._config.min_contour_pixels}){hint}", 0, 0, contours,
+                                   (), np.zeros((6, 6)), 0.0, {"matching": 0.0, "optimiser": 0.0})
         observations = [ContourObservation(view, contour) for view, contour in zip(views, contours)]
         started = time.perf_counter()
         counter = _Counter()
         first_frame = self._frame_index == 0
         config = self._config
+        start = self._pose.apply(self._vertices)
+        self._edge_masks = [self._outline_edges(start, view) for view in views]
         pose, refinement = self._optimise_pose(observations, self._pose, counter, global_search=first_frame)
         if first_frame and not self._shape_fixed:
             self._weights = fit_shape(self._model, self._topology, observations, pose, self._weights,
-                                      silhouette=config.silhouette, iterations=config.shape_iterations,
+                                      silhouette=config.silhouette_points, iterations=config.shape_iterations,
                                       noise_mm=config.shape_noise_mm, robust_scale_mm=self._robust_scale)
             self._vertices = self._model.instance(self._weights)
             self._shape_fixed = True
@@ -541,19 +515,20 @@ class FemurTracker:
         # The local optimiser's last round already matched (at convergence its
         # step is below tolerance); the GA's result is matched once more.
         matches = (refinement.matches if refinement is not None
-                   else match_views(pose.apply(self._vertices), self._topology, observations, config.silhouette))
+                   else match_views(pose.apply(self._vertices), self._topology, observations,
+                                    config.silhouette_points))
         cost = float(sum(m.distances.sum() for m in matches)) if matches else np.inf
         pixels = sum(len(o.contour) for o in observations)
         median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
-        lost_reason = lost_reason_of(pose.apply(self._vertices), views, observations, matches, median_distance,
-                                     config)
-        result = FrameResult(self._frame_index, pose, self._weights.copy(), cost, cost / pixels, median_distance,
-                             lost_reason, counter.generations, counter.evaluations,
-                             tuple(o.contour for o in observations), tuple(matches or ()),
-                             np.zeros((6, 6)) if refinement is None else refinement.covariance,
-                             elapsed := time.perf_counter() - started,
-                             {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s})
-        return result
+        world = pose.apply(self._vertices)
+        check = check_pose(world, self._topology, views, observations, matches, median_distance, config, evidence)
+        return FrameResult(self._frame_index, pose, self._weights.copy(), cost, cost / pixels, median_distance,
+                           check.reason, counter.generations, counter.evaluations,
+                           tuple(o.contour for o in observations), tuple(matches or ()),
+                           np.zeros((6, 6)) if refinement is None else refinement.covariance,
+                           elapsed := time.perf_counter() - started,
+                           {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
+                           check.support, check.region_agreement)
 
     def _commit(self, result: FrameResult) -> None:
         # Default mode keeps the last good pose when a frame is lost, so that
@@ -590,7 +565,7 @@ class FemurTracker:
         refinement = refine_pose(self._vertices, self._topology, observations, start,
                                  iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
                                  fit_scale=fit_scale, correlation_px=2.0 * config.edge_sigma_px,
-                                 executor=self._views_executor())
+                                 executor=self._views_executor(), edge_masks=self._edge_masks)
         counter.generations += refinement.rounds
         counter.evaluations += refinement.evaluations
         counter.matching_s += refinement.matching_s
@@ -600,7 +575,7 @@ class FemurTracker:
         config = self._config
         search = search_pose_ga(self._vertices, self._topology, observations, start, self._rng, config=config.ga,
                                 half_range=config.ga_half_range if half_range is None else half_range,
-                                silhouette=config.silhouette, fit_scale=fit_scale)
+                                silhouette=config.silhouette_points, fit_scale=fit_scale)
         counter.generations += search.generations
         counter.evaluations += search.evaluations
         counter.matching_s += search.matching_s
@@ -634,6 +609,37 @@ def _combined(*attempts: FrameResult) -> FrameResult:
         attempts[-1], generations=sum(a.generations for a in attempts),
         evaluations=sum(a.evaluations for a in attempts), elapsed=sum(a.elapsed for a in attempts),
         timings={stage: sum(a.timings[stage] for a in attempts) for stage in attempts[-1].timings})
+
+
+def _side_candidates(model, side: str) -> dict:
+    """The models to choose the knee from: {side: model}, the model's own side first."""
+    if model.side is None:
+        if side != "auto":
+            raise ValueError(f"side: the model's knee is unknown (no metadata['anatomy']['side']), so it cannot be "
+                             f"tracked as a {side} knee; expected side 'auto' (the model as it is), got {side!r}")
+        return {None: model}
+    if side == "auto":
+        other = "right" if model.side == "left" else "left"
+        return {model.side: model, other: model.mirrored()}
+    return {side: model if side == model.side else model.mirrored()}
+
+
+def _side_note(side, fits, rule: str) -> str:
+    """How the side was chosen, for the initialising state."""
+    if side is None:
+        return "the model's (unknown side)"
+    rms = {s: float(np.sqrt(np.mean(residuals ** 2))) for s, (_, residuals) in fits.items()}
+    if rule != "auto":
+        return f"{side} (side parameter; landmark RMS {rms[side]:.1f} mm)"
+    others = "; ".join(f"{s} model {value:.1f} mm" for s, value in rms.items() if s != side)
+    return f"{side} (side auto: landmark RMS {rms[side]:.1f} mm; {others})"
+
+
+def _footprints(points, views) -> np.ndarray:
+    """Mean size of a pixel at each point, over the views (the detector pitch scaled by depth), (L,) mm."""
+    sizes = [np.mean(view.pixel_spacing) * np.linalg.norm(points - view.source, axis=1)
+             / view.source_to_detector_distance for view in views]
+    return np.mean(sizes, axis=0)
 
 
 def _check_views(views) -> tuple[XRayView, XRayView]:

@@ -37,5 +37,15 @@ femtrack_node:
     publish_overlays: false
     # frame_id of poses, the mesh and the calibrations' geometry
     world_frame: "world"
+    # How the images show bone: 'auto' (decided per view at initialisation), 'bright' (bone bright, as DRRs) or 'dark' (bone dark, the usual fluoroscopy display)
+    image_polarity: "auto"
+    # Where edges are taken: 'auto' (inside the detected image-intensifier disc or collimated rectangle), 'none' (the whole image) or 'MASK_A,MASK_B' (mask image files, non-zero = exposed)
+    field_of_view: "auto"
+    # The knee: 'auto' (decided from the landmarks at initialisation), 'left' or 'right' (the shape model is mirrored for the other knee)
+    side: "auto"
+    # For a mesh model_path (.stl, .ply, .obj): YAML of its landmarks, name: [x, y, z] mm in the mesh's coordinates
+    model_landmarks: ""
+    # Contour edges fitted in default mode: 'all' (bone) or 'outer' (only the outer outline: solid implants show no folds inside their shadow)
+    silhouette: "all"
     # Configure and activate at start-up (otherwise wait for lifecycle transitions)
     autostart: true

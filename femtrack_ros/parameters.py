@@ -12,7 +12,10 @@ from pathlib import Path
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange
 
+from femtrack_core.imaging import FIELD_OF_VIEW_RULES, POLARITIES
+from femtrack_core.ssm import MESH_SUFFIXES
 from femtrack_core.tracker import MODES, TrackerConfig
+from femtrack_core.tracker_config import SIDE_RULES, SILHOUETTE_RULES
 from femtrack_ros import topics
 
 
@@ -38,16 +41,33 @@ class NodeConfig:
     max_pending_frames: int
     publish_overlays: bool
     world_frame: str
+    image_polarity: str = "auto"
+    field_of_view: str = "auto"
+    side: str = "auto"
+    model_landmarks: str = ""
+    silhouette: str = "all"
 
     def __post_init__(self):
         choices = {"mode": MODES, "image_qos": tuple(topics.IMAGE_QOS_CHOICES),
                    "calibration_type": ("xray", "camera_info"),
-                   "calibration_durability": ("transient_local", "volatile")}
+                   "calibration_durability": ("transient_local", "volatile"),
+                   "image_polarity": POLARITIES, "side": SIDE_RULES, "silhouette": SILHOUETTE_RULES}
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {list(allowed)}, got {getattr(self, name)!r}")
         if self.model_path and not Path(self.model_path).is_file():
-            raise ValueError(f"model_path: expected an existing .npz model file, got {self.model_path!r}")
+            raise ValueError(f"model_path: expected an existing .npz model or .stl/.ply/.obj mesh file, "
+                             f"got {self.model_path!r}")
+        is_mesh = Path(self.model_path).suffix.lower() in MESH_SUFFIXES
+        if is_mesh and not self.model_landmarks:
+            raise ValueError(f"model_landmarks: a mesh model_path ({self.model_path!r}) needs its landmarks "
+                             "(YAML name: [x, y, z] mm in the mesh's coordinates), got none")
+        if self.model_landmarks and not is_mesh:
+            raise ValueError(f"model_landmarks: only for a mesh model_path (.stl, .ply, .obj), got "
+                             f"{self.model_landmarks!r} with model_path {self.model_path!r}")
+        if self.model_landmarks and not Path(self.model_landmarks).is_file():
+            raise ValueError(f"model_landmarks: expected an existing YAML file, got {self.model_landmarks!r}")
+        field_of_view_masks(self.field_of_view)
         if self.edge_high_threshold < self.edge_low_threshold:
             raise ValueError(f"edge_high_threshold: expected >= edge_low_threshold={self.edge_low_threshold}, "
                              f"got {self.edge_high_threshold}")
@@ -55,10 +75,30 @@ class NodeConfig:
             raise ValueError("world_frame: expected a non-empty frame id")
 
     def tracker_config(self) -> TrackerConfig:
+        masks = field_of_view_masks(self.field_of_view)
         return TrackerConfig(mode=self.mode, seed=self.seed, band_px=self.band_px,
                              edge_sigma_px=self.edge_sigma_px, edge_low_threshold=self.edge_low_threshold,
                              edge_high_threshold=self.edge_high_threshold, lost_residual_mm=self.lost_residual_mm,
-                             min_support=self.min_support)
+                             min_support=self.min_support, image_polarity=self.image_polarity,
+                             field_of_view="none" if masks else self.field_of_view, side=self.side,
+                             silhouette=self.silhouette)
+
+
+def field_of_view_masks(value: str) -> tuple:
+    """The two mask files of a ``field_of_view`` value ``"MASK_A,MASK_B"``; ``()`` for ``auto`` / ``none``.
+
+    Raises
+    ------
+    ValueError
+        If the value is neither a rule nor two existing files.
+    """
+    if value in FIELD_OF_VIEW_RULES:
+        return ()
+    paths = tuple(part.strip() for part in value.split(","))
+    if len(paths) != 2 or not all(Path(path).is_file() for path in paths):
+        raise ValueError(f"field_of_view: expected {' or '.join(FIELD_OF_VIEW_RULES)} or two existing mask image "
+                         f"files 'MASK_A,MASK_B' (view a, view b; non-zero = exposed), got {value!r}")
+    return paths
 
 
 def _floats(low, high, step=0.0):
@@ -73,7 +113,8 @@ def _ints(low, high):
 PARAMETERS = {
     "mode": ("default", "Tracking mode: 'default' (fast local refinement, GA at t = 0 and on loss) or "
              "'paper' (the published GA every frame)", {}),
-    "model_path": ("", "Shape model (.npz written by femtrack_core.datasets.build_ssm); empty: the embedded default", {}),
+    "model_path": ("", "Shape model (.npz written by femtrack_core.datasets.build_ssm), or a surface mesh "
+                   "(.stl, .ply, .obj, mm) of a known shape with model_landmarks; empty: the embedded default", {}),
     "seed": (0, "Seed of the GA's random generator (same seed, same input: same poses)", _ints(0, 2 ** 31 - 1)),
     "sync_slop": (0.01, "Largest stamp difference of the two views' images in a pair, s", _floats(0.0, 10.0)),
     "sync_queue_size": (10, "Unpaired images kept per view while waiting for the other view", _ints(1, 1000)),
@@ -96,6 +137,17 @@ PARAMETERS = {
     "publish_overlays": (False, "Publish overlay images (X-ray, contour green, silhouette red): for inspection; "
                          "about 8 ms and 6 MB per 1024^2 frame", {}),
     "world_frame": ("world", "frame_id of poses, the mesh and the calibrations' geometry", {}),
+    "image_polarity": ("auto", "How the images show bone: 'auto' (decided per view at initialisation), 'bright' "
+                       "(bone bright, as DRRs) or 'dark' (bone dark, the usual fluoroscopy display)", {}),
+    "field_of_view": ("auto", "Where edges are taken: 'auto' (inside the detected image-intensifier disc or "
+                      "collimated rectangle), 'none' (the whole image) or 'MASK_A,MASK_B' (mask image files, "
+                      "non-zero = exposed)", {}),
+    "side": ("auto", "The knee: 'auto' (decided from the landmarks at initialisation), 'left' or 'right' "
+             "(the shape model is mirrored for the other knee)", {}),
+    "model_landmarks": ("", "For a mesh model_path (.stl, .ply, .obj): YAML of its landmarks, name: [x, y, z] mm "
+                        "in the mesh's coordinates", {}),
+    "silhouette": ("all", "Contour edges fitted in default mode: 'all' (bone) or 'outer' (only the outer outline: "
+                   "solid implants show no folds inside their shadow)", {}),
     "autostart": (True, "Configure and activate at start-up (otherwise wait for lifecycle transitions)", {}),
 }
 

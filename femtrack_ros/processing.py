@@ -20,13 +20,14 @@ from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from femtrack.msg import Landmarks, TrackerState, XRayCalibration
-from femtrack_core.ssm import ShapeModel, default_model
+from femtrack_core.image_files import read_mask
+from femtrack_core.ssm import ShapeModel, default_model, load_model
 from femtrack_core.tracker import FemurTracker, FrameResult, InitialPose, TrackerConfig
 from femtrack_ros.conversions import (MM_PER_M, ConversionError, array_to_image, calibration_to_view,
                                       camera_info_to_view, covariance_to_msg, image_to_array, landmarks_to_arrays,
                                       mesh_to_marker, msg_to_pose, ns_to_stamp, overlay_image, pose_to_msg,
                                       silhouette_to_msg, stamp_to_ns)
-from femtrack_ros.parameters import NodeConfig
+from femtrack_ros.parameters import NodeConfig, field_of_view_masks
 from femtrack_ros.sync import CalibrationBuffer, PairSynchroniser
 
 VIEW_NAMES = ("view_a", "view_b")
@@ -124,12 +125,22 @@ class FrameProcessor:
         ``frame_id`` of the poses and the mesh.
     publish_overlays : bool
         Build the overlay images (costs a copy of each image per frame).
+    masks : ((H, W) bool or None, (H, W) bool or None)
+        Fields of view given by the user (``field_of_view: MASK_A,MASK_B``);
+        ``None``: the tracker's ``field_of_view`` rule.
+
+    Poses on the outputs are of the model's source coordinates
+    (:attr:`~femtrack_core.ssm.ShapeModel.source_frame`: the SSM's model
+    frame, or a mesh file's own coordinates), as are initial poses in.
     """
 
     def __init__(self, model: ShapeModel, config: TrackerConfig, *, world_frame: str = "world",
-                 publish_overlays: bool = False):
+                 publish_overlays: bool = False, masks=(None, None)):
         self._model = model
         self._tracker = FemurTracker(model, config)
+        self._masks = tuple(masks)
+        if len(self._masks) != 2:
+            raise ValueError(f"masks: expected one per view (2), got {len(self._masks)}")
         self._world_frame = world_frame
         self._publish_overlays = publish_overlays
         # The latest landmarks or initial pose, and the stamp of the last one used.
@@ -154,9 +165,10 @@ class FrameProcessor:
             names (the embedded default model if empty).
         """
         if model is None:
-            model = ShapeModel.load(config.model_path) if config.model_path else default_model()
+            model = load_model(config.model_path, config.model_landmarks) if config.model_path else default_model()
+        masks = tuple(read_mask(path) for path in field_of_view_masks(config.field_of_view)) or (None, None)
         return cls(model, config.tracker_config(), world_frame=config.world_frame,
-                   publish_overlays=config.publish_overlays)
+                   publish_overlays=config.publish_overlays, masks=masks)
 
     @property
     def tracker(self) -> FemurTracker:
@@ -194,7 +206,7 @@ class FrameProcessor:
                 self.counters.waiting += 1
                 return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS,
                                                 "waiting for landmarks on the landmarks topic", received))
-            result = self.last_result = self._tracker.track_images(views, arrays)
+            result = self.last_result = self._tracker.track_images(views, arrays, self._masks)
         except (ConversionError, ValueError) as error:
             self.counters.bad_input += 1
             return FrameOutputs(self._state(header, index, TrackerState.STATUS_BAD_INPUT, str(error), received))
@@ -204,7 +216,10 @@ class FrameProcessor:
             self.counters.last_lost_reason = result.lost_reason
         elif initialising:
             source = "a pose" if isinstance(self._initialisation, PoseWithCovarianceStamped) else "landmarks"
-            status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}"
+            side = "" if self.last_initialisation is None or source == "a pose" \
+                else f"; side {self.last_initialisation.side_note}"
+            views_text = "; ".join(f"{name}: {note}" for name, note in zip(VIEW_NAMES, result.image_notes))
+            status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}{side}; {views_text}"
             self.counters.initialising += 1
         else:
             status, text = TrackerState.STATUS_OK, ""
@@ -251,7 +266,8 @@ class FrameProcessor:
         # on it, so that a bad one is reported once and not on every frame.
         self._initialisation_used_ns = stamp
         if isinstance(message, PoseWithCovarianceStamped):
-            self._tracker.initialise_from_pose(msg_to_pose(message.pose.pose))
+            # The pose is of the model's source coordinates (as published): to the model frame.
+            self._tracker.initialise_from_pose(msg_to_pose(message.pose.pose) * self._tracker.model.source_frame)
             return True
         landmarks = message
         pixels_a, pixels_b = landmarks_to_arrays(landmarks, self._model.landmark_names)
@@ -277,7 +293,7 @@ class FrameProcessor:
         state = TrackerState(header=header, status=status, message=text, frame_index=index)
         state.covariance[0] = -1.0  # covariance not estimated (sensor_msgs convention)
         if result is not None:
-            state.pose = pose_to_msg(result.pose)
+            state.pose = pose_to_msg(result.pose * self._tracker.model.source_frame.inverse())
             if np.any(result.covariance):
                 state.covariance = covariance_to_msg(result.covariance)
             state.scale = float(result.pose.scale)

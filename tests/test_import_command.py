@@ -65,33 +65,101 @@ def test_import_16_bit_tiff_and_yaml_calibration(tmp_path):
     assert len(list(BagReader(output).messages([topics.IMAGE_B]))) == 2
 
 
-def test_import_dicom(tmp_path):
-    pytest.importorskip("pydicom")
+def _write_dicom(path, frames, photometric="MONOCHROME2", bits=16):
     from pydicom.dataset import FileDataset, FileMetaDataset
     from pydicom.uid import ExplicitVRLittleEndian, generate_uid
 
+    frames = np.asarray(frames, dtype=np.uint16)
+    meta = FileMetaDataset()
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.12.1"
+    meta.MediaStorageSOPInstanceUID = generate_uid()
+    dataset = FileDataset(str(path), {}, file_meta=meta, preamble=b"\0" * 128)
+    dataset.Rows, dataset.Columns = frames.shape[-2:]
+    if frames.ndim == 3:
+        dataset.NumberOfFrames = len(frames)
+    dataset.SamplesPerPixel, dataset.PhotometricInterpretation = 1, photometric
+    dataset.BitsAllocated, dataset.BitsStored, dataset.HighBit, dataset.PixelRepresentation = 16, bits, bits - 1, 0
+    dataset.PixelData = frames.tobytes()
+    dataset.save_as(path, enforce_file_format=True)
+
+
+def _images(bag, topic):
+    from femtrack_ros.conversions import image_to_array
+    reader = BagReader(bag)
+    return [image_to_array(reader.deserialize(m)) for m in reader.messages([topic])]
+
+
+def test_import_dicom(tmp_path):
+    pytest.importorskip("pydicom")
     folders, calibrations, landmarks = _inputs(tmp_path, n_frames=1)
     for folder in folders:
         for png in folder.glob("*.png"):
-            pixels = np.asarray(Image.open(png)).astype(np.uint16) * 200
-            meta = FileMetaDataset()
-            meta.TransferSyntaxUID = ExplicitVRLittleEndian
-            meta.MediaStorageSOPClassUID = "1.2.840.10008.5.1.4.1.1.12.1"
-            meta.MediaStorageSOPInstanceUID = generate_uid()
-            dataset = FileDataset(str(png.with_suffix(".dcm")), {}, file_meta=meta, preamble=b"\0" * 128)
-            dataset.Rows, dataset.Columns = pixels.shape
-            dataset.SamplesPerPixel, dataset.PhotometricInterpretation = 1, "MONOCHROME2"
-            dataset.BitsAllocated, dataset.BitsStored, dataset.HighBit, dataset.PixelRepresentation = 16, 16, 15, 0
-            dataset.PixelData = pixels.tobytes()
-            dataset.save_as(png.with_suffix(".dcm"), enforce_file_format=True)
+            _write_dicom(png.with_suffix(".dcm"), np.asarray(Image.open(png)).astype(np.uint16) * 200)
             png.unlink()
     output = tmp_path / "bag"
     assert main(_args(folders, calibrations, landmarks, output)) == 0
     assert len(list(BagReader(output).messages([topics.IMAGE_A]))) == 1
 
 
+def test_monochrome1_dicom_is_inverted_to_the_monochrome2_convention(tmp_path):
+    pytest.importorskip("pydicom")
+    from femtrack_core.image_files import read_frames
+
+    pixels = np.arange(SIZE[0] * SIZE[1], dtype=np.uint16).reshape(SIZE[1], SIZE[0]) * 3
+    _write_dicom(tmp_path / "m1.dcm", pixels, "MONOCHROME1", bits=12)
+    _write_dicom(tmp_path / "m2.dcm", 4095 - pixels, "MONOCHROME2", bits=12)
+    (one,), (two,) = read_frames(tmp_path / "m1.dcm"), read_frames(tmp_path / "m2.dcm")
+    np.testing.assert_array_equal(one, two)  # minimum displayed black in both
+
+
+def test_a_multi_frame_dicom_is_a_sequence(tmp_path):
+    pytest.importorskip("pydicom")
+    rng = np.random.default_rng(1)
+    cines = []
+    for name in ("a", "b"):
+        frames = rng.integers(0, 4000, (4, SIZE[1], SIZE[0])).astype(np.uint16)
+        _write_dicom(tmp_path / f"cine_{name}.dcm", frames)
+        cines.append(frames)
+    _, calibrations, landmarks = _inputs(tmp_path, n_frames=1)
+    output = tmp_path / "bag"
+    assert main(_args([tmp_path / "cine_a.dcm", tmp_path / "cine_b.dcm"], calibrations, landmarks, output)) == 0
+    images = _images(output, topics.IMAGE_B)
+    assert len(images) == 4
+    for stored, written in zip(cines[1], images):
+        np.testing.assert_array_equal(stored, written)
+
+
+def test_files_are_taken_in_natural_order(tmp_path):
+    from femtrack_core.image_files import image_files
+
+    for name in ("10.png", "2.png", "1.png", "frame_11.png", "frame_9.png"):
+        Image.fromarray(np.zeros((4, 4), np.uint8)).save(tmp_path / name)
+    assert [p.name for p in image_files(tmp_path)] == ["1.png", "2.png", "10.png", "frame_9.png", "frame_11.png"]
+
+
+def test_16_bit_grey_values_are_kept_as_stored(tmp_path):
+    """No min/max rescaling: a hot pixel must not squash the content (the tracker windows robustly)."""
+    from femtrack_core.image_files import read_frames
+
+    pixels = (1000 + np.arange(SIZE[0] * SIZE[1]) % 2040).astype(np.uint16).reshape(SIZE[1], SIZE[0])
+    pixels[3, 4] = 65535
+    Image.fromarray(pixels).save(tmp_path / "hot.tif")
+    (read,) = read_frames(tmp_path / "hot.tif")
+    np.testing.assert_array_equal(read, pixels)
+
+
+def test_import_without_clicks_writes_no_landmarks(tmp_path):
+    folders, calibrations, _ = _inputs(tmp_path, n_frames=2)
+    output = tmp_path / "bag"
+    arguments = [str(folders[0]), str(folders[1]), "--calibration-a", str(calibrations[0]),
+                 "--calibration-b", str(calibrations[1]), "-o", str(output)]
+    assert main(arguments) == 0
+    assert topics.LANDMARKS not in BagReader(output).topics()
+
+
 @pytest.mark.parametrize("break_it, message", [
-    ("count", "as many images"),
+    ("count", "as many frames"),
     ("calibration", "cal_a.txt"),
     ("landmarks", "missing landmark"),
     ("size", "image size"),

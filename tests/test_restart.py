@@ -92,7 +92,7 @@ def test_reset_waits_for_new_input_and_a_pose_re_initialises(model, sequence, un
     processor.set_initial_pose(_initial_pose(last_good, 4))
     outputs = _process(processor, assembler, sequence, 4)
     assert outputs.state.status == TrackerState.STATUS_INITIALISING
-    assert outputs.state.message == "initialised from a pose"
+    assert outputs.state.message.startswith("initialised from a pose; view_a: polarity bright (auto")
     outputs = _process(processor, assembler, sequence, 5)
     assert outputs.state.status == TrackerState.STATUS_OK
     _assert_resumed(processor.last_result.pose, uninterrupted[5])

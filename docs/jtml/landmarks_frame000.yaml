@@ -1,57 +1,57 @@
 landmarks:
 - name: distal_condyle_x_neg
   view: a
-  u: 528.6
-  v: 687.0
+  u: 528.7
+  v: 687.1
 - name: distal_condyle_x_pos
   view: a
-  u: 592.8
+  u: 592.9
   v: 689.2
 - name: posterior_condyle_x_neg
   view: a
-  u: 649.5
-  v: 617.7
+  u: 649.7
+  v: 617.8
 - name: posterior_condyle_x_pos
   view: a
-  u: 708.2
-  v: 622.0
+  u: 710.5
+  v: 619.5
 - name: anterior_flange_tip
   view: a
-  u: 513.0
-  v: 456.3
+  u: 512.5
+  v: 456.1
 - name: side_x_neg
   view: a
-  u: 540.3
-  v: 670.3
+  u: 595.8
+  v: 633.0
 - name: side_x_pos
   view: a
-  u: 707.8
-  v: 622.0
+  u: 653.1
+  v: 666.5
 - name: distal_condyle_x_neg
   view: b
-  u: 655.7
-  v: 678.1
+  u: 654.6
+  v: 678.2
 - name: distal_condyle_x_pos
   view: b
-  u: 532.8
+  u: 533.6
   v: 684.0
 - name: posterior_condyle_x_neg
   view: b
-  u: 733.6
-  v: 618.2
+  u: 732.9
+  v: 618.3
 - name: posterior_condyle_x_pos
   view: b
-  u: 615.1
-  v: 625.2
+  u: 611.9
+  v: 623.0
 - name: anterior_flange_tip
   view: b
-  u: 506.3
-  v: 450.1
+  u: 507.3
+  v: 449.9
 - name: side_x_neg
   view: b
-  u: 710.7
-  v: 662.3
+  u: 747.7
+  v: 629.7
 - name: side_x_pos
   view: b
-  u: 568.5
-  v: 625.1
+  u: 530.5
+  v: 664.9

@@ -25,6 +25,7 @@ self-contained.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from dataclasses import dataclass
 
@@ -69,7 +70,8 @@ class SequenceFrame:
     truth: SimilarityTransform | None = None
 
 
-def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, *, world_frame="world") -> None:
+def write_sequence_bag(path, views, frames, landmark_names, clicks_a=None, clicks_b=None, *,
+                       world_frame="world") -> None:
     """Write frames, static calibrations, landmark clicks and the truth as a bag.
 
     Parameters
@@ -78,20 +80,22 @@ def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, 
         New bag directory.
     views : (XRayView, XRayView)
         The static rig.
-    frames : sequence of SequenceFrame
+    frames : iterable of SequenceFrame
+        Written as they come (a long sequence need not be in memory).
     landmark_names : sequence of str
-    clicks_a, clicks_b : (L, 2) float
-        Landmark pixels ``(u, v)`` at frame 0.
+    clicks_a, clicks_b : (L, 2) float, optional
+        Landmark pixels ``(u, v)`` at frame 0; ``None``: no landmarks message.
     """
+    frames = iter(frames)
+    first_frame = next(frames, None)
+    if first_frame is None:
+        raise ValueError("frames: expected at least one frame, got none")
     with BagWriter(path) as bag:
         bag.add_topic(topics.IMAGE_A, "sensor_msgs/msg/Image", topics.RELIABLE_IMAGE_QOS)
         bag.add_topic(topics.IMAGE_B, "sensor_msgs/msg/Image", topics.RELIABLE_IMAGE_QOS)
         bag.add_topic(topics.CALIBRATION_A, "femtrack/msg/XRayCalibration", LATCHED)
         bag.add_topic(topics.CALIBRATION_B, "femtrack/msg/XRayCalibration", LATCHED)
-        bag.add_topic(topics.LANDMARKS, "femtrack/msg/Landmarks", topics.RELIABLE_INPUT_QOS)
-        if any(frame.truth is not None for frame in frames):
-            bag.add_topic(topics.GROUND_TRUTH_POSE, "geometry_msgs/msg/PoseStamped", topics.OUTPUT_QOS)
-        first = frames[0].stamp_ns
+        first = first_frame.stamp_ns
         world = Header(stamp=ns_to_stamp(first), frame_id=world_frame)
         # Logged ahead of the first images: a player then publishes the rig and
         # the clicks before the frames they belong to (topics are not ordered
@@ -99,24 +103,27 @@ def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, 
         lead = first - SETUP_LEAD_NS
         for topic, view in zip((topics.CALIBRATION_A, topics.CALIBRATION_B), views):
             bag.write(topic, view_to_calibration(view, world), lead)
-        bag.write(topics.LANDMARKS, arrays_to_landmarks(landmark_names, clicks_a, clicks_b, world), lead)
-        for frame in frames:
+        if clicks_a is not None and clicks_b is not None:
+            bag.add_topic(topics.LANDMARKS, "femtrack/msg/Landmarks", topics.RELIABLE_INPUT_QOS)
+            bag.write(topics.LANDMARKS, arrays_to_landmarks(landmark_names, clicks_a, clicks_b, world), lead)
+        for frame in itertools.chain([first_frame], frames):
             for topic, name, image in zip((topics.IMAGE_A, topics.IMAGE_B), ("view_a", "view_b"), frame.images):
                 header = Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id=name)
                 bag.write(topic, array_to_image(image, _encoding(image), header), frame.stamp_ns)
             if frame.truth is None:
                 continue
+            bag.add_topic(topics.GROUND_TRUTH_POSE, "geometry_msgs/msg/PoseStamped", topics.OUTPUT_QOS)
             truth = PoseStamped(header=Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id=world_frame),
                                 pose=pose_to_msg(frame.truth))
             bag.write(topics.GROUND_TRUTH_POSE, truth, frame.stamp_ns)
 
 
 def _encoding(image) -> str:
-    """Image encoding of an array: 8-bit as mono8, 16-bit as mono16 (e.g. DICOM)."""
-    encodings = {"uint8": "mono8", "uint16": "mono16"}
+    """Image encoding of an array: 8-bit as mono8, 16-bit as mono16 (e.g. DICOM), float32 as 32FC1."""
+    encodings = {"uint8": "mono8", "uint16": "mono16", "float32": "32FC1"}
     dtype = str(getattr(image, "dtype", type(image).__name__))
     if dtype not in encodings:
-        raise ValueError(f"frames: expected uint8 or uint16 images, got {dtype}")
+        raise ValueError(f"frames: expected uint8, uint16 or float32 images, got {dtype}")
     return encodings[dtype]
 
 

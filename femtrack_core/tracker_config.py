@@ -1,0 +1,198 @@
+"""Settings of :class:`~femtrack_core.tracker.FemurTracker`: the modes and every threshold, validated."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from femtrack_core._checks import as_array, positive, positive_int
+from femtrack_core.ga import GAConfig
+from femtrack_core.imaging import FIELD_OF_VIEW_RULES, POLARITIES
+from femtrack_core.ssm import SIDES
+
+MODES = ("paper", "default")
+#: ``side`` values: decided at initialisation, or the knee.
+SIDE_RULES = ("auto",) + SIDES
+#: ``silhouette`` values.
+SILHOUETTE_RULES = ("all", "outer")
+
+#: The paper's initial GA spread: +-10 deg, +-10 mm, +-0.1 scale.
+PAPER_HALF_RANGE = (10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.1)
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Settings of :class:`FemurTracker`.
+
+    Attributes
+    ----------
+    mode : {"paper", "default"}
+        See the module docstring.
+    ga : GAConfig
+        Genetic algorithm (the paper's 40 x 100 by default).
+    ga_half_range : (7,) float
+        Initial GA spread around the start pose: deg, deg, deg, mm, mm, mm, scale.
+    optimise_shape : bool
+        Fit the SSM weights at t = 0 (False: track the mean or given shape).
+    shape_iterations : int
+        Closed-form shape updates (correspondences re-matched each time).
+    shape_noise_mm : float, mm
+        Expected contour noise; the shape prior's weight is ``noise^2``, i.e.
+        the MAP estimate with weights ~ N(0, variances).
+    refine_iterations : int
+        Default mode: maximum ICP rounds of the local optimiser.
+    robust_scale_mm : float, mm
+        Default mode: soft-L1 loss scale: residuals beyond it (edges of other
+        bones, noise) count linearly, not quadratically.
+    lost_residual_mm : float, mm
+        Median point-to-ray distance (robust to clutter edges) above which a
+        frame is lost; default mode then re-searches it with the GA.
+    recovery_range_factor : float
+        Default mode: a frame lost by the local optimiser is re-searched by
+        the GA with ``ga_half_range`` times this (a wider global search).
+    min_inside_fraction : float
+        A pose whose projected vertices lie less than this fraction inside
+        either image is lost (the bone leaves the field of view).
+    min_contour_pixels : int
+        A view with fewer contour pixels than this makes the frame lost
+        without optimisation (the pose is not moved).
+    min_support, support_px : float, float px
+        A pose is lost if less than ``min_support`` of its projected outline
+        in a view has an image edge of the model's polarity (gradient into
+        the model, :attr:`edge_polarity_min_cosine`) within ``support_px``
+        (:func:`~femtrack_core.loss_detection.check_pose`): a pose beside the
+        bone can match the few edges of its band closely, so the distances
+        alone do not show it. Parts of a true outline have no edge (folds
+        inside the projection, weak or occluded outline), hence a fraction
+        well below 1.
+    min_region_agreement : float
+        A pose is lost if less than this fraction of its outline in a view
+        has the inside brighter than the outside in the bone-bright reading
+        of the image (:func:`~femtrack_core.loss_detection.region_agreement`).
+    image_polarity : {"auto", "bright", "dark"}
+        How the images show bone (:mod:`femtrack_core.imaging`): ``"auto"``
+        decides per view at initialisation from the image around the
+        initial pose's outline.
+    field_of_view : {"auto", "none"}
+        ``"auto"``: edges only inside the exposed disc or rectangle
+        (:func:`~femtrack_core.imaging.detect_field_of_view`); ``"none"``:
+        the whole image (masks given to :meth:`FemurTracker.track_images`
+        always win).
+    side : {"auto", "left", "right"}
+        The knee. A model of known side (``ShapeModel.side``) is mirrored
+        for the other knee; ``"auto"`` decides at initialisation from the
+        landmarks (the mirror image of a femur's landmarks does not fit it),
+        keeping the model's own side for an initial pose.
+    max_landmark_rms_mm, max_landmark_residual_mm : float, mm
+        :meth:`FemurTracker.initialise` refuses clicks (``ValueError``) whose
+        registered model landmarks miss the triangulated ones by more than
+        ``max_landmark_rms_mm`` RMS or ``max_landmark_residual_mm`` for one
+        landmark (a swapped medial/lateral pair, the wrong knee's model).
+        Clicks with 5 px noise on the validation DRRs stay below 6.5 / 12 mm.
+    max_ray_gap_px : float, px
+        ... or whose two rays of one landmark pass farther apart than this
+        many pixel footprints at the landmark (a mis-click across the
+        epipolar line; 5 px click noise stays below 10).
+    silhouette : {"all", "outer"}
+        Which contour edges the default mode fits to the image: all of them
+        (bone: its cortex shows the folds inside the projection too), or only
+        those on the outer outline of the projection (solid metal shows no
+        folds inside its shadow); the edge band follows. The GA (frame 0,
+        recovery, paper mode) and the loss tests use the same contour edges
+        in both cases: all, and the outer outline
+        (:mod:`femtrack_core.loss_detection`).
+    edge_sigma_px : float, px
+        :meth:`FemurTracker.track_images`: Canny smoothing.
+    edge_low_threshold, edge_high_threshold : float or None
+        Canny hysteresis thresholds on the [0, 1]-scaled image (``None``:
+        scikit-image's defaults).
+    band_px : float, px
+        :meth:`FemurTracker.track_images`: edges are kept within this distance
+        of the silhouette predicted by the previous pose (both modes).
+    recovery_band_px : float, px
+        Default mode, :meth:`FemurTracker.track_images`: the band of the
+        second attempt at a lost frame.
+    edge_polarity_min_cosine : float or None
+        Default mode, :meth:`FemurTracker.track_images`: keep only edges whose
+        image gradient agrees in direction and sign (cosine above this) with
+        the inward normal of the nearest predicted outline point
+        (:func:`~femtrack_core.silhouette.contour_outline`), i.e. dark
+        outside, bright inside (bones-bright images); drops the inner cortical edge and
+        crossing edges of other bones. ``None``: no test (paper mode never
+        tests: the published pipeline takes every Canny edge in the band).
+    seed : int
+        Seed of the GA's random generator: a given seed gives identical tracks.
+    """
+
+    mode: str = "default"
+    ga: GAConfig = field(default_factory=GAConfig)
+    ga_half_range: tuple = PAPER_HALF_RANGE
+    optimise_shape: bool = True
+    shape_iterations: int = 10
+    shape_noise_mm: float = 1.0
+    refine_iterations: int = 30
+    robust_scale_mm: float = 1.0
+    lost_residual_mm: float = 1.5
+    recovery_range_factor: float = 2.0
+    min_inside_fraction: float = 0.5
+    min_contour_pixels: int = 20
+    min_support: float = 0.4
+    support_px: float = 4.0
+    min_region_agreement: float = 0.6
+    image_polarity: str = "auto"
+    field_of_view: str = "auto"
+    side: str = "auto"
+    silhouette: str = "all"
+    max_landmark_rms_mm: float = 10.0
+    max_landmark_residual_mm: float = 20.0
+    max_ray_gap_px: float = 15.0
+    edge_sigma_px: float = 2.0
+    edge_low_threshold: float | None = 0.02
+    edge_high_threshold: float | None = 0.05
+    band_px: float = 25.0
+    recovery_band_px: float = 100.0
+    edge_polarity_min_cosine: float | None = 0.5
+    seed: int = 0
+
+    def __post_init__(self):
+        if self.mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {self.mode!r}")
+        if not isinstance(self.ga, GAConfig):
+            raise ValueError(f"ga: expected GAConfig, got {type(self.ga).__name__}")
+        half_range = as_array("ga_half_range", self.ga_half_range, (7,))
+        if np.any(half_range <= 0):
+            raise ValueError(f"ga_half_range: expected values > 0, got {half_range.tolist()}")
+        object.__setattr__(self, "ga_half_range", tuple(half_range))
+        positive_int("shape_iterations", self.shape_iterations)
+        positive("shape_noise_mm", self.shape_noise_mm)
+        positive_int("refine_iterations", self.refine_iterations)
+        positive("robust_scale_mm", self.robust_scale_mm)
+        positive("lost_residual_mm", self.lost_residual_mm)
+        if not self.recovery_range_factor >= 1.0:
+            raise ValueError(f"recovery_range_factor: expected a number >= 1, got {self.recovery_range_factor!r}")
+        positive("support_px", self.support_px)
+        positive_int("min_contour_pixels", self.min_contour_pixels)
+        if not 0.0 <= self.min_support <= 1.0:
+            raise ValueError(f"min_support: expected a number in [0, 1], got {self.min_support!r}")
+        if not 0.0 <= self.min_inside_fraction <= 1.0:
+            raise ValueError(f"min_inside_fraction: expected a number in [0, 1], got {self.min_inside_fraction!r}")
+        if not 0.0 <= self.min_region_agreement <= 1.0:
+            raise ValueError(f"min_region_agreement: expected a number in [0, 1], got {self.min_region_agreement!r}")
+        for name, allowed in (("image_polarity", POLARITIES), ("field_of_view", FIELD_OF_VIEW_RULES),
+                              ("side", SIDE_RULES), ("silhouette", SILHOUETTE_RULES)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("max_landmark_rms_mm", "max_landmark_residual_mm", "max_ray_gap_px"):
+            positive(name, getattr(self, name))
+        positive("edge_sigma_px", self.edge_sigma_px)
+        positive("band_px", self.band_px)
+        positive("recovery_band_px", self.recovery_band_px)
+        if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:
+            raise ValueError(f"edge_polarity_min_cosine: expected None or a number in (-1, 1), "
+                             f"got {self.edge_polarity_min_cosine!r}")
+
+    @property
+    def silhouette_points(self) -> str:
+        """Silhouette points of the mode: ``"contour_vertices"`` (paper) or ``"contour_edges"`` (samples)."""
+        return "contour_vertices" if self.mode == "paper" else "contour_edges"
