@@ -7,7 +7,8 @@
 #
 # Steps: python3 -m venv; pip install the pinned requirements.lock; point the
 # message wheels' exported CMake include paths at this machine; build and install
-# the femtrack interfaces (msg_defs/msg) into the venv prefix with plain CMake;
+# tf2_msgs (msg_defs/tf2_msgs: no wheel exists) and the femtrack interfaces
+# (msg_defs/msg) into the venv prefix with plain CMake;
 # pip install -e . --no-deps; verify `import femtrack.msg` and a CDR round trip.
 # The venv is recreated only when requirements.lock or the interpreter changed.
 #
@@ -135,23 +136,36 @@ export AMENT_PREFIX_PATH="$VENV"
 export PATH="$VENV/bin:$PATH"
 export _ROS_WHEELS_BOOTSTRAP_COMPLETE=1  # LD_LIBRARY_PATH is already set for child pythons
 CMAKE="$(command -v cmake)" || die "cmake not found (it is pinned in requirements.lock)"
-log "building interfaces with $("$CMAKE" --version | head -1) in $BUILD_DIR"
-if [[ -f "$BUILD_DIR/CMakeCache.txt" ]] && ! grep -qxF "CMAKE_INSTALL_PREFIX:PATH=$VENV" "$BUILD_DIR/CMakeCache.txt"; then
-  rm -rf "$BUILD_DIR"  # configured for another venv
-fi
-mkdir -p "$BUILD_DIR"
-"$CMAKE" -S "$ROOT" -B "$BUILD_DIR" \
-  -DCMAKE_BUILD_TYPE=Release \
-  -DCMAKE_INSTALL_PREFIX="$VENV" \
-  -DCMAKE_PREFIX_PATH="$VENV" \
-  -DPython3_EXECUTABLE="$VPY" \
-  -DFEMTRACK_INSTALL_PYTHON_PACKAGES=OFF \
-  -DBUILD_TESTING=OFF \
-  > "$BUILD_DIR/configure.log" 2>&1 || { cat "$BUILD_DIR/configure.log" >&2; die "cmake configure failed"; }
-"$CMAKE" --build "$BUILD_DIR" -j "$JOBS" > "$BUILD_DIR/build.log" 2>&1 \
-  || { tail -50 "$BUILD_DIR/build.log" >&2; die "interface build failed (full log: $BUILD_DIR/build.log)"; }
-"$CMAKE" --install "$BUILD_DIR" > "$BUILD_DIR/install.log" 2>&1 \
-  || { tail -50 "$BUILD_DIR/install.log" >&2; die "interface install failed"; }
+
+# build_package NAME SOURCE BUILD_DIR [CMAKE_ARGS...]: configure, build and install one
+# ament_cmake interface package into the venv prefix.
+build_package() {
+  local name="$1" source="$2" build="$3"
+  shift 3
+  log "building $name with $("$CMAKE" --version | head -1) in $build"
+  if [[ -f "$build/CMakeCache.txt" ]] && ! grep -qxF "CMAKE_INSTALL_PREFIX:PATH=$VENV" "$build/CMakeCache.txt"; then
+    rm -rf "$build"  # configured for another venv
+  fi
+  mkdir -p "$build"
+  "$CMAKE" -S "$source" -B "$build" \
+    -DCMAKE_BUILD_TYPE=Release \
+    -DCMAKE_INSTALL_PREFIX="$VENV" \
+    -DCMAKE_PREFIX_PATH="$VENV" \
+    -DPython3_EXECUTABLE="$VPY" \
+    -DBUILD_TESTING=OFF \
+    "$@" \
+    > "$build/configure.log" 2>&1 || { cat "$build/configure.log" >&2; die "cmake configure of $source failed"; }
+  "$CMAKE" --build "$build" -j "$JOBS" > "$build/build.log" 2>&1 \
+    || { tail -50 "$build/build.log" >&2; die "interface build failed (full log: $build/build.log)"; }
+  "$CMAKE" --install "$build" > "$build/install.log" 2>&1 \
+    || { tail -50 "$build/install.log" >&2; die "interface install of $source failed"; }
+}
+
+# tf2_msgs/msg/TFMessage (for /tf) has no wheel: build its one-line definition
+# like our own interfaces (same type and hash as the real package, which a full
+# ROS install uses instead).
+build_package tf2_msgs "$ROOT/msg_defs/tf2_msgs" "$ROOT/build/venv-tf2_msgs"
+build_package femtrack "$ROOT" "$BUILD_DIR" -DFEMTRACK_INSTALL_PYTHON_PACKAGES=OFF
 
 # --- 4. the project's Python packages (editable) ------------------------------------------
 log "pip install -e . --no-deps"
@@ -164,6 +178,8 @@ log "verifying"
 env -u _ROS_WHEELS_BOOTSTRAP_COMPLETE -u LD_LIBRARY_PATH -u AMENT_PREFIX_PATH "$VPY" - <<'EOF'
 import rclpy, femtrack.msg  # noqa: F401
 from femtrack.msg import Landmark, Landmarks, TrackerState
+from geometry_msgs.msg import TransformStamped
+from tf2_msgs.msg import TFMessage
 from rclpy.serialization import deserialize_message, serialize_message
 
 msg = TrackerState(status=TrackerState.STATUS_LOST, message="check", frame_index=7,
@@ -173,8 +189,10 @@ back = deserialize_message(serialize_message(msg), TrackerState)
 assert back == msg, (back, msg)
 lms = Landmarks(landmarks=[Landmark(name="a", u_a=1.0, v_a=2.0, u_b=3.0, v_b=4.0)])
 assert deserialize_message(serialize_message(lms), Landmarks) == lms
+tf = TFMessage(transforms=[TransformStamped(child_frame_id="femur")])
+assert deserialize_message(serialize_message(tf), TFMessage) == tf
 import femtrack_core, femtrack_ros  # noqa: F401
-print("setup_venv: verified rclpy, femtrack.msg (CDR round trip), femtrack_core, femtrack_ros")
+print("setup_venv: verified rclpy, femtrack.msg and tf2_msgs.msg (CDR round trips), femtrack_core, femtrack_ros")
 EOF
 
 touch "$STAMP"
