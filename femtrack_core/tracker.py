@@ -302,6 +302,21 @@ class FemurTracker:
     def config(self) -> TrackerConfig:
         return self._config
 
+    def reconfigure(self, config: TrackerConfig) -> None:
+        """Track with ``config`` from the next frame on, keeping the pose, the shape and the random state.
+
+        For the settings read per frame (edge detection, band, loss thresholds).
+        ``mode``, ``seed`` and ``optimise_shape`` decide how the track was
+        started and cannot change: ValueError.
+        """
+        if not isinstance(config, TrackerConfig):
+            raise ValueError(f"config: expected TrackerConfig, got {type(config).__name__}")
+        for name in ("mode", "seed", "optimise_shape"):
+            if getattr(config, name) != getattr(self._config, name):
+                raise ValueError(f"config.{name}: expected {getattr(self._config, name)!r} (fixed while tracking), "
+                                 f"got {getattr(config, name)!r}")
+        self._config = config
+
     @property
     def model(self):
         """The shape model tracked (:class:`~femtrack_core.ssm.ShapeModel`)."""

@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Point, Pose, Quaternion, Vector3
+from geometry_msgs.msg import Point, Pose, Quaternion, TransformStamped, Vector3
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image
 from std_msgs.msg import Header
@@ -263,16 +263,49 @@ def silhouette_to_msg(view_name: str, silhouette_pixels, contour_pixels, header:
                       contour_u=contour_pixels[:, 0].tolist(), contour_v=contour_pixels[:, 1].tolist())
 
 
-def mesh_to_marker(vertices_mm, faces, header: Header, *, namespace: str = "femur",
-                   rgba=(0.9, 0.85, 0.7, 1.0)) -> Marker:
-    """World vertices (V, 3) mm and faces to a ``visualization_msgs/Marker`` TRIANGLE_LIST (m)."""
+def mesh_points(vertices_mm, faces) -> list:
+    """Model-frame vertices (V, 3) mm and faces (F, 3) to the 3 F corner points (m) of a TRIANGLE_LIST."""
     corners = np.asarray(vertices_mm, dtype=float)[np.asarray(faces)].reshape(-1, 3) / MM_PER_M
-    marker = Marker(header=header, ns=namespace, id=0, type=Marker.TRIANGLE_LIST, action=Marker.ADD)
+    return [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in corners]
+
+
+def mesh_to_marker(points, scale: float, header: Header, *, namespace: str = "femur",
+                   rgba=(0.9, 0.85, 0.7, 1.0)) -> Marker:
+    """A frame-locked ``visualization_msgs/Marker`` TRIANGLE_LIST of the model in its own frame.
+
+    Parameters
+    ----------
+    points : list of Point
+        The triangles' corners in the model frame, m (:func:`mesh_points`).
+    scale : float
+        The model's scale: the marker's ``scale`` (viewers scale the points by it).
+    header : Header
+        ``frame_id`` the model frame, whose pose is on ``/tf``: ``frame_locked``
+        makes RViz2 and Foxglove move the bone with it at every new transform,
+        so the (large) marker is only sent again when the shape or scale change.
+    """
+    marker = Marker(header=header, ns=namespace, id=0, type=Marker.TRIANGLE_LIST, action=Marker.ADD,
+                    frame_locked=True)
     marker.pose.orientation.w = 1.0
-    marker.scale.x = marker.scale.y = marker.scale.z = 1.0
+    marker.scale.x = marker.scale.y = marker.scale.z = float(scale)
     marker.color.r, marker.color.g, marker.color.b, marker.color.a = (float(c) for c in rgba)
-    marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in corners]
+    marker.points = points
     return marker
+
+
+def transform_to_msg(transform: SimilarityTransform, header: Header, child_frame_id: str) -> TransformStamped:
+    """The rigid part of ``child -> header.frame_id`` (mm) as ``geometry_msgs/TransformStamped`` (m).
+
+    A tf transform has no scale: the caller folds a scale into the translations
+    of the frames below (see :meth:`femtrack_ros.processing.FrameProcessor.process`).
+    """
+    x, y, z, w = transform.as_quat()
+    translation = np.asarray(transform.translation, dtype=float) / MM_PER_M
+    message = TransformStamped(header=header, child_frame_id=child_frame_id)
+    message.transform.translation = Vector3(x=float(translation[0]), y=float(translation[1]),
+                                            z=float(translation[2]))
+    message.transform.rotation = Quaternion(x=float(x), y=float(y), z=float(z), w=float(w))
+    return message
 
 
 def overlay_image(image, silhouette_pixels, contour_pixels) -> np.ndarray:

@@ -1,41 +1,45 @@
 # femtrack_node parameters with their defaults (femtrack node --ros-args --params-file femtrack_ros/femtrack_node.yaml)
-femtrack_node:
+/**/femtrack_node:
   ros__parameters:
-    # Tracking mode: 'default' (fast local refinement, GA at t = 0 and on loss) or 'paper' (the published GA every frame)
+    # Tracking mode: 'default' (fast local refinement, GA at t = 0 and on loss) or 'paper' (the published GA every frame); one of 'paper', 'default'; read-only
     mode: "default"
-    # Shape model (.npz written by femtrack_core.build_ssm); empty: the embedded default
+    # Shape model (.npz written by femtrack_core.datasets.build_ssm); empty: the embedded default; an existing shape model file (.npz), or '' for the embedded default; read-only
     model_path: ""
-    # Seed of the GA's random generator (same seed, same input: same poses)
+    # Seed of the GA's random generator (same seed, same input: same poses); an integer in [0, 2147483647]; read-only
     seed: 0
-    # Largest stamp difference of the two views' images in a pair, s
+    # Largest stamp difference of the two views' images in a pair; stamps going back by more than this start a new sequence; a number in [0, 10] (s); read-only
     sync_slop: 0.01
-    # Unpaired images kept per view while waiting for the other view
+    # Unpaired images kept per view while waiting for the other view; an integer in [1, 1000]; read-only
     sync_queue_size: 10
-    # QoS of the image subscriptions: 'sensor_data' (best effort) or 'reliable'
-    image_qos: "sensor_data"
-    # Calibration messages: 'xray' (femtrack/XRayCalibration) or 'camera_info' (sensor_msgs/CameraInfo, p in the world frame; see the README)
+    # QoS of the image subscriptions: 'auto' (reliable, best effort while an image publisher offers only best effort), 'reliable' or 'sensor_data' (best effort); one of 'auto', 'reliable', 'sensor_data'; read-only
+    image_qos: "auto"
+    # Calibration messages: 'xray' (femtrack/XRayCalibration) or 'camera_info' (sensor_msgs/CameraInfo, p in the world frame; see the README); one of 'xray', 'camera_info'; read-only
     calibration_type: "xray"
-    # Durability of the calibration subscriptions: 'transient_local' (latched calibrations) or 'volatile'
+    # Durability of the calibration subscriptions: 'transient_local' (latched calibrations) or 'volatile'; one of 'transient_local', 'volatile'; read-only
     calibration_durability: "transient_local"
-    # Detector pitch for camera_info calibrations, m
+    # Detector pitch for camera_info calibrations; a number in [1e-06, 0.01] (m); read-only
     camera_info_pixel_spacing: 0.0003
-    # Edges are kept within this distance of the predicted silhouette, px
+    # Edges are kept within this distance of the predicted silhouette; a number in [1, 500] (px)
     band_px: 25.0
-    # Canny smoothing, px
+    # Canny smoothing; a number in [0.1, 20] (px)
     edge_sigma_px: 2.0
-    # Canny low hysteresis threshold (image scaled to [0, 1])
+    # Canny low hysteresis threshold (image scaled to [0, 1]); a number in [0, 1]
     edge_low_threshold: 0.02
-    # Canny high hysteresis threshold (image scaled to [0, 1])
+    # Canny high hysteresis threshold (image scaled to [0, 1]), >= edge_low_threshold; a number in [0, 1]
     edge_high_threshold: 0.05
-    # A frame is lost if the median silhouette-to-contour distance stays above this after the global search, mm
+    # A frame is lost if the median silhouette-to-contour distance stays above this after the global search; a number in [0.01, 100] (mm)
     lost_residual_mm: 1.5
-    # A frame is lost if less than this fraction of the model's silhouette has an image edge within 8 px (lower it for implants, whose inner folds show no edge)
+    # A frame is lost if less than this fraction of the model's silhouette has an image edge within 8 px (lower it for implants, whose inner folds show no edge); a number in [0, 1]
     min_support: 0.4
-    # Paired frames waiting for the tracker before new ones are refused (each refused frame still gets a LOST state)
+    # Paired frames waiting for the tracker before new ones are refused (each refused frame still gets a LOST state); an integer in [1, 100000]
     max_pending_frames: 100
-    # Publish overlay images (X-ray, contour green, silhouette red): for inspection; about 8 ms and 6 MB per 1024^2 frame
+    # Publish overlay images (X-ray, contour green, silhouette red): for inspection; about 8 ms and 6 MB per 1024^2 frame; true or false
     publish_overlays: false
-    # frame_id of poses, the mesh and the calibrations' geometry
+    # frame_id of the poses and the mesh: the frame of the calibrations' geometry; a non-empty frame id; read-only
     world_frame: "world"
-    # Configure and activate at start-up (otherwise wait for lifecycle transitions)
+    # tf frame of the tracked model (world_frame -> model_frame on /tf); a non-empty frame id; read-only
+    model_frame: "femur"
+    # tf frame of the femur's anatomical frame (model_frame -> anatomical_frame on /tf; only for a model with anatomy metadata); a non-empty frame id; read-only
+    anatomical_frame: "femur_anatomical"
+    # Configure and activate at start-up (otherwise wait for lifecycle transitions); true or false; read-only
     autostart: true

@@ -1,16 +1,27 @@
 """``femtrack_node``: the lifecycle node that tracks the femur live.
 
-Lifecycle: *configure* reads the parameters, loads the SSM and creates the
-publishers, subscriptions, reset service and diagnostics; *activate* starts
-tracking (messages received while inactive are ignored); *deactivate* stops
-it and clears waiting frames; *cleanup* destroys everything configure made.
-With ``autostart`` (default) the node configures and activates itself.
+Lifecycle: *configure* loads the SSM and creates the publishers,
+subscriptions, reset service and diagnostics; *activate* starts tracking
+(messages received while inactive are ignored); *deactivate* stops it and
+clears waiting frames; *cleanup* destroys everything configure made. With
+``autostart`` (default) the node configures and activates itself. A
+``change_state`` request for a transition the current state does not have
+(by id or by label) answers ``success=False`` and logs why: rclpy 7.1.6 would
+die on it by id (rclpy issue #1209), so the node checks it first.
 
-Image callbacks only pair messages (:class:`~femtrack_ros.sync.PairSynchroniser`)
-and queue the pair; a worker thread tracks frames in order, so a slow frame
-(the GA at t = 0) never makes DDS drop images. Every paired frame yields one
-``/femtrack/state``; a frame that cannot be queued (``max_pending_frames``)
-still gets its state, with status LOST and the reason.
+Parameters (:mod:`femtrack_ros.parameters`): every value is checked when the
+node starts; a bad one is one ``[ERROR]`` line naming the parameter, the
+value and what is allowed, and ``main`` exits 1. At run time the thresholds,
+the band, ``max_pending_frames`` and ``publish_overlays`` can change (applied
+from the next frame); the others are read-only.
+
+Names are relative to the node's namespace (``/femtrack`` by default, so the
+topics are ``/femtrack/...``; ``-r __ns:=/knee1`` moves them all). Image
+callbacks only pair messages (:class:`~femtrack_ros.sync.PairSynchroniser`) and
+queue the pair; a worker thread tracks frames in order, so a slow frame (the
+GA at t = 0) never makes DDS drop images. Every paired frame yields one
+``state``; a frame that cannot be queued (``max_pending_frames``) still gets its
+state, with status LOST and the reason.
 
 Run: ``femtrack node [--ros-args -p mode:=paper ...]``, ``python -m femtrack_ros.node``
 or, on a full ROS install, ``ros2 run femtrack femtrack_node``.
@@ -26,62 +37,139 @@ import time
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import Node as LifecycleNode
 from rclpy.lifecycle import State, TransitionCallbackReturn
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
+from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import Marker
 
 from femtrack.msg import Landmarks, Silhouette, TrackerState, XRayCalibration
 from femtrack_ros import topics
 from femtrack_ros.conversions import ConversionError
-from femtrack_ros.parameters import PARAMETERS, NodeConfig
+from femtrack_ros.parameters import BY_NAME, SPECS, NodeConfig, ParameterError, config_from_values, help_text
 from femtrack_ros.processing import FrameOutputs, FrameProcessor, InputAssembler, PairedFrame
 
-NODE_NAME = "femtrack_node"
+NODE_NAME = topics.NODE_NAME
+IMAGE_QOS_CHECK_PERIOD_S = 0.5  # how soon `image_qos: auto` follows a new image publisher's QoS
 
 
 class FemtrackNode(LifecycleNode):
-    """Tracks the femur from two calibrated views and landmark clicks (see the module docstring)."""
+    """Tracks the femur from two calibrated views and landmark clicks (see the module docstring).
 
-    def __init__(self, **kwargs):
-        super().__init__(NODE_NAME, **kwargs)
-        for name, (default, description, ranges) in PARAMETERS.items():
-            self.declare_parameter(name, default, ParameterDescriptor(description=description, **ranges))
-        self._config: NodeConfig | None = None
+    Raises
+    ------
+    ParameterError
+        If a start-up parameter is unknown or refused (the node is destroyed first).
+    """
+
+    def __init__(self, *, namespace: str = topics.DEFAULT_NAMESPACE, **kwargs):
+        super().__init__(NODE_NAME, namespace=namespace, **kwargs)
+        # rclpy 7.1.6 raises inside the service callback (and so kills the process) on a
+        # transition id the current state does not have (rclpy #1209): check requests first.
+        self._rclpy_change_state = self._service_change_state.callback
+        self._service_change_state.callback = self._on_change_state
+        try:
+            self._settings = self._declare_parameters()
+        except ParameterError as error:
+            self.get_logger().error(str(error))  # the one line a user sees
+            self.destroy_node()
+            raise
+        self.add_pre_set_parameters_callback(self._integers_as_doubles)
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
         self._processor: FrameProcessor | None = None
         self._inputs: InputAssembler | None = None
         self._lock = threading.Lock()
         self._work: queue.Queue = queue.Queue()
         self._worker: threading.Thread | None = None
         self._active = False
-        self._input_subscriptions = []
+        self._image_subscriptions: list = []
+        self._input_subscriptions: list = []
         self._reset_service = None
-        self._diagnostics_timer = None
+        self._timers: list = []
         self._outputs = {}
         self._input_errors = 0
         self._frames_out = 0
         self._last_error = ""
 
-    # ------------------------------------------------------------- lifecycle
-    def on_configure(self, state: State) -> TransitionCallbackReturn:
+    # ------------------------------------------------------------ parameters
+    def _declare_parameters(self) -> NodeConfig:
+        """Check the start-up values, declare every parameter with its descriptor; the validated values."""
+        # rclpy refuses an integer for a double and has no words for the rest: the
+        # overrides (-p, params files) go through the shared validation first.
+        overrides = self._parameter_overrides
+        for name, override in list(overrides.items()):
+            spec = BY_NAME.get(name)
+            if spec is None:
+                if not self.has_parameter(name):  # use_sim_time etc. are rclpy's own
+                    raise ParameterError(f"parameter '{name}': not a parameter of {NODE_NAME}; expected one of "
+                                         f"{', '.join(BY_NAME)}")
+                continue
+            overrides[name] = Parameter(name, value=spec.coerce(override.value))
+        for spec in SPECS:
+            self.declare_parameter(spec.name, spec.default, spec.descriptor())
+        return config_from_values({spec.name: self.get_parameter(spec.name).value for spec in SPECS})
+
+    @staticmethod
+    def _integers_as_doubles(parameters: list[Parameter]) -> list[Parameter]:
+        return [Parameter(p.name, value=float(p.value))
+                if p.name in BY_NAME and BY_NAME[p.name].type is float and p.type_ == Parameter.Type.INTEGER else p
+                for p in parameters]
+
+    def _changed_settings(self, parameters: list[Parameter]) -> NodeConfig:
+        return self._settings.replace(**{p.name: p.value for p in parameters
+                                         if p.name in BY_NAME and BY_NAME[p.name].in_config})
+
+    def _check_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
+        # rclpy has refused read-only parameters, wrong types and values out of range.
         try:
-            values = {name: self.get_parameter(name).value for name in PARAMETERS if name != "autostart"}
-            self._config = NodeConfig(**values)
-            self._processor = FrameProcessor.from_config(self._config)
+            self._changed_settings(parameters)
+        except ParameterError as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters: list[Parameter]) -> None:
+        self._settings = self._changed_settings(parameters)
+        if self._processor is not None:
+            self._work.put(("apply", self._settings))  # between frames, in the worker
+        self.get_logger().info("set " + ", ".join(f"{p.name} = {p.value!r}" for p in parameters)
+                               + ": applied from the next frame")
+
+    # ------------------------------------------------------------- lifecycle
+    def _on_change_state(self, request, response):
+        wanted = request.transition
+        available = [(t[0], t[1]) for t in self._state_machine.available_transitions]
+        if not any(label == wanted.label if wanted.label else number == wanted.id for number, label in available):
+            state = self._state_machine.current_state[1]
+            names = ", ".join(f"{label} ({number})" for number, label in available)
+            self.get_logger().warning(f"change_state: refused transition {wanted.label or wanted.id}: not available "
+                                      f"in state '{state}' (available: {names})")
+            response.success = False
+            return response
+        return self._rclpy_change_state(request, response)
+
+    def on_configure(self, state: State) -> TransitionCallbackReturn:
+        config = self._settings
+        try:
+            self._processor = FrameProcessor.from_config(config)
         except (ValueError, OSError) as error:
-            self.get_logger().error(f"configure failed: {error}")
+            self.get_logger().error(f"configure failed: model_path {config.model_path!r}: {error}")
             return TransitionCallbackReturn.FAILURE
-        self._inputs = InputAssembler.from_config(self._config)
+        self._inputs = InputAssembler.from_config(config)
         model = self._processor.tracker.model
-        self._create_entities()
+        self._create_entities(config)
         self._worker = threading.Thread(target=self._work_loop, name="femtrack-tracker", daemon=True)
         self._worker.start()
-        self.get_logger().info(f"configured: {self._config.mode} mode, model with {model.n_vertices} vertices and "
-                               f"{model.n_modes} modes")
+        self.get_logger().info(f"configured: {config.mode} mode, model with {model.n_vertices} vertices and "
+                               f"{model.n_modes} modes; topics in {self.get_namespace()}")
+        if not self._processor.has_anatomy:
+            self.get_logger().info("the model has no anatomy metadata: no pose_anatomical and no "
+                                   f"{config.model_frame} -> {config.anatomical_frame} transform")
         return TransitionCallbackReturn.SUCCESS
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
@@ -105,8 +193,7 @@ class FemtrackNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     # ------------------------------------------------------------ setting up
-    def _create_entities(self) -> None:
-        config = self._config
+    def _create_entities(self, config: NodeConfig) -> None:
         output = topics.OUTPUT_QOS
         self._outputs = {
             "pose": self.create_lifecycle_publisher(PoseStamped, topics.POSE, output),
@@ -117,20 +204,21 @@ class FemtrackNode(LifecycleNode):
                             self.create_lifecycle_publisher(Silhouette, topics.SILHOUETTE_B, output)),
             "overlays": (self.create_lifecycle_publisher(Image, topics.OVERLAY_A, output),
                          self.create_lifecycle_publisher(Image, topics.OVERLAY_B, output)),
-            "mesh": self.create_lifecycle_publisher(
-                Marker, topics.MESH, QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                                                durability=DurabilityPolicy.TRANSIENT_LOCAL)),
+            "mesh": self.create_lifecycle_publisher(Marker, topics.MESH, topics.MESH_QOS),
+            "tf": self.create_lifecycle_publisher(TFMessage, topics.TF, topics.TF_QOS),
             "diagnostics": self.create_lifecycle_publisher(DiagnosticArray, topics.DIAGNOSTICS, 10),
         }
-        image_qos = topics.IMAGE_QOS_CHOICES[config.image_qos]
+        if self._processor.has_anatomy:
+            self._outputs["pose_anatomical"] = self.create_lifecycle_publisher(PoseStamped, topics.POSE_ANATOMICAL,
+                                                                               output)
         calibration_qos = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE,
                                      durability=DurabilityPolicy.TRANSIENT_LOCAL
                                      if config.calibration_durability == "transient_local"
                                      else DurabilityPolicy.VOLATILE)
         calibration_type = XRayCalibration if config.calibration_type == "xray" else CameraInfo
+        self._image_subscriptions = [self._subscribe_image(view, topics.IMAGE_QOS_CHOICES[config.image_qos])
+                                     for view in (0, 1)]
         self._input_subscriptions = [
-            self.create_subscription(Image, topics.IMAGE_A, lambda m: self._on_image(0, m), image_qos),
-            self.create_subscription(Image, topics.IMAGE_B, lambda m: self._on_image(1, m), image_qos),
             self.create_subscription(calibration_type, topics.CALIBRATION_A,
                                      lambda m: self._on_calibration(0, m), calibration_qos),
             self.create_subscription(calibration_type, topics.CALIBRATION_B,
@@ -140,7 +228,29 @@ class FemtrackNode(LifecycleNode):
                                      topics.RELIABLE_INPUT_QOS),
         ]
         self._reset_service = self.create_service(Trigger, topics.RESET_SERVICE, self._on_reset)
-        self._diagnostics_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self._timers = [self.create_timer(1.0, self._publish_diagnostics)]
+        if config.image_qos == "auto":
+            self._timers.append(self.create_timer(IMAGE_QOS_CHECK_PERIOD_S, self._follow_image_publishers))
+
+    def _subscribe_image(self, view: int, qos: QoSProfile):
+        return self.create_subscription(Image, (topics.IMAGE_A, topics.IMAGE_B)[view],
+                                        lambda m: self._on_image(view, m), qos)
+
+    def _follow_image_publishers(self) -> None:
+        """``image_qos: auto``: reliable unless an image publisher offers only best effort (which a reliable
+        subscription would never receive); reliable again once all offer it."""
+        for view, subscription in enumerate(self._image_subscriptions):
+            publishers = self.get_publishers_info_by_topic(subscription.topic_name)
+            reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
+            if reliable == (subscription.qos_profile.reliability == ReliabilityPolicy.RELIABLE):
+                continue
+            qos = topics.RELIABLE_IMAGE_QOS if reliable else topics.IMAGE_QOS_CHOICES["sensor_data"]
+            self.destroy_subscription(subscription)
+            self._image_subscriptions[view] = self._subscribe_image(view, qos)
+            self.get_logger().warning(
+                f"{subscription.topic_name}: subscribing reliable again (every publisher offers it)" if reliable else
+                f"{subscription.topic_name}: a publisher offers only best effort: subscribing best effort (large "
+                f"images can be lost on the way; publish them reliable to lose none)")
 
     def _teardown(self) -> None:
         self._active = False
@@ -148,16 +258,19 @@ class FemtrackNode(LifecycleNode):
             self._work.put(None)
             self._worker.join(timeout=30.0)
             self._worker = None
-        for subscription in self._input_subscriptions:
+        for subscription in self._image_subscriptions + self._input_subscriptions:
             self.destroy_subscription(subscription)
-        self._input_subscriptions = []
+        self._image_subscriptions, self._input_subscriptions = [], []
         if self._reset_service is not None:
             self.destroy_service(self._reset_service)
-            self.destroy_timer(self._diagnostics_timer)
-            self._reset_service = self._diagnostics_timer = None
+            self._reset_service = None
+        for timer in self._timers:
+            self.destroy_timer(timer)
+        self._timers = []
         for publisher in self._flat_publishers():
             self.destroy_publisher(publisher)
         self._outputs = {}
+        self._processor = None
 
     def _flat_publishers(self):
         for value in self._outputs.values():
@@ -171,8 +284,8 @@ class FemtrackNode(LifecycleNode):
             for frame in self._inputs.add_image(view, message, time.monotonic()):
                 # A full queue still yields the frame's state, in order, from the
                 # worker; a refused frame waits without its images (bounded memory).
-                if self._work.qsize() >= self._config.max_pending_frames:
-                    self._work.put(("refused", PairedFrame(frame.stamp_ns, (), (), frame.received)))
+                if self._work.qsize() >= self._settings.max_pending_frames:
+                    self._work.put(("refused", PairedFrame(frame.stamp_ns, (), (), frame.received, frame.sequence)))
                 else:
                     self._work.put(("frame", frame))
 
@@ -215,33 +328,41 @@ class FemtrackNode(LifecycleNode):
 
     def _handle(self, item) -> None:
         kind = item[0]
+        processor = self._processor
         if kind == "landmarks":
-            self._processor.set_landmarks(item[1])
+            processor.set_landmarks(item[1])
         elif kind == "initial_pose":
-            self._processor.set_initial_pose(item[1])
+            processor.set_initial_pose(item[1])
         elif kind == "reset":
-            self._processor.reset()
+            processor.reset()
             self.get_logger().info("reset: waiting for landmarks or an initial pose")
+        elif kind == "apply":
+            processor.apply(item[1])
         elif kind == "refused":
-            self._publish(self._processor.refused(
-                item[1], f"frame not processed: {self._config.max_pending_frames} frames already waiting"))
+            self._publish(processor.refused(
+                item[1], f"frame not processed: {self._settings.max_pending_frames} frames already waiting"))
         else:
-            outputs = self._processor.process(item[1])
+            sequences = processor.counters.sequences
+            outputs = processor.process(item[1])
+            if processor.counters.sequences != sequences:
+                self.get_logger().info(f"new sequence ({sequences + 1} so far): image stamps went back by more than "
+                                       "sync_slop (a replay started again); tracking it from its landmarks or "
+                                       "initial pose")
             if outputs.state.status == TrackerState.STATUS_BAD_INPUT:
                 self._report_input_error(outputs.state.message)
             self._publish(outputs)
 
     def _publish(self, outputs: FrameOutputs) -> None:
-        if outputs.pose is not None:
-            self._outputs["pose"].publish(outputs.pose)
-        if outputs.pose_with_covariance is not None:
-            self._outputs["pose_with_covariance"].publish(outputs.pose_with_covariance)
+        for name in ("pose", "pose_with_covariance", "pose_anatomical", "mesh"):
+            message = getattr(outputs, name)
+            if message is not None and name in self._outputs:
+                self._outputs[name].publish(message)
+        if outputs.transforms is not None:
+            self._outputs["tf"].publish(outputs.transforms)
         for publisher, message in zip(self._outputs["silhouettes"], outputs.silhouettes):
             publisher.publish(message)
         for publisher, message in zip(self._outputs["overlays"], outputs.overlays):
             publisher.publish(message)
-        if outputs.mesh is not None:
-            self._outputs["mesh"].publish(outputs.mesh)
         self._outputs["state"].publish(outputs.state)
         self._frames_out += 1
 
@@ -257,18 +378,20 @@ class FemtrackNode(LifecycleNode):
             level, message = DiagnosticStatus.WARN, f"bad input: {self._last_error}"
         if self._processor.tracker.pose is None:
             level, message = max(level, DiagnosticStatus.WARN), "waiting for landmarks"
+        image_qos = ", ".join(s.qos_profile.reliability.name.lower() for s in self._image_subscriptions)
         values = {
             "images received (view a, view b)": f"{sync.received_a}, {sync.received_b}",
             "frames paired": sync.paired, "frames out (state messages)": self._frames_out,
             "images not paired (view a, view b)": f"{sync.dropped_a}, {sync.dropped_b}",
-            "stamps out of order": sync.out_of_order, "frames waiting": self._work.qsize(),
+            "stamps out of order": sync.out_of_order, "sequences started (stamps jumped back)": counters.sequences,
+            "frames waiting": self._work.qsize(), "image QoS (view a, view b)": image_qos,
             "ok": counters.ok, "initialising": counters.initialising, "lost": counters.lost,
             "bad input": counters.bad_input, "waiting for landmarks": counters.waiting,
             "last lost reason": counters.last_lost_reason or "none",
             "input errors": self._input_errors,
             "latency median (s)": f"{sorted(latencies)[len(latencies) // 2]:.4f}" if latencies else "n/a",
         }
-        status = DiagnosticStatus(level=level, name=f"{NODE_NAME}: tracker", message=message,
+        status = DiagnosticStatus(level=level, name=f"{self.get_fully_qualified_name()}: tracker", message=message,
                                   hardware_id="femtrack",
                                   values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
         array = DiagnosticArray(status=[status])
@@ -280,21 +403,29 @@ def main(args=None) -> int:
     ours = (args or sys.argv)[1:]
     ours = ours[:ours.index("--ros-args")] if "--ros-args" in ours else ours
     if ours:
-        print("usage: femtrack node [--ros-args -p NAME:=VALUE ... | --params-file FILE | -r FROM:=TO]\n\n"
-              "parameters:\n" + "\n".join(f"  {name} (default {default!r}): {text}"
-                                         for name, (default, text, _) in PARAMETERS.items()))
+        print("usage: femtrack node [--ros-args -p NAME:=VALUE ... | --params-file FILE | -r __ns:=/NAMESPACE "
+              f"| -r FROM:=TO]\n\nnode {topics.DEFAULT_NAMESPACE}/{NODE_NAME}; parameters:\n{help_text()}")
         return 0 if ours[0] in ("-h", "--help") else 2
-    rclpy.init(args=args)
-    node = FemtrackNode()
     try:
+        rclpy.init(args=args)
+    except Exception as error:  # noqa: BLE001 - rcl's argument errors: one line, no traceback
+        print(f"[ERROR] [{NODE_NAME}]: bad ROS arguments: {' '.join(str(error).split())}", file=sys.stderr)
+        return 1
+    node = None
+    try:
+        node = FemtrackNode()
         if node.get_parameter("autostart").value:
-            node.trigger_configure()
+            if node.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                return 1  # on_configure logged why
             node.trigger_activate()
         rclpy.spin(node)
+    except ParameterError:
+        return 1  # the node logged it
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
-        node.destroy_node()
+        if node is not None:
+            node.destroy_node()
         rclpy.try_shutdown()
     return 0
 

@@ -6,7 +6,8 @@ and the offline bag tracker produce the same outputs for the same frames.
 
 Every frame yields exactly one ``femtrack/TrackerState`` (status OK,
 INITIALISING, LOST, BAD_INPUT or WAITING_FOR_LANDMARKS); a pose is published
-only when the status is OK or INITIALISING.
+only when the status is OK or INITIALISING, and with it the anatomical pose,
+``/tf`` (world -> model, model -> anatomical frame) and the mesh marker.
 """
 
 from __future__ import annotations
@@ -18,14 +19,17 @@ import numpy as np
 from geometry_msgs.msg import PoseStamped, PoseWithCovarianceStamped
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header
+from tf2_msgs.msg import TFMessage
 
 from femtrack.msg import Landmarks, TrackerState, XRayCalibration
+from femtrack_core.anatomy import model_anatomical_frame
 from femtrack_core.ssm import ShapeModel, default_model
 from femtrack_core.tracker import FemurTracker, FrameResult, InitialPose, TrackerConfig
+from femtrack_core.transform import SimilarityTransform
 from femtrack_ros.conversions import (MM_PER_M, ConversionError, array_to_image, calibration_to_view,
                                       camera_info_to_view, covariance_to_msg, image_to_array, landmarks_to_arrays,
-                                      mesh_to_marker, msg_to_pose, ns_to_stamp, overlay_image, pose_to_msg,
-                                      silhouette_to_msg, stamp_to_ns)
+                                      mesh_points, mesh_to_marker, msg_to_pose, ns_to_stamp, overlay_image,
+                                      pose_to_msg, silhouette_to_msg, stamp_to_ns, transform_to_msg)
 from femtrack_ros.parameters import NodeConfig
 from femtrack_ros.sync import CalibrationBuffer, PairSynchroniser
 
@@ -40,6 +44,7 @@ class PairedFrame:
     images: tuple
     views: tuple
     received: float
+    sequence: int = 0  # stamps that jumped back start a new one (a replay started again)
 
 
 class InputAssembler:
@@ -79,8 +84,8 @@ class InputAssembler:
     def add_image(self, view: int, message: Image, received: float) -> list[PairedFrame]:
         """Add one view's image; returns the frames it completes."""
         pairs = self.synchroniser.add(view, stamp_to_ns(message.header.stamp), message)
-        return [PairedFrame(stamp, (image_a, image_b), tuple(b.lookup(stamp) for b in self._calibrations), received)
-                for stamp, image_a, image_b in pairs]
+        return [PairedFrame(stamp, (image_a, image_b), tuple(b.lookup(stamp) for b in self._calibrations), received,
+                            sequence) for stamp, image_a, image_b, sequence in pairs]
 
     def clear(self) -> None:
         """Forget waiting images (calibrations stay: a static rig publishes them once)."""
@@ -94,6 +99,8 @@ class FrameOutputs:
     state: TrackerState
     pose: PoseStamped | None = None
     pose_with_covariance: PoseWithCovarianceStamped | None = None
+    pose_anatomical: PoseStamped | None = None
+    transforms: TFMessage | None = None
     silhouettes: tuple = ()
     overlays: tuple = ()
     mesh: object | None = None
@@ -109,6 +116,7 @@ class ProcessorCounters:
     lost: int = 0
     bad_input: int = 0
     waiting: int = 0
+    sequences: int = 0  # new sequences started (stamps jumped back: a replay started again)
     last_lost_reason: str = ""
     latencies: list = field(default_factory=list)
 
@@ -124,14 +132,29 @@ class FrameProcessor:
         ``frame_id`` of the poses and the mesh.
     publish_overlays : bool
         Build the overlay images (costs a copy of each image per frame).
+    model_frame, anatomical_frame : str
+        tf frames of the model and of the femur's anatomical frame.
     """
 
     def __init__(self, model: ShapeModel, config: TrackerConfig, *, world_frame: str = "world",
-                 publish_overlays: bool = False):
+                 publish_overlays: bool = False, model_frame: str = "femur",
+                 anatomical_frame: str = "femur_anatomical"):
         self._model = model
         self._tracker = FemurTracker(model, config)
         self._world_frame = world_frame
         self._publish_overlays = publish_overlays
+        self._model_frame = model_frame
+        self._anatomical_frame = anatomical_frame
+        try:
+            model_anatomical_frame(model)
+            #: Whether the model has the anatomy metadata of the femur's anatomical frame (an implant mesh has not).
+            self.has_anatomy = True
+        except ValueError:
+            self.has_anatomy = False
+        # The shape (SSM weights) and scale of the last mesh, and the shape's anatomical frame in the model frame.
+        self._shape_key: tuple | None = None
+        self._anatomy: SimilarityTransform | None = None
+        self._sequence = 0
         # The latest landmarks or initial pose, and the stamp of the last one used.
         self._initialisation: Landmarks | PoseWithCovarianceStamped | None = None
         self._initialisation_used_ns: int | None = None
@@ -156,7 +179,8 @@ class FrameProcessor:
         if model is None:
             model = ShapeModel.load(config.model_path) if config.model_path else default_model()
         return cls(model, config.tracker_config(), world_frame=config.world_frame,
-                   publish_overlays=config.publish_overlays)
+                   publish_overlays=config.publish_overlays, model_frame=config.model_frame,
+                   anatomical_frame=config.anatomical_frame)
 
     @property
     def tracker(self) -> FemurTracker:
@@ -179,9 +203,27 @@ class FrameProcessor:
         self._tracker.reset()
         self._initialisation = None
 
+    def apply(self, config: NodeConfig) -> None:
+        """Use the run-time parameters of ``config`` (thresholds, band, overlays) from the next frame on.
+
+        The track (pose, shape) is kept; parameters that are read-only at run
+        time must not differ (the tracker refuses another mode).
+        """
+        self._tracker.reconfigure(config.tracker_config())
+        self._publish_overlays = config.publish_overlays
+
+    def _start_sequence(self, sequence: int) -> None:
+        """A replay started again: track it from its own initialisation, as the first time."""
+        self._sequence = sequence
+        self._tracker.reset()
+        self._initialisation_used_ns = None  # the stored landmarks or pose apply again at their stamp
+        self.counters.sequences += 1
+
     def process(self, frame: PairedFrame) -> FrameOutputs:
         """Track one paired frame (calibrations ``None`` where none was received)."""
         stamp_ns, images, views, received = frame.stamp_ns, frame.images, frame.views, frame.received
+        if frame.sequence != self._sequence:
+            self._start_sequence(frame.sequence)
         index = self._frame_index
         self._frame_index += 1
         self.counters.frames += 1
@@ -216,9 +258,8 @@ class FrameProcessor:
                 outputs.pose_with_covariance = PoseWithCovarianceStamped(header=header)
                 outputs.pose_with_covariance.pose.pose = outputs.state.pose
                 outputs.pose_with_covariance.pose.covariance = outputs.state.covariance
+            self._bone_outputs(outputs, header, result.pose)
         outputs.silhouettes, outputs.overlays = self._displays(header, result, arrays)
-        if initialising:
-            outputs.mesh = mesh_to_marker(result.pose.apply(self._tracker.vertices), self._model.faces, header)
         self.counters.latencies.append(outputs.state.latency)
         return outputs
 
@@ -287,6 +328,26 @@ class FrameProcessor:
             state.cost_evaluations = int(result.evaluations)
         state.latency = float(time.monotonic() - received)
         return state
+
+    def _bone_outputs(self, outputs: FrameOutputs, header: Header, pose: SimilarityTransform) -> None:
+        """The anatomical pose, ``/tf`` and the mesh marker of a frame's pose (model -> world, mm)."""
+        key = (self._tracker.shape_weights.tobytes(), float(pose.scale))
+        if key != self._shape_key:
+            # A new shape (frame 0) or scale (paper mode): the anatomical frame, and the mesh,
+            # which costs about 13 ms to serialise: it is sent only then, in the model frame.
+            self._shape_key = key
+            weights = self._tracker.shape_weights
+            self._anatomy = model_anatomical_frame(self._model, weights) if self.has_anatomy else None
+            points = mesh_points(self._tracker.vertices, self._model.faces)
+            outputs.mesh = mesh_to_marker(points, pose.scale, Header(stamp=header.stamp, frame_id=self._model_frame))
+        transforms = [transform_to_msg(pose, header, self._model_frame)]
+        if self._anatomy is not None:
+            outputs.pose_anatomical = PoseStamped(header=header, pose=pose_to_msg(pose * self._anatomy))
+            # The tf model frame is rigid (tf has no scale): the scale moves the anatomical origin.
+            in_model_frame = SimilarityTransform(self._anatomy.rotation, pose.scale * self._anatomy.translation)
+            transforms.append(transform_to_msg(in_model_frame, Header(stamp=header.stamp, frame_id=self._model_frame),
+                                               self._anatomical_frame))
+        outputs.transforms = TFMessage(transforms=transforms)
 
     def _displays(self, header, result, arrays) -> tuple[tuple, tuple]:
         silhouettes, overlays = [], []

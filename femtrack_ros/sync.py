@@ -6,6 +6,13 @@ differ by at most ``slop``. Pairs are emitted in stamp order; a message that
 can no longer be paired (the other view has moved past it, or the queue is
 full) is dropped and counted, so that the caller can report it.
 
+Sequences: a stamp going back by more than ``slop`` (a replay started again,
+``bag play --loop``) starts a new sequence on its view; a stamp going back by
+less is out of order and dropped. Messages pair only within a sequence, so
+the last images of one replay and the first of the next, which may arrive
+interleaved on the two views, are neither mixed nor lost; each pair carries
+its sequence number, and the first pair of a new one says so.
+
 :class:`CalibrationBuffer` keeps each view's recent calibrations, so that an
 image is processed with the calibration valid at its stamp (in the paper's
 protocol the views move every frame).
@@ -15,7 +22,7 @@ from __future__ import annotations
 
 from collections import deque
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 
 @dataclass
@@ -28,6 +35,16 @@ class SyncCounters:
     dropped_a: int = 0
     dropped_b: int = 0
     out_of_order: int = 0
+    sequences: int = 0  # new sequences started (stamps jumping back by more than the slop)
+
+
+class Pair(NamedTuple):
+    """One pair: view a's stamp, the two messages, the sequence it belongs to (0, 1, ... as stamps restart)."""
+
+    stamp_ns: int
+    message_a: Any
+    message_b: Any
+    sequence: int
 
 
 class PairSynchroniser:
@@ -50,14 +67,16 @@ class PairSynchroniser:
         self._size = int(queue_size)
         self._queues = (deque(), deque())
         self._last_stamp = [None, None]
+        self._sequence = [0, 0]  # each view's current sequence
+        self._last_pair_sequence = 0
         self.counters = SyncCounters()
 
-    def add(self, stream: int, stamp_ns: int, message: Any) -> list[tuple[int, Any, Any]]:
+    def add(self, stream: int, stamp_ns: int, message: Any) -> list[Pair]:
         """Add a message of stream 0 (view a) or 1 (view b).
 
         Returns
         -------
-        pairs : list of (stamp_ns, message_a, message_b)
+        pairs : list of Pair
             Pairs completed by this message, oldest first; ``stamp_ns`` is
             view a's stamp.
         """
@@ -68,14 +87,19 @@ class PairSynchroniser:
         else:
             self.counters.received_b += 1
         last = self._last_stamp[stream]
-        if last is not None and stamp_ns <= last:
+        if last is not None and last - stamp_ns > self._slop:
+            # The stream started again: join the other view's new sequence if it
+            # restarted first, else lead a new one.
+            other = self._sequence[1 - stream]
+            self._sequence[stream] = other if other > self._sequence[stream] else self._sequence[stream] + 1
+        elif last is not None and stamp_ns <= last:
             # A stamp going backwards cannot be paired in order: drop it.
             self.counters.out_of_order += 1
             self._count_drop(stream)
             return []
         self._last_stamp[stream] = stamp_ns
         queue = self._queues[stream]
-        queue.append((stamp_ns, message))
+        queue.append((self._sequence[stream], stamp_ns, message))
         if len(queue) > self._size:
             queue.popleft()
             self._count_drop(stream)
@@ -85,23 +109,34 @@ class PairSynchroniser:
         pairs = []
         queue_a, queue_b = self._queues
         while queue_a and queue_b:
-            stamp_a, message_a = queue_a[0]
-            stamp_b, message_b = queue_b[0]
+            sequence_a, stamp_a, message_a = queue_a[0]
+            sequence_b, stamp_b, message_b = queue_b[0]
+            if sequence_a != sequence_b:
+                # The head of the older sequence has no partner left: the other
+                # view's queue holds only messages of a later sequence.
+                self._count_drop(0 if sequence_a < sequence_b else 1)
+                (queue_a if sequence_a < sequence_b else queue_b).popleft()
+                continue
             if abs(stamp_a - stamp_b) <= self._slop:
-                # The best partner may be a later message of the other stream:
-                # take it if it is nearer, dropping the worse head.
-                if len(queue_b) > 1 and abs(queue_b[1][0] - stamp_a) < abs(stamp_b - stamp_a):
+                # The best partner may be a later message of the other stream
+                # (of the same sequence): take it if it is nearer, dropping the worse head.
+                if len(queue_b) > 1 and queue_b[1][0] == sequence_a and abs(queue_b[1][1] - stamp_a) < abs(
+                        stamp_b - stamp_a):
                     queue_b.popleft()
                     self._count_drop(1)
                     continue
-                if len(queue_a) > 1 and abs(queue_a[1][0] - stamp_b) < abs(stamp_a - stamp_b):
+                if len(queue_a) > 1 and queue_a[1][0] == sequence_b and abs(queue_a[1][1] - stamp_b) < abs(
+                        stamp_a - stamp_b):
                     queue_a.popleft()
                     self._count_drop(0)
                     continue
                 queue_a.popleft()
                 queue_b.popleft()
                 self.counters.paired += 1
-                pairs.append((stamp_a, message_a, message_b))
+                if sequence_a != self._last_pair_sequence:
+                    self.counters.sequences += 1
+                    self._last_pair_sequence = sequence_a
+                pairs.append(Pair(stamp_a, message_a, message_b, sequence_a))
             elif stamp_a < stamp_b:
                 queue_a.popleft()  # no b message can come closer to it any more
                 self._count_drop(0)
@@ -125,6 +160,7 @@ class PairSynchroniser:
         for queue in self._queues:
             queue.clear()
         self._last_stamp = [None, None]
+        self._sequence = [max(self._sequence)] * 2
 
 
 class CalibrationBuffer:

@@ -1,7 +1,11 @@
-"""Topic names and QoS profiles of the femtrack node, in one place.
+"""Topic and service names and QoS profiles of the femtrack node, in one place.
 
-Every name is relative to the node's namespace and remappable; the defaults
-below are what ``femtrack node`` uses with no remapping.
+The node's own names are relative: they resolve in the node's namespace,
+:data:`DEFAULT_NAMESPACE` (``/femtrack``) unless started with ``-r __ns:=/knee1``,
+and each can be remapped (``-r state:=/other/state``). Tools that read or
+write bags, and tests, use the absolute names :func:`resolve` gives
+(``resolve(STATE) == "/femtrack/state"``). ``/diagnostics`` and ``/tf`` are
+absolute, as everywhere in ROS.
 """
 
 from __future__ import annotations
@@ -9,28 +13,50 @@ from __future__ import annotations
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
+#: The node's name and default namespace: ``/femtrack/femtrack_node``, topics ``/femtrack/...``.
+NODE_NAME = "femtrack_node"
+DEFAULT_NAMESPACE = "/femtrack"
+
 # Inputs
-IMAGE_A = "/femtrack/view_a/image"
-IMAGE_B = "/femtrack/view_b/image"
-CALIBRATION_A = "/femtrack/view_a/calibration"
-CALIBRATION_B = "/femtrack/view_b/calibration"
-LANDMARKS = "/femtrack/landmarks"
-INITIAL_POSE = "/femtrack/initial_pose"
+IMAGE_A = "view_a/image"
+IMAGE_B = "view_b/image"
+CALIBRATION_A = "view_a/calibration"
+CALIBRATION_B = "view_b/calibration"
+LANDMARKS = "landmarks"
+INITIAL_POSE = "initial_pose"
 
 # Outputs
-POSE = "/femtrack/pose"
-POSE_WITH_COVARIANCE = "/femtrack/pose_with_covariance"
-STATE = "/femtrack/state"
-SILHOUETTE_A = "/femtrack/silhouette/view_a"
-SILHOUETTE_B = "/femtrack/silhouette/view_b"
-OVERLAY_A = "/femtrack/overlay/view_a"
-OVERLAY_B = "/femtrack/overlay/view_b"
-MESH = "/femtrack/mesh"
+POSE = "pose"
+POSE_WITH_COVARIANCE = "pose_with_covariance"
+POSE_ANATOMICAL = "pose_anatomical"
+STATE = "state"
+SILHOUETTE_A = "silhouette/view_a"
+SILHOUETTE_B = "silhouette/view_b"
+OVERLAY_A = "overlay/view_a"
+OVERLAY_B = "overlay/view_b"
+MESH = "mesh"
+TF = "/tf"
 DIAGNOSTICS = "/diagnostics"
-RESET_SERVICE = "/femtrack/reset"
+RESET_SERVICE = "reset"
 
 # Ground truth of simulated bags (not used by the node; read by the demo and benchmarks).
-GROUND_TRUTH_POSE = "/femtrack/ground_truth/pose"
+GROUND_TRUTH_POSE = "ground_truth/pose"
+
+
+def resolve(name: str, namespace: str = DEFAULT_NAMESPACE) -> str:
+    """The absolute name of ``name`` in ``namespace`` (an absolute ``name`` is returned unchanged).
+
+    Raises
+    ------
+    ValueError
+        If ``namespace`` is not absolute.
+    """
+    if not namespace.startswith("/"):
+        raise ValueError(f"namespace: expected an absolute namespace such as '/knee1', got {namespace!r}")
+    if name.startswith("/"):
+        return name
+    return f"{namespace.rstrip('/')}/{name}"
+
 
 #: Inputs that describe the rig or the operator's clicks: every message matters.
 RELIABLE_INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
@@ -40,8 +66,18 @@ RELIABLE_INPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
 OUTPUT_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100,
                         reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
-#: Reliable images with a deep queue (``image_qos: reliable``), for replays that must lose nothing.
+#: The mesh: latched, so that a viewer started later gets the bone.
+MESH_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                      durability=DurabilityPolicy.TRANSIENT_LOCAL)
+
+#: ``/tf`` as tf2_ros's TransformBroadcaster offers it.
+TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=ReliabilityPolicy.RELIABLE,
+                    durability=DurabilityPolicy.VOLATILE)
+
+#: Reliable images with a deep queue: replays and reliable publishers lose nothing.
 RELIABLE_IMAGE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
                                 reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
 
-IMAGE_QOS_CHOICES = {"sensor_data": qos_profile_sensor_data, "reliable": RELIABLE_IMAGE_QOS}
+#: ``image_qos`` -> the profile the image subscriptions start with (``auto`` falls back to best
+#: effort while a publisher offers only that, see the node).
+IMAGE_QOS_CHOICES = {"auto": RELIABLE_IMAGE_QOS, "reliable": RELIABLE_IMAGE_QOS, "sensor_data": qos_profile_sensor_data}

@@ -5,6 +5,25 @@ from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
+#: Test modules that start DDS participants, each with its own domain (see :func:`domain_for`).
+_DOMAIN_OFFSETS = ("test_bag", "test_topic_commands", "test_node", "test_bad_input", "test_soak", "test_lifecycle",
+                   "test_names", "test_replay")
+
+
+def domain_for(module: str) -> str:
+    """The DDS domain of a test module for this run.
+
+    ``FEMTRACK_TEST_DOMAINS=50-59`` keeps every module's domain in that range
+    (several test runs on one machine then stay apart); otherwise each module
+    gets one of 1-100 from the process id, different for every module.
+    """
+    offset = _DOMAIN_OFFSETS.index(module)
+    allowed = os.environ.get("FEMTRACK_TEST_DOMAINS")
+    if allowed:
+        low, _, high = allowed.partition("-")
+        low, high = int(low), int(high or low)
+        return str(low + offset % (high - low + 1))
+    return str(1 + (os.getpid() + 17 * offset) % 100)
 
 
 def loopback_environment(domain_id: str) -> dict:

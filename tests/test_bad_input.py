@@ -6,7 +6,6 @@ topic; the offline commands run as subprocesses (exit code, one-line reason,
 no traceback, no output bag left).
 """
 
-import os
 import shutil
 import subprocess
 import sys
@@ -19,7 +18,7 @@ from rclpy.executors import SingleThreadedExecutor
 from sensor_msgs.msg import Image
 from std_msgs.msg import Header, String
 
-from _ros_env import loopback_process_environment
+from _ros_env import domain_for, loopback_process_environment
 
 from femtrack.msg import Landmark, TrackerState
 from femtrack_core.ga import GAConfig
@@ -272,10 +271,22 @@ def test_one_view_stopping_drops_and_counts_without_states(rig):
 def test_stamps_out_of_order_are_dropped_and_counted(rig):
     assert_served(rig)
     counters = rig.inputs.synchroniser.counters
-    old = START_NS  # before the frame just paired
+    old = START_NS + rig.index * PERIOD_NS - SLOP_NS // 2  # before the frame just paired, by less than the slop
     assert rig.feed(rig.images(old)) == []
     assert counters.out_of_order == 2 and counters.dropped_a == 1 and counters.dropped_b == 1
     assert_served(rig)
+
+
+def test_a_replay_that_starts_again_is_a_new_sequence_tracked_from_its_landmarks(rig):
+    # Before: stamps going back were "out of order" and every frame of a second
+    # replay was dropped without a state. Now they start a new sequence.
+    rig.processor.set_landmarks(rig.landmarks(START_NS + PERIOD_NS))
+    first = [rig.good_frame()[0].status for _ in range(2)]
+    assert first == [TrackerState.STATUS_INITIALISING, TrackerState.STATUS_OK]
+    rig.index = 0  # the replay starts again: the same stamps
+    again = [rig.good_frame()[0].status for _ in range(2)]
+    assert again == first  # re-initialised from the same landmarks at their stamp
+    assert rig.processor.counters.sequences == 1 and rig.inputs.synchroniser.counters.out_of_order == 0
 
 
 def test_stamps_farther_apart_than_slop_are_dropped_and_counted(rig):
@@ -297,7 +308,7 @@ def node_calibration_qos():
 
 
 def test_wrong_message_type_on_an_image_topic_does_not_stop_the_node(model, sequence):
-    domain = str(1 + (os.getpid() + 37) % 99)
+    domain = domain_for("test_bad_input")
     with loopback_process_environment(domain):
         from femtrack_ros.node import FemtrackNode
         # The wrong-type publisher needs a DDS participant of its own (Fast DDS refuses two types on one
@@ -314,8 +325,11 @@ def test_wrong_message_type_on_an_image_topic_does_not_stop_the_node(model, sequ
             nodes.append(node)
             node.trigger_configure()
             node.trigger_activate()
-            helper = rclpy.create_node("test_good_publisher", context=contexts[0])
-            intruder = rclpy.create_node("test_wrong_type_publisher", context=contexts[1])
+            # In the node's namespace: the relative topic names resolve as the node's do.
+            helper = rclpy.create_node("test_good_publisher", namespace=topics.DEFAULT_NAMESPACE,
+                                       context=contexts[0])
+            intruder = rclpy.create_node("test_wrong_type_publisher", namespace=topics.DEFAULT_NAMESPACE,
+                                         context=contexts[1])
             nodes += [helper, intruder]
             states = []
             helper.create_subscription(TrackerState, topics.STATE, states.append, topics.OUTPUT_QOS)
@@ -433,7 +447,7 @@ def _unknown_schema(source, target):
     with pytest.MonkeyPatch.context() as patch:  # let the writer store a type that is not installed
         patch.setattr(bag_module, "message_definition",
                       lambda name: original("sensor_msgs/msg/Image" if name.startswith("nosuch_msgs") else name))
-        _copy(source, target, retype={topics.IMAGE_A: ("nosuch_msgs/msg/Image", lambda data: data)})
+        _copy(source, target, retype={topics.resolve(topics.IMAGE_A): ("nosuch_msgs/msg/Image", lambda data: data)})
 
 
 def _without_calibration(source, target):
@@ -453,7 +467,7 @@ def _calibration_topics_empty(source, target):
 
 def _wrong_type_on_image_topic(source, target):
     from rclpy.serialization import serialize_message
-    _copy(source, target, retype={topics.IMAGE_A: ("std_msgs/msg/String",
+    _copy(source, target, retype={topics.resolve(topics.IMAGE_A): ("std_msgs/msg/String",
                                                    lambda data: serialize_message(String(data="not an image")))})
 
 

@@ -4,7 +4,6 @@ Live tests run the commands as subprocesses with DDS on loopback
 (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) in a domain of this test run.
 """
 
-import os
 import shutil
 import signal
 import subprocess
@@ -13,7 +12,7 @@ import textwrap
 from pathlib import Path
 
 import pytest
-from _ros_env import loopback_environment
+from _ros_env import domain_for, loopback_environment
 import yaml
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, PoseStamped, Quaternion, Vector3
@@ -37,7 +36,7 @@ from femtrack_ros.bag import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_ID = str(1 + (os.getpid() + 11) % 97)  # this test run's own DDS domain
+DOMAIN_ID = domain_for("test_bag")  # this test run's own DDS domain
 COMMAND_TIMEOUT_S = 30
 DELIMITER = "\n" + "=" * 80 + "\n"
 

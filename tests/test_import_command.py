@@ -48,10 +48,10 @@ def test_import_writes_the_input_topics(tmp_path, capsys):
     assert main(_args(folders, calibrations, landmarks, output, "--frame-period", "0.04")) == 0
     reader = BagReader(output)
     available = reader.topics()
-    for topic in (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS):
-        assert topic in available
-    assert topics.GROUND_TRUTH_POSE not in available
-    stamps = [m.log_time_ns for m in reader.messages([topics.IMAGE_A])]
+    for name in (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS):
+        assert topics.resolve(name) in available
+    assert topics.resolve(topics.GROUND_TRUTH_POSE) not in available
+    stamps = [m.log_time_ns for m in reader.messages([topics.resolve(topics.IMAGE_A)])]
     assert len(stamps) == 3
     np.testing.assert_array_equal(np.diff(stamps), 40_000_000)
     assert "3 frame pairs" in capsys.readouterr().out
@@ -62,7 +62,7 @@ def test_import_16_bit_tiff_and_yaml_calibration(tmp_path):
     calibrations = [write_yaml(tmp_path / f"cal_{n}.yaml", v) for n, v in zip("ab", _views())]
     output = tmp_path / "bag"
     assert main(_args(folders, calibrations, landmarks, output, "--format", "yaml")) == 0
-    assert len(list(BagReader(output).messages([topics.IMAGE_B]))) == 2
+    assert len(list(BagReader(output).messages([topics.resolve(topics.IMAGE_B)]))) == 2
 
 
 def test_import_dicom(tmp_path):
@@ -87,7 +87,7 @@ def test_import_dicom(tmp_path):
             png.unlink()
     output = tmp_path / "bag"
     assert main(_args(folders, calibrations, landmarks, output)) == 0
-    assert len(list(BagReader(output).messages([topics.IMAGE_A]))) == 1
+    assert len(list(BagReader(output).messages([topics.resolve(topics.IMAGE_A)]))) == 1
 
 
 @pytest.mark.parametrize("break_it, message", [

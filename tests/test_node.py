@@ -16,9 +16,10 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from lifecycle_msgs.msg import State
 from rclpy.executors import SingleThreadedExecutor
+from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.qos import ReliabilityPolicy
 
-from _ros_env import loopback_process_environment
+from _ros_env import domain_for, loopback_process_environment
 
 from femtrack.msg import TrackerState
 from femtrack_core.anatomy import model_anatomical_frame
@@ -27,17 +28,18 @@ from femtrack_core.ssm import default_model
 from femtrack_ros import topics
 from femtrack_ros.bag import BagReader
 from femtrack_ros.node import FemtrackNode
-from femtrack_ros.parameters import config_from_overrides
+from femtrack_ros.parameters import ParameterError, config_from_overrides
 from femtrack_ros.tools.track_command import track_bag
 from femtrack_ros.tools.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
 
 N_FRAMES = 3
-INPUT_TOPICS = (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS)
+INPUT_TOPICS = tuple(topics.resolve(name) for name in (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A,
+                                                       topics.CALIBRATION_B, topics.LANDMARKS))
 
 
 @pytest.fixture(scope="module")
 def environment():
-    domain = str(100 + os.getpid() % 100)
+    domain = domain_for("test_node")
     with loopback_process_environment(domain):
         yield dict(os.environ)
 
@@ -90,18 +92,25 @@ def test_lifecycle_transitions(context):
         node.destroy_node()
 
 
-def test_configure_fails_on_bad_parameters(context):
+def test_a_bad_parameter_is_refused_when_the_node_is_made(context):
+    with pytest.raises(ParameterError, match="parameter 'mode': got 'fast', expected one of 'paper', 'default'"):
+        FemtrackNode(context=context, parameter_overrides=[rclpy.parameter.Parameter("mode", value="fast")])
+
+
+def test_configure_fails_on_a_model_file_that_does_not_load(context, tmp_path):
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(b"not a model")
     node = FemtrackNode(context=context, parameter_overrides=[
-        rclpy.parameter.Parameter("autostart", value=False), rclpy.parameter.Parameter("mode", value="fast")])
+        rclpy.parameter.Parameter("autostart", value=False), rclpy.parameter.Parameter("model_path", value=str(broken))])
     try:
-        node.trigger_configure()
+        assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
         assert node._state_machine.current_state[0] == State.PRIMARY_STATE_UNCONFIGURED
     finally:
         node.destroy_node()
 
 
 def test_live_node_tracks_every_frame_like_the_offline_run(context, environment, input_bag, tmp_path):
-    listener = rclpy.create_node("test_listener", context=context)
+    listener = rclpy.create_node("test_listener", namespace=topics.DEFAULT_NAMESPACE, context=context)
     states, poses, diagnostics = [], [], []
     listener.create_subscription(TrackerState, topics.STATE, states.append, topics.OUTPUT_QOS)
     listener.create_subscription(PoseStamped, topics.POSE, poses.append, topics.OUTPUT_QOS)
@@ -117,7 +126,7 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
         for topic, type_name in ((topics.STATE, "femtrack/msg/TrackerState"),
                                  (topics.POSE, "geometry_msgs/msg/PoseStamped"),
                                  (topics.POSE_WITH_COVARIANCE, "geometry_msgs/msg/PoseWithCovarianceStamped")):
-            infos = listener.get_publishers_info_by_topic(topic)
+            infos = listener.get_publishers_info_by_topic(topics.resolve(topic))
             assert [info.topic_type for info in infos] == [type_name]
             assert infos[0].qos_profile.reliability == ReliabilityPolicy.RELIABLE
         # The node's inputs only (nobody listens to the ground truth), once the node subscribes to them.
@@ -144,7 +153,7 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
     counts = track_bag(input_bag, tmp_path / "offline", config_from_overrides(["image_qos:=reliable"]))
     assert counts["frames"] == N_FRAMES and counts["bad_input"] == 0
     reader = BagReader(tmp_path / "offline")
-    offline = [reader.deserialize(m) for m in reader.messages([topics.POSE])]
+    offline = [reader.deserialize(m) for m in reader.messages([topics.resolve(topics.POSE)])]
     assert len(offline) == N_FRAMES
     for live, replayed in zip(poses, offline):
         assert live.header.stamp == replayed.header.stamp
@@ -159,12 +168,14 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
 def test_parameter_file_lists_every_parameter_with_its_default():
     import yaml
 
-    from femtrack_ros.node import PARAMETERS
+    from femtrack_ros.parameters import SPECS, params_file_text
 
     path = os.path.join(os.path.dirname(__file__), "..", "femtrack_ros", "femtrack_node.yaml")
     with open(path) as stream:
-        values = yaml.safe_load(stream)["femtrack_node"]["ros__parameters"]
-    assert values == {name: default for name, (default, _, _) in PARAMETERS.items()}
+        text = stream.read()
+    assert text == params_file_text()  # regenerate: python -c "...; print(params_file_text(), end='')"
+    values = yaml.safe_load(text)["/**/femtrack_node"]["ros__parameters"]
+    assert values == {spec.name: spec.default for spec in SPECS}
 
 
 def test_offline_track_of_a_truncated_bag_leaves_no_output(input_bag, tmp_path):

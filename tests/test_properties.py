@@ -128,15 +128,18 @@ def test_synchroniser_pairs_within_slop_in_order_and_accounts_for_every_message(
     for index, (stream, stamp) in enumerate(events):
         pairs += synchroniser.add(stream, stamp, (stream, stamp, index))
     used = set()
-    for stamp, message_a, message_b in pairs:
+    for stamp, message_a, message_b, _ in pairs:
         assert message_a[0] == 0 and message_b[0] == 1
         assert stamp == message_a[1]
         assert abs(message_a[1] - message_b[1]) <= slop_ms * MS  # never farther apart than slop
         assert message_a[2] not in used and message_b[2] not in used  # each message in at most one pair
         used.update((message_a[2], message_b[2]))
-    for key in (1, 2):  # never out of order, in either view
-        stamps = [pair[key][1] for pair in pairs]
-        assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
+    sequences = [pair.sequence for pair in pairs]
+    assert sequences == sorted(sequences)  # a stamp going back by more than the slop starts a new one
+    for sequence in set(sequences):
+        for key in (1, 2):  # never out of order within a sequence, in either view
+            stamps = [pair[key][1] for pair in pairs if pair.sequence == sequence]
+            assert stamps == sorted(stamps) and len(set(stamps)) == len(stamps)
     counters = synchroniser.counters
     pending = synchroniser.pending()
     assert counters.paired == len(pairs)

@@ -6,14 +6,14 @@ state publishing) is soaked while the CPU stays moderate. The 10-minute run with
 tracking is ``python -m femtrack_ros.benchmarks.soak --minutes 10``.
 """
 
-import os
+from _ros_env import domain_for
 
 from femtrack_ros.benchmarks.soak import run_soak
 
 
 def test_short_soak_loses_nothing_and_keeps_memory_flat(monkeypatch):
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(1 + (os.getpid() + 53) % 99))
+    monkeypatch.setenv("ROS_DOMAIN_ID", domain_for("test_soak"))
     result = run_soak(20.0, rate_hz=30.0, landmarks=False)
     assert result.frames_in >= 0.8 * 20 * 30, result.summary()
     assert result.frames_out == result.frames_in, result.summary()  # every pair yields one state

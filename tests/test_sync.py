@@ -28,7 +28,7 @@ def test_jittered_stamps_pair_in_order():
     synchroniser = PairSynchroniser(slop_ns=8 * MS, queue_size=5)
     pairs = feed(synchroniser, events)
     assert len(pairs) == 20
-    for (stamp, a, b), nominal in zip(pairs, stamps):
+    for (stamp, a, b, _), nominal in zip(pairs, stamps):
         assert a[0] == 0 and b[0] == 1
         assert abs(a[1] - nominal) <= 3 * MS and abs(b[1] - nominal) <= 3 * MS
     assert synchroniser.counters.paired == 20
@@ -61,8 +61,36 @@ def test_nearest_partner_wins():
 
 def test_out_of_order_stamp_is_dropped():
     synchroniser = PairSynchroniser(slop_ns=5 * MS)
-    feed(synchroniser, [(0, 100 * MS), (0, 50 * MS)])
+    feed(synchroniser, [(0, 100 * MS), (0, 97 * MS)])  # back by less than the slop
     assert synchroniser.counters.out_of_order == 1 and synchroniser.pending() == (1, 0)
+
+
+def replay(start_ms, frames, period_ms=100):
+    """Both views of ``frames`` frames from ``start_ms``, view a first."""
+    return [(view, (start_ms + i * period_ms) * MS) for i in range(frames) for view in (0, 1)]
+
+
+def test_a_replay_that_starts_again_is_a_new_sequence_and_loses_nothing():
+    synchroniser = PairSynchroniser(slop_ns=10 * MS)
+    first, second = replay(1000, 6), replay(1000, 6)
+    # The two views' streams interleave differently at the restart: view a's
+    # first image of the second replay arrives before view b's last of the first.
+    events = first[:-1] + [second[0], first[-1]] + second[1:]
+    pairs = feed(synchroniser, events)
+    assert [(p.stamp_ns // MS, p.sequence) for p in pairs] == [(1000 + 100 * i, s) for s in (0, 1) for i in range(6)]
+    assert all(p.message_a[1] == p.message_b[1] for p in pairs)
+    counters = synchroniser.counters
+    assert counters.sequences == 1 and counters.out_of_order == 0
+    assert counters.dropped_a == counters.dropped_b == 0
+
+
+def test_a_view_that_restarts_alone_pairs_again_once_the_other_restarts():
+    synchroniser = PairSynchroniser(slop_ns=10 * MS)
+    pairs = feed(synchroniser, replay(1000, 3) + [(0, 1000 * MS), (0, 1100 * MS), (0, 1000 * MS), (1, 1000 * MS)])
+    # View a restarted twice before view b once: b joins a's latest sequence;
+    # view a's images of the sequence view b never had are dropped and counted.
+    assert [(p.stamp_ns // MS, p.sequence) for p in pairs] == [(1000, 0), (1100, 0), (1200, 0), (1000, 2)]
+    assert synchroniser.counters.sequences == 1 and synchroniser.counters.dropped_a == 2
 
 
 def test_bad_arguments_raise():

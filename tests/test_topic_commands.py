@@ -5,7 +5,6 @@ domain; they are started together (they only read the graph) to keep the
 test short.
 """
 
-import os
 import re
 import subprocess
 import sys
@@ -13,7 +12,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from _ros_env import loopback_environment
+from _ros_env import domain_for, loopback_environment
 import rclpy
 from geometry_msgs.msg import Point, Pose
 from rclpy.context import Context
@@ -25,7 +24,7 @@ from femtrack.msg import TrackerState
 from femtrack_ros.tools.topic_commands import RateStatistics, message_to_yaml
 
 REPO = Path(__file__).resolve().parents[1]
-DOMAIN_ID = str(1 + (os.getpid() + 53) % 97)  # this test run's own DDS domain
+DOMAIN_ID = domain_for("test_topic_commands")  # this test run's own DDS domain
 RATE_HZ = 20.0
 CHATTER = "/topic_test/chatter"
 STATE = "/topic_test/state"

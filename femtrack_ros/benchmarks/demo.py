@@ -43,7 +43,7 @@ def ground_truth(bag_path) -> dict[int, object]:
     """Stamp (ns) -> true anatomical frame in the world (SimilarityTransform, mm)."""
     reader = BagReader(bag_path)
     truths = {}
-    for message in reader.messages([topics.GROUND_TRUTH_POSE]):
+    for message in reader.messages([topics.resolve(topics.GROUND_TRUTH_POSE)]):
         pose = reader.deserialize(message)
         truths[stamp_to_ns(pose.header.stamp)] = msg_to_pose(pose.pose)
     return truths
@@ -88,10 +88,11 @@ def run_live(bag_path, *, mode: str, model_path, timeout_s: float) -> list:
     environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
     environment.setdefault("ROS_DOMAIN_ID", DEMO_DOMAIN_ID)
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=environment["ROS_DOMAIN_ID"])
-    expected = sum(1 for _ in BagReader(bag_path).messages([topics.IMAGE_A]))
+    expected = sum(1 for _ in BagReader(bag_path).messages([topics.resolve(topics.IMAGE_A)]))
     context = rclpy.Context()
     rclpy.init(context=context)
-    node = rclpy.create_node("femtrack_demo_listener", context=context)
+    # In the node's namespace: the relative topic names resolve as the node's do.
+    node = rclpy.create_node("femtrack_demo_listener", namespace=topics.DEFAULT_NAMESPACE, context=context)
     states = []
     node.create_subscription(TrackerState, topics.STATE, states.append, topics.OUTPUT_QOS)
     executor = SingleThreadedExecutor(context=context)
@@ -100,7 +101,7 @@ def run_live(bag_path, *, mode: str, model_path, timeout_s: float) -> list:
     try:
         processes.append(subprocess.Popen(
             [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", f"mode:={mode}",
-             "-p", "image_qos:=reliable", "-p", f"model_path:={model_path}"], env=environment))
+             "-p", f"model_path:={model_path}"], env=environment))
         # Wait until the node is active (it publishes diagnostics only then), so
         # that the player's first frames are not ignored.
         diagnostics = []
@@ -114,7 +115,8 @@ def run_live(bag_path, *, mode: str, model_path, timeout_s: float) -> list:
               f"({expected} frames, {mode} mode)", flush=True)
         processes.append(subprocess.Popen(
             [sys.executable, "-m", "femtrack_ros.tools.bag_commands", "play", str(bag_path),
-             "--topics", topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS,
+             "--topics", *(topics.resolve(name) for name in (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A,
+                                                            topics.CALIBRATION_B, topics.LANDMARKS)),
              "--wait-for-subscribers", "1", "--wait-timeout", "30", "--wait-for-all-acked", "5000"], env=environment))
         deadline = time.monotonic() + timeout_s
         while len(states) < expected and time.monotonic() < deadline:

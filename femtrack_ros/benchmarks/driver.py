@@ -93,8 +93,8 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         outputs = processor.process(paired[0])
         processed = time.perf_counter()
         # Step 3: what publish() costs on top: CDR serialisation of every output.
-        for message in (outputs.state, outputs.pose, outputs.pose_with_covariance, *outputs.silhouettes,
-                        *outputs.overlays, outputs.mesh):
+        for message in (outputs.state, outputs.pose, outputs.pose_with_covariance, outputs.pose_anatomical,
+                        outputs.transforms, *outputs.silhouettes, *outputs.overlays, outputs.mesh):
             if message is not None:
                 serialize_message(message)
         finished = time.perf_counter()

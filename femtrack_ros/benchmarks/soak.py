@@ -1,7 +1,7 @@
 """Soak benchmark: image pairs at a fixed rate through the live node for a long time.
 
 ``python -m femtrack_ros.benchmarks.soak --minutes 10`` starts the node in a process of its
-own (``image_qos:=reliable``, overlays off), publishes a simulated biplane
+own (default parameters, overlays off), publishes a simulated biplane
 sequence (the default SSM's silhouettes, ``--frames`` frames 8 deg of flexion
 apart, ``--image-size`` px, 128 by default) forwards and backwards (so that
 the motion stays continuous for the tracker) at ``--rate`` Hz with
@@ -121,8 +121,7 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
     arrays = [tuple((image * 255).astype(np.uint8) for image in frame.images) for frame in sequence.frames]
     period_ns = int(round(1e9 / rate_hz))
 
-    arguments = [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", "image_qos:=reliable",
-                 "-p", "publish_overlays:=false"]
+    arguments = [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", "publish_overlays:=false"]
     for parameter in node_parameters:
         arguments += ["-p", parameter]
     node_process = subprocess.Popen(arguments, env=environment, stdout=subprocess.DEVNULL)
@@ -148,7 +147,8 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         if sent is not None:
             result.end_to_end_latencies.append(time.monotonic() - sent)
 
-    node = rclpy.create_node("femtrack_soak", context=context)
+    # In the node's namespace: the relative topic names resolve as the node's do.
+    node = rclpy.create_node("femtrack_soak", namespace=topics.DEFAULT_NAMESPACE, context=context)
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     try:

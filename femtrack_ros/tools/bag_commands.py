@@ -50,12 +50,14 @@ from femtrack_ros.bag import (
 
 DISCOVERY_PERIOD_S = 0.1  # rosbag2's default topic polling interval
 DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock default
-DEFAULT_DISCOVERY_DELAY_S = 2.0  # without --wait-for-subscribers: time for subscribers to match (loaded machines)
+# Without --wait-for-subscribers: play once the matched subscriptions have not changed for this long
+# (discovery of a subscriber's topics can take seconds on a loaded machine).
+DEFAULT_DISCOVERY_DELAY_S = 2.0
 STOP_CHECK_PERIOD_S = 0.1  # how soon the recorder notices SIGINT / SIGTERM
-# At the end of play, before the publishers go: time for the last messages to leave.
-# (Waiting for acknowledgements is surer but slow: Fast DDS subscribers acknowledge on
-# the writer's heartbeat, every 3 s by default.)
-DEFAULT_LINGER_S = 0.3
+# At the end of play, before the publishers go: wait this long at most for reliable subscribers
+# to acknowledge every message (a 1 MB image still on its way when the publisher is destroyed
+# is lost). Fast DDS subscribers acknowledge on the writer's heartbeat, every 3 s by default.
+DEFAULT_ACK_TIMEOUT_MS = 5000
 
 
 class RecorderNode(Node):
@@ -167,11 +169,22 @@ class PlayerNode(Node):
         self.published = 0
 
     def wait_for_subscribers(self, count: int | None, timeout_s: float) -> None:
-        """Wait until every publisher has ``count`` subscribers, or a short delay if None."""
-        if count is None:
-            self._sleep(DEFAULT_DISCOVERY_DELAY_S)
-            return
+        """Wait until every publisher has ``count`` subscribers.
+
+        ``count`` None: until the subscriptions matched to the publishers have
+        not changed for :data:`DEFAULT_DISCOVERY_DELAY_S`, at most ``timeout_s``
+        (so that a subscriber whose topics are discovered one by one gets all
+        of them, landmarks included, before the first message).
+        """
         deadline = time.monotonic() + timeout_s
+        if count is None:
+            counts, since = None, time.monotonic()
+            while time.monotonic() - since < DEFAULT_DISCOVERY_DELAY_S and time.monotonic() < deadline:
+                now = [p.get_subscription_count() for p in self._topic_publishers.values()]
+                if now != counts:
+                    counts, since = now, time.monotonic()
+                self._sleep(0.05)
+            return
         while True:
             waiting = [n for n, p in self._topic_publishers.items() if p.get_subscription_count() < count]
             if not waiting:
@@ -206,19 +219,15 @@ class PlayerNode(Node):
             self._topic_publishers[message.topic].publish(message.data)
             self.published += 1
 
-    def finish(self, ack_timeout_ms: int | None) -> None:
+    def finish(self, ack_timeout_ms: int) -> None:
         """Let subscribers receive the last messages before the publishers are destroyed.
 
         Parameters
         ----------
-        ack_timeout_ms : int or None
+        ack_timeout_ms : int
             Wait until reliable subscribers acknowledged everything, at most this
-            long (0: no limit), as ``ros2 bag play --wait-for-all-acked``; None:
-            just linger briefly.
+            long (0: no limit), as ``ros2 bag play --wait-for-all-acked``.
         """
-        if ack_timeout_ms is None:
-            self._sleep(DEFAULT_LINGER_S)
-            return
         timeout = Duration(seconds=-1) if ack_timeout_ms == 0 else Duration(nanoseconds=ack_timeout_ms * 10**6)
         for name, publisher in self._topic_publishers.items():
             if publisher.qos_profile.reliability != ReliabilityPolicy.RELIABLE:
@@ -369,15 +378,17 @@ def _parser() -> argparse.ArgumentParser:
         "--wait-for-subscribers",
         type=int,
         metavar="N",
-        help=f"wait for N subscribers on every topic before playing (default: wait {DEFAULT_DISCOVERY_DELAY_S} s)",
+        help="wait for N subscribers on every topic before playing (default: until the matched subscribers "
+        f"have not changed for {DEFAULT_DISCOVERY_DELAY_S:g} s)",
     )
     play.add_argument("--wait-timeout", type=float, default=10.0, metavar="S", help="give up waiting after S seconds")
     play.add_argument(
         "--wait-for-all-acked",
         type=int,
+        default=DEFAULT_ACK_TIMEOUT_MS,
         metavar="MS",
-        help=f"at the end, wait up to MS ms (0: forever) for reliable subscribers to acknowledge "
-        f"(default: linger {DEFAULT_LINGER_S} s)",
+        help="at the end, wait up to MS ms (0: forever) for reliable subscribers to acknowledge every message "
+        f"(default {DEFAULT_ACK_TIMEOUT_MS})",
     )
     play.set_defaults(run=_play)
 

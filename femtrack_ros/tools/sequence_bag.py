@@ -7,7 +7,8 @@ for subject S05's knee phantom (femur, tibia+fibula, patella, soft tissue), view
 pair L0--F of a static rig, 6 frames of 1024 x 1024 DRRs, landmark clicks at
 t = 0 with 2 px noise.
 
-Topics (the node's inputs, :mod:`femtrack_ros.topics`, plus the truth):
+Topics (the node's inputs, :mod:`femtrack_ros.topics`, plus the truth; in the
+node's default namespace unless ``namespace`` says otherwise):
 
 * ``/femtrack/view_{a,b}/image`` ``sensor_msgs/Image`` mono8, one per frame;
 * ``/femtrack/view_{a,b}/calibration`` ``femtrack/XRayCalibration``, once,
@@ -69,7 +70,8 @@ class SequenceFrame:
     truth: SimilarityTransform | None = None
 
 
-def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, *, world_frame="world") -> None:
+def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, *, world_frame="world",
+                       namespace: str = topics.DEFAULT_NAMESPACE) -> None:
     """Write frames, static calibrations, landmark clicks and the truth as a bag.
 
     Parameters
@@ -82,33 +84,45 @@ def write_sequence_bag(path, views, frames, landmark_names, clicks_a, clicks_b, 
     landmark_names : sequence of str
     clicks_a, clicks_b : (L, 2) float
         Landmark pixels ``(u, v)`` at frame 0.
+    namespace : str
+        The namespace of the topics (a node in another namespace tracks them).
     """
+    images, calibrations, landmarks, truth_topic = _topic_names(namespace)
     with BagWriter(path) as bag:
-        bag.add_topic(topics.IMAGE_A, "sensor_msgs/msg/Image", topics.RELIABLE_IMAGE_QOS)
-        bag.add_topic(topics.IMAGE_B, "sensor_msgs/msg/Image", topics.RELIABLE_IMAGE_QOS)
-        bag.add_topic(topics.CALIBRATION_A, "femtrack/msg/XRayCalibration", LATCHED)
-        bag.add_topic(topics.CALIBRATION_B, "femtrack/msg/XRayCalibration", LATCHED)
-        bag.add_topic(topics.LANDMARKS, "femtrack/msg/Landmarks", topics.RELIABLE_INPUT_QOS)
+        for topic in images:
+            bag.add_topic(topic, "sensor_msgs/msg/Image", topics.RELIABLE_IMAGE_QOS)
+        for topic in calibrations:
+            bag.add_topic(topic, "femtrack/msg/XRayCalibration", LATCHED)
+        bag.add_topic(landmarks, "femtrack/msg/Landmarks", topics.RELIABLE_INPUT_QOS)
         if any(frame.truth is not None for frame in frames):
-            bag.add_topic(topics.GROUND_TRUTH_POSE, "geometry_msgs/msg/PoseStamped", topics.OUTPUT_QOS)
+            bag.add_topic(truth_topic, "geometry_msgs/msg/PoseStamped", topics.OUTPUT_QOS)
         first = frames[0].stamp_ns
         world = Header(stamp=ns_to_stamp(first), frame_id=world_frame)
         # Logged ahead of the first images: a player then publishes the rig and
         # the clicks before the frames they belong to (topics are not ordered
         # with respect to each other).
         lead = first - SETUP_LEAD_NS
-        for topic, view in zip((topics.CALIBRATION_A, topics.CALIBRATION_B), views):
+        for topic, view in zip(calibrations, views):
             bag.write(topic, view_to_calibration(view, world), lead)
-        bag.write(topics.LANDMARKS, arrays_to_landmarks(landmark_names, clicks_a, clicks_b, world), lead)
+        bag.write(landmarks, arrays_to_landmarks(landmark_names, clicks_a, clicks_b, world), lead)
         for frame in frames:
-            for topic, name, image in zip((topics.IMAGE_A, topics.IMAGE_B), ("view_a", "view_b"), frame.images):
+            for topic, name, image in zip(images, ("view_a", "view_b"), frame.images):
                 header = Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id=name)
                 bag.write(topic, array_to_image(image, _encoding(image), header), frame.stamp_ns)
             if frame.truth is None:
                 continue
             truth = PoseStamped(header=Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id=world_frame),
                                 pose=pose_to_msg(frame.truth))
-            bag.write(topics.GROUND_TRUTH_POSE, truth, frame.stamp_ns)
+            bag.write(truth_topic, truth, frame.stamp_ns)
+
+
+def _topic_names(namespace: str):
+    """(image topics, calibration topics, landmarks topic, ground-truth topic) in ``namespace``."""
+    def names(*relative):
+        return tuple(topics.resolve(name, namespace) for name in relative)
+
+    return (names(topics.IMAGE_A, topics.IMAGE_B), names(topics.CALIBRATION_A, topics.CALIBRATION_B),
+            *names(topics.LANDMARKS, topics.GROUND_TRUTH_POSE))
 
 
 def _encoding(image) -> str:
