@@ -13,7 +13,7 @@ import sys
 COMMANDS = {
     "node": ("femtrack_ros.node", "run the tracking node (lifecycle; ROS arguments after --ros-args)"),
     "track": ("femtrack_ros.tools.track_command", "track a bag offline (no DDS) into an output bag"),
-    "bag": ("femtrack_ros.tools.bag_commands", "record, play or inspect MCAP bags (rosbag2 layout)"),
+    "bag": ("femtrack_ros.tools.bag_commands", "record, play, inspect or repair MCAP bags (rosbag2 layout)"),
     "topic": ("femtrack_ros.tools.topic_commands", "list, inspect, echo and time live topics"),
     "import": ("femtrack_ros.tools.import_command", "image folders + calibrations + landmarks to an input bag"),
     "demo": ("femtrack_ros.benchmarks.demo", "replay the demo bag through the live node and print the pose errors"),

@@ -498,6 +498,31 @@ def test_killed_writer_leaves_a_partial_file_readable_up_to_its_last_chunk(tmp_p
     ]
     assert reader.info().message_count == len(recovered)
     assert reader.topics()["/chatter"].type_name == "std_msgs/msg/String"
+    with pytest.raises(BagError) as excinfo:  # the next run is told how to get on
+        BagWriter(bag)
+    assert_one_line_bag_error(excinfo, "exists already", "femtrack bag reindex")
+
+    # Before: the recovered messages could be listed but not played, tracked or opened
+    # by Foxglove (no summary, no index). `bag reindex` rebuilds them from the chunks.
+    result = subprocess.run([sys.executable, "-m", "femtrack_ros.tools.bag_commands", "reindex", str(bag)],
+                            capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, cwd=REPO, env=ros_env())
+    assert result.returncode == 0 and f"{len(recovered)} messages" in result.stdout, result.stderr
+    assert sorted(p.name for p in bag.iterdir()) == ["killed_0.mcap", "metadata.yaml"]
+    reindexed, messages = read_all(bag)  # an ordinary, complete bag now
+    assert reindexed.complete and [m.data for m in messages] == [m.data for m in recovered]
+    with open(bag / "killed_0.mcap", "rb") as handle:  # what an indexed reader (Foxglove) needs
+        summary = make_reader(handle).get_summary()
+    assert summary.statistics.message_count == len(recovered) and summary.chunk_indexes
+    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["message_count"] == len(recovered) and metadata["relative_file_paths"] == ["killed_0.mcap"]
+    played = subprocess.run([sys.executable, "-m", "femtrack_ros.tools.bag_commands", "play", str(bag),
+                             "--wait-for-all-acked", "100"],
+                            capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, cwd=REPO, env=ros_env())
+    assert played.returncode == 0 and f"Published {len(recovered)} messages" in played.stdout, played.stderr
+    # A complete bag is left as it is, its metadata written again.
+    again = subprocess.run([sys.executable, "-m", "femtrack_ros.tools.bag_commands", "reindex", str(bag)],
+                           capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, cwd=REPO, env=ros_env())
+    assert again.returncode == 0 and "was complete" in again.stdout, again.stderr
 
 
 # --- live: record -> play -> record ----------------------------------------------------

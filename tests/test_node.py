@@ -20,21 +20,17 @@ from rclpy.lifecycle import TransitionCallbackReturn
 from rclpy.qos import ReliabilityPolicy
 
 from _ros_env import domain_for, loopback_process_environment
+from _sequences import node_inputs, write_small_bag
 
 from femtrack.msg import TrackerState
-from femtrack_core.anatomy import model_anatomical_frame
-from femtrack_core.validation.simulate import simulate_sequence
-from femtrack_core.ssm import default_model
 from femtrack_ros import topics
 from femtrack_ros.bag import BagReader
 from femtrack_ros.node import FemtrackNode
 from femtrack_ros.parameters import ParameterError, config_from_overrides
 from femtrack_ros.tools.track_command import track_bag
-from femtrack_ros.tools.sequence_bag import START_NS, SequenceFrame, write_sequence_bag
 
 N_FRAMES = 3
-INPUT_TOPICS = tuple(topics.resolve(name) for name in (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A,
-                                                       topics.CALIBRATION_B, topics.LANDMARKS))
+INPUT_TOPICS = node_inputs()
 
 
 @pytest.fixture(scope="module")
@@ -46,15 +42,7 @@ def environment():
 
 @pytest.fixture(scope="module")
 def input_bag(tmp_path_factory):
-    model = default_model()
-    sequence = simulate_sequence(model, n_frames=N_FRAMES, image_size=(256, 256), pixel_spacing_mm=1.2, seed=3)
-    frame = model_anatomical_frame(model, sequence.true_weights)
-    frames = [SequenceFrame(START_NS + i * 100_000_000, tuple((image * 255).astype(np.uint8) for image in f.images),
-                            f.true_pose * frame) for i, f in enumerate(sequence.frames)]
-    path = tmp_path_factory.mktemp("bags") / "input"
-    write_sequence_bag(path, sequence.frames[0].views, frames, model.landmark_names,
-                       sequence.landmarks_a, sequence.landmarks_b)
-    return path
+    return write_small_bag(tmp_path_factory.mktemp("bags") / "input", n_frames=N_FRAMES)
 
 
 @pytest.fixture

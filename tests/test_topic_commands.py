@@ -9,6 +9,7 @@ import re
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -21,7 +22,7 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import String
 
 from femtrack.msg import TrackerState
-from femtrack_ros.tools.topic_commands import RateStatistics, message_to_yaml
+from femtrack_ros.tools.topic_commands import RateStatistics, TopicCommandNode, message_to_yaml
 
 REPO = Path(__file__).resolve().parents[1]
 DOMAIN_ID = domain_for("test_topic_commands")  # this test run's own DDS domain
@@ -204,3 +205,37 @@ def test_rate_statistics_window():
     # Window of the last 3 intervals: 0.1, 0.1, 0.2 -> mean 0.1333 s.
     assert summary.startswith("average rate: 7.500\n")
     assert "min: 0.100s max: 0.200s" in summary and summary.endswith("window: 4")
+
+
+class LateGraph:
+    """Stands in for TopicCommandNode: the other process's topics are discovered ``delay_s`` after start."""
+
+    def __init__(self, delay_s: float, changing: bool = False):
+        self.start, self.delay_s, self.changing = time.monotonic(), delay_s, changing
+
+    def spin_for(self, seconds: float) -> None:
+        time.sleep(seconds)
+
+    def topic_types(self, include_hidden: bool = False) -> dict:
+        topics = {"/parameter_events": ["rcl_interfaces/msg/ParameterEvent"], "/rosout": ["rcl_interfaces/msg/Log"]}
+        elapsed = time.monotonic() - self.start
+        if elapsed > self.delay_s:
+            topics["/femtrack/state"] = ["femtrack/msg/TrackerState"]
+        if self.changing:
+            topics[f"/changing_{int(elapsed * 10)}"] = ["std_msgs/msg/String"]
+        return topics
+
+
+def test_list_waits_for_late_discovery_to_settle():
+    # Before: `topic list` spun 1 s and printed; a loaded machine that took longer to
+    # discover the node showed only this command's own /parameter_events and /rosout.
+    graph = LateGraph(delay_s=1.5)
+    TopicCommandNode.settle(graph, 1.0, interval_s=0.2, intervals=4)
+    assert "/femtrack/state" in graph.topic_types()
+    assert time.monotonic() - graph.start >= 1.5 + 4 * 0.2 - 0.05  # settled: unchanged over 4 intervals after it
+
+
+def test_list_gives_up_settling_a_graph_that_keeps_changing():
+    graph = LateGraph(delay_s=0.0, changing=True)
+    TopicCommandNode.settle(graph, 0.2, 1.5, interval_s=0.2, intervals=4)
+    assert time.monotonic() - graph.start < 2.5

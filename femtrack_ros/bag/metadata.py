@@ -422,6 +422,56 @@ def subscription_qos_for_publishers(publishers) -> QoSProfile:
     )
 
 
+class TopicRecord(NamedTuple):
+    """What the bag metadata says about one topic."""
+
+    name: str
+    type_name: str
+    offered_qos: Sequence[QoSProfile]
+    type_hash: str
+    message_count: int
+
+
+def bag_metadata(file_name: str, start_ns: int | None, end_ns: int | None, topics: Sequence[TopicRecord]) -> dict:
+    """The rosbag2 BagMetadata (version 9) of a one-file bag, field order as rosbag2's yaml.hpp encodes it."""
+    start = EMPTY_BAG_START_NS if start_ns is None else start_ns
+    duration = 0 if start_ns is None else end_ns - start_ns
+    message_count = sum(topic.message_count for topic in topics)
+    return {
+        "version": METADATA_VERSION,
+        "storage_identifier": STORAGE_IDENTIFIER,
+        "duration": {"nanoseconds": duration},
+        "starting_time": {"nanoseconds_since_epoch": start},
+        "message_count": message_count,
+        "topics_with_message_count": [
+            {
+                "topic_metadata": {
+                    "name": topic.name,
+                    "type": topic.type_name,
+                    "serialization_format": SERIALIZATION_FORMAT,
+                    "offered_qos_profiles": [qos_to_dict(q) for q in topic.offered_qos],
+                    "type_description_hash": topic.type_hash,
+                },
+                "message_count": topic.message_count,
+            }
+            for topic in topics
+        ],
+        "compression_format": "",
+        "compression_mode": "",
+        "relative_file_paths": [file_name],
+        "files": [
+            {
+                "path": file_name,
+                "starting_time": {"nanoseconds_since_epoch": start},
+                "duration": {"nanoseconds": duration},
+                "message_count": message_count,
+            }
+        ],
+        "custom_data": None,
+        "ros_distro": ROS_DISTRO,
+    }
+
+
 class _Rosbag2YamlDumper(yaml.SafeDumper):
     """Lays YAML out as yaml-cpp does in rosbag2's metadata.yaml: indented sequences, ``~`` for null."""
 

@@ -11,10 +11,9 @@ from mcap.writer import CompressionType, Writer
 from rclpy.qos import QoSProfile
 from rclpy.serialization import serialize_message
 
-from femtrack_ros.bag.metadata import (DEFAULT_CHUNK_SIZE, EMPTY_BAG_START_NS, LIBRARY, MCAP_PROFILE, METADATA_FILE,
-                                       METADATA_VERSION, PARTIAL_SUFFIX, ROS_DISTRO, SCHEMA_ENCODING,
-                                       SERIALIZATION_FORMAT, STORAGE_IDENTIFIER, BagError, dump_yaml,
-                                       message_definition, normalized_type_name, qos_profiles_to_yaml, qos_to_dict,
+from femtrack_ros.bag.metadata import (DEFAULT_CHUNK_SIZE, LIBRARY, MCAP_PROFILE, METADATA_FILE, PARTIAL_SUFFIX,
+                                       SCHEMA_ENCODING, SERIALIZATION_FORMAT, BagError, TopicRecord, bag_metadata,
+                                       dump_yaml, message_definition, normalized_type_name, qos_profiles_to_yaml,
                                        type_description_hash, type_name_of)
 
 
@@ -48,7 +47,10 @@ class BagWriter:
     def __init__(self, path: str | os.PathLike, *, chunk_size: int = DEFAULT_CHUNK_SIZE):
         self.path = Path(path)
         if self.path.exists() and not (self.path.is_dir() and not any(self.path.iterdir())):
-            raise BagError(f"{self.path}: exists already; a bag is written to a new directory")
+            unfinished = self.path.is_dir() and any(self.path.glob("*" + PARTIAL_SUFFIX))
+            hint = (f" (an unfinished recording: `femtrack bag reindex {self.path}` completes it; remove it "
+                    "to write anew)" if unfinished else "")
+            raise BagError(f"{self.path}: exists already; a bag is written to a new directory{hint}")
         try:
             self.path.mkdir(parents=True, exist_ok=True)
         except OSError as error:
@@ -212,39 +214,6 @@ class BagWriter:
             raise BagError(f"bag {self.path} is closed")
 
     def _bag_metadata(self) -> dict:
-        """The rosbag2 BagMetadata (version 9), field order as rosbag2's yaml.hpp encodes it."""
-        start = EMPTY_BAG_START_NS if self._start_ns is None else self._start_ns
-        duration = 0 if self._start_ns is None else self._end_ns - self._start_ns
-        return {
-            "version": METADATA_VERSION,
-            "storage_identifier": STORAGE_IDENTIFIER,
-            "duration": {"nanoseconds": duration},
-            "starting_time": {"nanoseconds_since_epoch": start},
-            "message_count": self._message_count,
-            "topics_with_message_count": [
-                {
-                    "topic_metadata": {
-                        "name": name,
-                        "type": topic.type_name,
-                        "serialization_format": SERIALIZATION_FORMAT,
-                        "offered_qos_profiles": [qos_to_dict(q) for q in topic.offered_qos],
-                        "type_description_hash": topic.type_hash,
-                    },
-                    "message_count": topic.message_count,
-                }
-                for name, topic in self._topics.items()
-            ],
-            "compression_format": "",
-            "compression_mode": "",
-            "relative_file_paths": [self.mcap_path.name],
-            "files": [
-                {
-                    "path": self.mcap_path.name,
-                    "starting_time": {"nanoseconds_since_epoch": start},
-                    "duration": {"nanoseconds": duration},
-                    "message_count": self._message_count,
-                }
-            ],
-            "custom_data": None,
-            "ros_distro": ROS_DISTRO,
-        }
+        return bag_metadata(self.mcap_path.name, self._start_ns, self._end_ns,
+                            [TopicRecord(name, topic.type_name, topic.offered_qos, topic.type_hash, topic.message_count)
+                             for name, topic in self._topics.items()])

@@ -8,6 +8,9 @@ Bags are rosbag2-layout MCAP directories (see :mod:`femtrack_ros.bag`).
 * ``play BAG``: publishes each topic with its recorded QoS, keeping the
   recorded spacing of log times (scaled by ``--rate``), optionally ``/clock``.
 * ``info BAG``: what ``ros2 bag info`` shows.
+* ``reindex BAG``: a recording cut by SIGKILL (no MCAP summary or index, no
+  ``metadata.yaml``) made complete from its chunks, as ``mcap recover`` does,
+  so that it can be played, tracked and opened in Foxglove.
 
 Examples
 --------
@@ -16,6 +19,7 @@ Examples
     python -m femtrack_ros.tools.bag_commands record -o run1 /tracker/state /xray/landmarks
     python -m femtrack_ros.tools.bag_commands play run1 --rate 2 --clock
     python -m femtrack_ros.tools.bag_commands info run1
+    python -m femtrack_ros.tools.bag_commands reindex run1
 """
 
 from __future__ import annotations
@@ -45,6 +49,7 @@ from femtrack_ros.bag import (
     BagWriter,
     message_class,
     playback_qos,
+    reindex_bag,
     subscription_qos_for_publishers,
 )
 
@@ -349,6 +354,16 @@ def _info(args: argparse.Namespace) -> int:
     return 0
 
 
+def _reindex(args: argparse.Namespace) -> int:
+    result = reindex_bag(args.bag)
+    if result.recovered:
+        print(f"Reindexed {args.bag}: {result.messages} messages (up to the last complete chunk) in "
+              f"{result.mcap_path.name}, metadata.yaml written")
+    else:
+        print(f"{args.bag}: {result.mcap_path.name} was complete ({result.messages} messages); metadata.yaml written")
+    return 0
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="femtrack bag", description="Record, play and inspect MCAP bags.")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -396,6 +411,10 @@ def _parser() -> argparse.ArgumentParser:
     info.add_argument("bag", help="bag directory or .mcap file")
     info.add_argument("--recover", action="store_true", help="read an unfinished (.partial) file")
     info.set_defaults(run=_info)
+
+    reindex = commands.add_parser("reindex", help="make a killed recording complete (index, summary, metadata)")
+    reindex.add_argument("bag", help="bag directory")
+    reindex.set_defaults(run=_reindex)
     return parser
 
 

@@ -1,7 +1,8 @@
 """``femtrack topic list|info|echo|hz``: a small stand-in for ``ros2 topic`` on rclpy.
 
-Runs as its own process (no daemon): each command first spins briefly so that
-DDS discovery can fill in the graph.
+Runs as its own process (no daemon): ``list`` and ``info`` first let DDS
+discovery fill in the graph until it settles (the topics unchanged over
+several intervals); ``echo`` and ``hz`` wait for the topic's publishers.
 
 Examples
 --------
@@ -32,7 +33,10 @@ from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from femtrack_ros.bag import BagError, message_class, subscription_qos_for_publishers
 
-DISCOVERY_TIME_S = 1.0  # how long `list` and `info` let discovery run
+DISCOVERY_TIME_S = 1.0  # `list` and `info` let discovery run at least this long
+SETTLE_INTERVAL_S = 0.5  # ... and then until the topics are unchanged over SETTLE_INTERVALS intervals
+SETTLE_INTERVALS = 4
+SETTLE_TIMEOUT_S = 10.0  # ... or this long in all
 INFO_TIMEOUT_S = 3.0  # how long `info` waits for an unknown topic to appear
 DEFAULT_TIMEOUT_S = 10.0  # how long `echo` and `hz` wait for the topic to appear
 HZ_REPORT_PERIOD_S = 1.0  # ros2 topic hz prints once a second
@@ -170,6 +174,23 @@ class TopicCommandNode(Node):
         while (remaining := deadline - time.monotonic()) > 0:
             rclpy.spin_once(self, timeout_sec=min(remaining, 0.05))
 
+    def settle(self, minimum_s: float, timeout_s: float = SETTLE_TIMEOUT_S, *,
+               interval_s: float = SETTLE_INTERVAL_S, intervals: int = SETTLE_INTERVALS) -> None:
+        """Let discovery run at least ``minimum_s``, then until the graph's topics and types have not
+        changed for ``intervals`` consecutive intervals of ``interval_s`` (at most ``timeout_s`` in all).
+
+        A loaded machine can take seconds to discover another process: a fixed
+        spin time then shows only this command's own topics.
+        """
+        start = time.monotonic()
+        self.spin_for(minimum_s)
+        seen, unchanged = self.topic_types(include_hidden=True), 0
+        while unchanged < intervals and time.monotonic() - start < timeout_s:
+            self.spin_for(interval_s)
+            now = self.topic_types(include_hidden=True)
+            unchanged = unchanged + 1 if now == seen else 0
+            seen = now
+
     def topic_types(self, include_hidden: bool = False) -> dict[str, list[str]]:
         """Topic name -> type names, as the graph shows them now."""
         return {
@@ -202,16 +223,16 @@ class TopicCommandNode(Node):
 
 
 def _list(node: TopicCommandNode, args: argparse.Namespace) -> int:
-    node.spin_for(args.spin_time)
+    node.settle(args.spin_time, args.timeout)
     for name, types in sorted(node.topic_types(include_hidden=args.include_hidden_topics).items()):
         print(f"{name} [{', '.join(types)}]" if args.show_types else name)
     return 0
 
 
 def _info(node: TopicCommandNode, args: argparse.Namespace) -> int:
-    node.spin_for(args.spin_time)
-    # A loaded machine may need longer than the spin time to discover the topic.
-    deadline = time.monotonic() + max(args.timeout - args.spin_time, 0.0)
+    deadline = time.monotonic() + args.timeout
+    node.settle(args.spin_time, args.timeout)
+    # A loaded machine may need longer than the settling to discover the topic.
     while not (types := node.topic_types(include_hidden=True).get(args.topic)):
         if time.monotonic() > deadline:
             raise TopicCommandError(f"Unknown topic '{args.topic}'")
@@ -279,13 +300,17 @@ def _parser() -> argparse.ArgumentParser:
     listing = commands.add_parser("list", help="list the topics in the graph")
     listing.add_argument("-t", "--show-types", action="store_true", help="show each topic's type")
     listing.add_argument("--include-hidden-topics", action="store_true", help="also topics with _-prefixed parts")
-    listing.add_argument("--spin-time", type=float, default=DISCOVERY_TIME_S, help="discovery time, s")
+    listing.add_argument("--spin-time", type=float, default=DISCOVERY_TIME_S,
+                         help="least discovery time, s (then until the topics settle)")
+    listing.add_argument("--timeout", type=float, default=SETTLE_TIMEOUT_S,
+                         help="most discovery time, s (a graph that keeps changing)")
     listing.set_defaults(run=_list)
 
     info = commands.add_parser("info", help="type, publishers and subscriptions of a topic")
     info.add_argument("topic")
     info.add_argument("-v", "--verbose", action="store_true", help="list endpoints with node names and QoS")
-    info.add_argument("--spin-time", type=float, default=DISCOVERY_TIME_S, help="discovery time, s")
+    info.add_argument("--spin-time", type=float, default=DISCOVERY_TIME_S,
+                      help="least discovery time, s (then until the topics settle)")
     info.add_argument(
         "--timeout", type=float, default=INFO_TIMEOUT_S, help="wait this long in all for the topic to appear, s"
     )
