@@ -43,7 +43,10 @@ if(FEMTRACK_INSTALL_PYTHON_PACKAGES)
   file(WRITE "${_femtrack_node}"
     "#!/usr/bin/env python3\nimport sys\n\nfrom femtrack_ros.node import main\n\nsys.exit(main(sys.argv))\n")
   install(PROGRAMS "${_femtrack_cli}" "${_femtrack_node}" DESTINATION lib/${PROJECT_NAME})
-  install(FILES femtrack_ros/femtrack_node.yaml DESTINATION share/${PROJECT_NAME}/config)
+  # `ros2 launch femtrack femtrack.launch.py`; the params file, RViz2 config and Foxglove layout.
+  install(FILES femtrack_ros/femtrack_node.yaml config/femtrack.rviz config/femtrack.foxglove.json
+    DESTINATION share/${PROJECT_NAME}/config)
+  install(FILES launch/femtrack.launch.py DESTINATION share/${PROJECT_NAME}/launch)
 endif()
 
 if(BUILD_TESTING)

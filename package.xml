@@ -26,6 +26,11 @@
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>std_srvs</exec_depend>
   <exec_depend>lifecycle_msgs</exec_depend>
+  <!-- /tf; the venv builds msg_defs/tf2_msgs instead (no wheel) -->
+  <exec_depend>tf2_msgs</exec_depend>
+  <!-- launch/femtrack.launch.py (RViz2, optional, is not a dependency) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
