@@ -240,7 +240,8 @@ class FemtrackNode(LifecycleNode):
         """``image_qos: auto``: reliable unless an image publisher offers only best effort (which a reliable
         subscription would never receive); reliable again once all offer it."""
         for view, subscription in enumerate(self._image_subscriptions):
-            publishers = self.get_publishers_info_by_topic(subscription.topic_name)
+            topic = subscription.topic_name
+            publishers = self.get_publishers_info_by_topic(topic)
             reliable = all(p.qos_profile.reliability == ReliabilityPolicy.RELIABLE for p in publishers)
             if reliable == (subscription.qos_profile.reliability == ReliabilityPolicy.RELIABLE):
                 continue
@@ -248,9 +249,9 @@ class FemtrackNode(LifecycleNode):
             self.destroy_subscription(subscription)
             self._image_subscriptions[view] = self._subscribe_image(view, qos)
             self.get_logger().warning(
-                f"{subscription.topic_name}: subscribing reliable again (every publisher offers it)" if reliable else
-                f"{subscription.topic_name}: a publisher offers only best effort: subscribing best effort (large "
-                f"images can be lost on the way; publish them reliable to lose none)")
+                f"{topic}: subscribing reliable again (every publisher offers it)" if reliable else
+                f"{topic}: a publisher offers only best effort: subscribing best effort (large images can be "
+                "lost on the way; publish them reliable to lose none)")
 
     def _teardown(self) -> None:
         self._active = False

@@ -1,0 +1,64 @@
+"""``femtrack track`` as a command (issue 14.6): the exit status says whether any frame got a pose, and an
+interrupted run leaves nothing that blocks the next."""
+
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from _ros_env import REPO
+from _sequences import copy_bag, write_small_bag
+
+from femtrack_ros import topics
+from femtrack_ros.bag import BagReader
+
+
+@pytest.fixture(scope="module")
+def bags(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("track")
+    source = write_small_bag(folder / "input", n_frames=2)
+    without_landmarks = copy_bag(source, folder / "no_landmarks", skip={topics.resolve(topics.LANDMARKS)})
+    return source, without_landmarks
+
+
+def track(*args, **kwargs) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "femtrack_ros.cli", "track", *map(str, args)], capture_output=True,
+                          text=True, timeout=300, cwd=REPO, **kwargs)
+
+
+def test_no_frame_with_a_pose_is_a_failure_that_says_why(bags, tmp_path):
+    # Before: exit 0 although nothing was tracked.
+    _, without_landmarks = bags
+    result = track(without_landmarks, "-o", tmp_path / "out")
+    assert result.returncode == 1, result.stderr
+    assert "no frame got a pose: waiting for landmarks" in result.stderr and "Traceback" not in result.stderr
+    states = list(BagReader(tmp_path / "out").messages([topics.resolve(topics.STATE)]))
+    assert len(states) == 2  # the output is kept: its states show what happened
+
+
+def test_a_tracked_bag_exits_0(bags, tmp_path):
+    source, _ = bags
+    result = track(source, "-o", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    assert "initialising 1" in result.stdout and "ok 1" in result.stdout
+
+
+@pytest.mark.parametrize("stop", [signal.SIGTERM, signal.SIGINT])
+def test_an_interrupted_run_leaves_nothing_that_blocks_the_next(bags, tmp_path, stop):
+    # Before: SIGTERM left a 0-byte NAME_0.mcap.partial, and the rerun refused the existing directory.
+    source, _ = bags
+    output = tmp_path / "out"
+    process = subprocess.Popen([sys.executable, "-m", "femtrack_ros.cli", "track", str(source), "-o", str(output)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO)
+    deadline = time.monotonic() + 120
+    while not output.exists():  # the output is open: tracking (frame 0 takes seconds)
+        assert process.poll() is None and time.monotonic() < deadline, process.communicate()
+        time.sleep(0.02)
+    process.send_signal(stop)
+    _, stderr = process.communicate(timeout=60)
+    assert process.returncode == 130, stderr
+    assert "interrupted; no output written" in stderr and "Traceback" not in stderr
+    assert not output.exists()
+    assert track(source, "-o", output).returncode == 0  # the rerun is not blocked
