@@ -35,7 +35,7 @@
     max_pending_frames: 100
     # Publish overlay images (X-ray, contour green, silhouette red): for inspection; about 8 ms and 6 MB per 1024^2 frame; true or false
     publish_overlays: false
-    # frame_id of the poses and the mesh: the frame of the calibrations' geometry; a non-empty frame id; read-only
+    # frame_id of the poses and parent of model_frame on /tf: the frame of the calibrations' geometry; a non-empty frame id; read-only
     world_frame: "world"
     # tf frame of the tracked model (world_frame -> model_frame on /tf); a non-empty frame id; read-only
     model_frame: "femur"

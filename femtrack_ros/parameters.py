@@ -186,7 +186,8 @@ SPECS = (
          "(each refused frame still gets a LOST state)", low=1, high=100000, live=True),
     Spec("publish_overlays", False, "Publish overlay images (X-ray, contour green, silhouette red): for "
          "inspection; about 8 ms and 6 MB per 1024^2 frame", live=True),
-    Spec("world_frame", "world", "frame_id of the poses and the mesh: the frame of the calibrations' geometry",
+    Spec("world_frame", "world", "frame_id of the poses and parent of model_frame on /tf: the frame of the "
+         "calibrations' geometry",
          check=_frame_id, expects="a non-empty frame id"),
     Spec("model_frame", "femur", "tf frame of the tracked model (world_frame -> model_frame on /tf)",
          check=_frame_id, expects="a non-empty frame id"),

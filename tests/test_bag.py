@@ -516,7 +516,7 @@ def test_killed_writer_leaves_a_partial_file_readable_up_to_its_last_chunk(tmp_p
     metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
     assert metadata["message_count"] == len(recovered) and metadata["relative_file_paths"] == ["killed_0.mcap"]
     played = subprocess.run([sys.executable, "-m", "femtrack_ros.tools.bag_commands", "play", str(bag),
-                             "--wait-for-all-acked", "100"],
+                             "--wait-timeout", "0.5", "--wait-for-all-acked", "100"],
                             capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, cwd=REPO, env=ros_env())
     assert played.returncode == 0 and f"Published {len(recovered)} messages" in played.stdout, played.stderr
     # A complete bag is left as it is, its metadata written again.

@@ -51,15 +51,25 @@ class BagWriter:
             hint = (f" (an unfinished recording: `femtrack bag reindex {self.path}` completes it; remove it "
                     "to write anew)" if unfinished else "")
             raise BagError(f"{self.path}: exists already; a bag is written to a new directory{hint}")
-        try:
-            self.path.mkdir(parents=True, exist_ok=True)
-        except OSError as error:
-            raise BagError(f"{self.path}: cannot create bag directory: {error.strerror}") from None
         self.mcap_path = self.path / f"{self.path.name}_0.mcap"
         self.partial_path = self.mcap_path.with_name(self.mcap_path.name + PARTIAL_SUFFIX)
-        self._file = open(self.partial_path, "wb")
-        self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.NONE)
-        self._writer.start(profile=MCAP_PROFILE, library=LIBRARY)
+        created = not self.path.exists()
+        self._file = None
+        try:
+            try:
+                self.path.mkdir(parents=True, exist_ok=True)
+            except OSError as error:
+                raise BagError(f"{self.path}: cannot create bag directory: {error.strerror}") from None
+            self._file = open(self.partial_path, "wb")
+            self._writer = Writer(self._file, chunk_size=chunk_size, compression=CompressionType.NONE)
+            self._writer.start(profile=MCAP_PROFILE, library=LIBRARY)
+        except BaseException:  # e.g. Ctrl-C right now: leave nothing that blocks the next run
+            if self._file is not None:
+                self._file.close()
+            self.partial_path.unlink(missing_ok=True)
+            if created and self.path.is_dir():
+                self.path.rmdir()
+            raise
         self._written_bytes = self._file.tell()
         self._schema_ids: dict[str, int] = {}
         self._topics: dict[str, _WrittenTopic] = {}

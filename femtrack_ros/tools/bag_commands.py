@@ -55,8 +55,8 @@ from femtrack_ros.bag import (
 
 DISCOVERY_PERIOD_S = 0.1  # rosbag2's default topic polling interval
 DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock default
-# Without --wait-for-subscribers: play once the matched subscriptions have not changed for this long
-# (discovery of a subscriber's topics can take seconds on a loaded machine).
+# Without --wait-for-subscribers: play once a subscriber matched and the matched subscriptions have not
+# changed for this long (discovery of a subscriber's topics can take seconds on a loaded machine).
 DEFAULT_DISCOVERY_DELAY_S = 2.0
 STOP_CHECK_PERIOD_S = 0.1  # how soon the recorder notices SIGINT / SIGTERM
 # At the end of play, before the publishers go: wait this long at most for reliable subscribers
@@ -176,18 +176,22 @@ class PlayerNode(Node):
     def wait_for_subscribers(self, count: int | None, timeout_s: float) -> None:
         """Wait until every publisher has ``count`` subscribers.
 
-        ``count`` None: until the subscriptions matched to the publishers have
-        not changed for :data:`DEFAULT_DISCOVERY_DELAY_S`, at most ``timeout_s``
-        (so that a subscriber whose topics are discovered one by one gets all
-        of them, landmarks included, before the first message).
+        ``count`` None: until some subscriber matched and the subscriptions
+        matched to the publishers have not changed for
+        :data:`DEFAULT_DISCOVERY_DELAY_S`, at most ``timeout_s`` (so that a
+        subscriber whose topics are discovered one by one gets all of them,
+        landmarks included, before the first message; with no subscriber at
+        all the bag plays after ``timeout_s``).
         """
         deadline = time.monotonic() + timeout_s
         if count is None:
             counts, since = None, time.monotonic()
-            while time.monotonic() - since < DEFAULT_DISCOVERY_DELAY_S and time.monotonic() < deadline:
+            while time.monotonic() < deadline:
                 now = [p.get_subscription_count() for p in self._topic_publishers.values()]
                 if now != counts:
                     counts, since = now, time.monotonic()
+                elif any(now) and time.monotonic() - since >= DEFAULT_DISCOVERY_DELAY_S:
+                    return
                 self._sleep(0.05)
             return
         while True:
@@ -393,8 +397,8 @@ def _parser() -> argparse.ArgumentParser:
         "--wait-for-subscribers",
         type=int,
         metavar="N",
-        help="wait for N subscribers on every topic before playing (default: until the matched subscribers "
-        f"have not changed for {DEFAULT_DISCOVERY_DELAY_S:g} s)",
+        help="wait for N subscribers on every topic before playing (default: until a subscriber matched and "
+        f"the matched subscribers have not changed for {DEFAULT_DISCOVERY_DELAY_S:g} s, at most --wait-timeout)",
     )
     play.add_argument("--wait-timeout", type=float, default=10.0, metavar="S", help="give up waiting after S seconds")
     play.add_argument(

@@ -102,9 +102,9 @@ def track_bag(input_path, output_path, config: NodeConfig, *, progress=None, wit
     outputs = {key: tuple(map(name, relative)) if isinstance(relative, tuple) else name(relative)
                for key, (relative, _, _) in OUTPUT_TOPICS.items()
                if key != "pose_anatomical" or processor.has_anatomy}
-    bag = BagWriter(output_path)
-    reason = ""
+    bag, reason = None, ""
     try:
+        bag = BagWriter(output_path)
         for key, topic_names in outputs.items():
             _, type_name, qos = OUTPUT_TOPICS[key]
             for topic in topic_names if isinstance(topic_names, tuple) else (topic_names,):
@@ -135,10 +135,11 @@ def track_bag(input_path, output_path, config: NodeConfig, *, progress=None, wit
                         reason = result.state.message
                     if progress is not None:
                         progress(processor.counters)
+        bag.close()
     except BaseException:
-        bag.discard()  # no half-written output left looking valid, or blocking the next run
+        if bag is not None:
+            bag.discard()  # no half-written output left looking valid, or blocking the next run
         raise
-    bag.close()
     counters = processor.counters
     return {"frames": counters.frames, "ok": counters.ok, "initialising": counters.initialising,
             "lost": counters.lost, "bad_input": counters.bad_input, "waiting": counters.waiting,
@@ -173,6 +174,8 @@ def main(argv=None) -> int:
     parser.add_argument("--with-inputs", action="store_true",
                         help="copy the images, calibrations and landmarks into OUTPUT too (one file to review)")
     arguments = parser.parse_args(argv)
+    # Also when a shell started it in the background with SIGINT ignored (as bag record does).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     for signal_number in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(signal_number, _raise_interrupted)
     try:
