@@ -48,10 +48,10 @@ def test_import_writes_the_input_topics(tmp_path, capsys):
     assert main(_args(folders, calibrations, landmarks, output, "--frame-period", "0.04")) == 0
     reader = BagReader(output)
     available = reader.topics()
-    for topic in (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS):
-        assert topic in available
-    assert topics.GROUND_TRUTH_POSE not in available
-    stamps = [m.log_time_ns for m in reader.messages([topics.IMAGE_A])]
+    for name in (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A, topics.CALIBRATION_B, topics.LANDMARKS):
+        assert topics.resolve(name) in available
+    assert topics.resolve(topics.GROUND_TRUTH_POSE) not in available
+    stamps = [m.log_time_ns for m in reader.messages([topics.resolve(topics.IMAGE_A)])]
     assert len(stamps) == 3
     np.testing.assert_array_equal(np.diff(stamps), 40_000_000)
     assert "3 frame pairs" in capsys.readouterr().out
@@ -62,7 +62,7 @@ def test_import_16_bit_tiff_and_yaml_calibration(tmp_path):
     calibrations = [write_yaml(tmp_path / f"cal_{n}.yaml", v) for n, v in zip("ab", _views())]
     output = tmp_path / "bag"
     assert main(_args(folders, calibrations, landmarks, output, "--format", "yaml")) == 0
-    assert len(list(BagReader(output).messages([topics.IMAGE_B]))) == 2
+    assert len(list(BagReader(output).messages([topics.resolve(topics.IMAGE_B)]))) == 2
 
 
 def _write_dicom(path, frames, photometric="MONOCHROME2", bits=16):
@@ -99,7 +99,7 @@ def test_import_dicom(tmp_path):
             png.unlink()
     output = tmp_path / "bag"
     assert main(_args(folders, calibrations, landmarks, output)) == 0
-    assert len(list(BagReader(output).messages([topics.IMAGE_A]))) == 1
+    assert len(list(BagReader(output).messages([topics.resolve(topics.IMAGE_A)]))) == 1
 
 
 def test_monochrome1_dicom_is_inverted_to_the_monochrome2_convention(tmp_path):
@@ -124,7 +124,7 @@ def test_a_multi_frame_dicom_is_a_sequence(tmp_path):
     _, calibrations, landmarks = _inputs(tmp_path, n_frames=1)
     output = tmp_path / "bag"
     assert main(_args([tmp_path / "cine_a.dcm", tmp_path / "cine_b.dcm"], calibrations, landmarks, output)) == 0
-    images = _images(output, topics.IMAGE_B)
+    images = _images(output, topics.resolve(topics.IMAGE_B))
     assert len(images) == 4
     for stored, written in zip(cines[1], images):
         np.testing.assert_array_equal(stored, written)
@@ -155,7 +155,7 @@ def test_import_without_clicks_writes_no_landmarks(tmp_path):
     arguments = [str(folders[0]), str(folders[1]), "--calibration-a", str(calibrations[0]),
                  "--calibration-b", str(calibrations[1]), "-o", str(output)]
     assert main(arguments) == 0
-    assert topics.LANDMARKS not in BagReader(output).topics()
+    assert topics.resolve(topics.LANDMARKS) not in BagReader(output).topics()
 
 
 @pytest.mark.parametrize("break_it, message", [
