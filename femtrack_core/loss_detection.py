@@ -91,7 +91,7 @@ class PoseCheck:
 
 
 def check_pose(world_vertices, topology, views, observations, matches, median_distance: float, config,
-               evidence=None) -> PoseCheck:
+               evidence=None, *, first_frame: bool = False) -> PoseCheck:
     """Test whether a frame's pose can be trusted (module docstring).
 
     Parameters
@@ -112,6 +112,9 @@ def check_pose(world_vertices, topology, views, observations, matches, median_di
         The images; without them (contours given directly) tests 3 and 4
         only use what the contours show: support counts any edge and the
         region test is skipped.
+    first_frame : bool
+        Frame 0 (no history): support must reach ``config.frame0_retry_support``
+        instead of ``config.min_support``.
 
     Returns
     -------
@@ -144,12 +147,14 @@ def check_pose(world_vertices, topology, views, observations, matches, median_di
             return PoseCheck(f"view {name}: only {100 * value:.0f} % of the model's outline has the inside "
                              f"{'brighter' if e.polarity == 'bright' else 'darker'} than the outside "
                              f"(min_region_agreement {config.min_region_agreement:g}){hint}", support, agreement)
+    minimum, rule = ((config.frame0_retry_support, "frame0_retry_support") if first_frame
+                     else (config.min_support, "min_support"))
     for name, value, e in zip("ab", support, evidence):
-        if not value >= config.min_support:
+        if not value >= minimum:
             kind = "an image edge of the model's polarity" if e is not None and e.directions is not None \
                 else "an image edge"
             return PoseCheck(f"view {name}: only {100 * value:.0f} % of the model's outline has {kind} within "
-                             f"{config.support_px:g} px (min_support {config.min_support:g})", support, agreement)
+                             f"{config.support_px:g} px ({rule} {minimum:g})", support, agreement)
     if median_distance > config.lost_residual_mm:
         return PoseCheck(f"median silhouette-to-contour distance {median_distance:.2f} mm > lost_residual_mm "
                          f"{config.lost_residual_mm:g} mm after the global search", support, agreement)

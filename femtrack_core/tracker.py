@@ -515,28 +515,28 @@ class FemurTracker:
         observations = [ContourObservation(view, contour) for view, contour in zip(views, contours)]
         started = time.perf_counter()
         counter = _Counter()
-        first_frame = self._frame_index == 0
-        config = self._config
         start = self._pose.apply(self._vertices)
         self._edge_masks = [self._outline_edges(start, view) for view in views]
-        pose, refinement = self._optimise_pose(observations, self._pose, counter, global_search=first_frame)
-        if first_frame and not self._shape_fixed:
-            self._weights = fit_shape(self._model, self._topology, observations, pose, self._weights,
-                                      silhouette=config.silhouette_points, iterations=config.shape_iterations,
-                                      noise_mm=config.shape_noise_mm, robust_scale_mm=self._robust_scale)
-            self._vertices = self._model.instance(self._weights)
-            self._shape_fixed = True
-            pose, refinement = self._optimise_pose(observations, pose, counter, global_search=config.mode == "paper")
-        # The local optimiser's last round already matched (at convergence its
-        # step is below tolerance); the GA's result is matched once more.
-        matches = (refinement.matches if refinement is not None
-                   else match_views(pose.apply(self._vertices), self._topology, observations,
-                                    config.silhouette_points))
+        shape = (self._weights, self._vertices, self._shape_fixed)
+        fitted = self._assess(views, observations, *self._fit(observations, counter), evidence)
+        config = self._config
+        if self._frame_index == 0 and config.mode == "default" and (
+                fitted[3].lost or min(fitted[3].support) < config.frame0_retry_support):
+            # Frame 0 fitted poorly: clicks or an initial pose farther off than the GA's spread. A wider
+            # search from the same start, with the shape fitted again; the better-supported fit wins.
+            first, first_shape = fitted, (self._weights, self._vertices, self._shape_fixed)
+            self._weights, self._vertices, self._shape_fixed = shape
+            wider = self._assess(views, observations, *self._fit(observations, counter,
+                                                               range_factor=config.recovery_range_factor), evidence)
+            if _support_rank(first[3]) >= _support_rank(wider[3]):
+                fitted = first
+                self._weights, self._vertices, self._shape_fixed = first_shape
+            else:
+                fitted = wider
+        pose, refinement, matches, check = fitted
         cost = float(sum(m.distances.sum() for m in matches)) if matches else np.inf
         pixels = sum(len(o.contour) for o in observations)
         median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
-        world = pose.apply(self._vertices)
-        check = check_pose(world, self._topology, views, observations, matches, median_distance, config, evidence)
         return FrameResult(self._frame_index, pose, self._weights.copy(), cost, cost / pixels, median_distance,
                            check.reason, counter.generations, counter.evaluations,
                            tuple(o.contour for o in observations), tuple(matches or ()),
@@ -544,6 +544,33 @@ class FemurTracker:
                            elapsed := time.perf_counter() - started,
                            {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
                            check.support, check.region_agreement)
+
+    def _fit(self, observations, counter, *, range_factor: float = 1.0):
+        """The frame's pose from the current one (GA first at frame 0, then the shape fit); ``(pose, refinement)``."""
+        config = self._config
+        first_frame = self._frame_index == 0
+        pose, refinement = self._optimise_pose(observations, self._pose, counter, global_search=first_frame,
+                                               range_factor=range_factor)
+        if first_frame and not self._shape_fixed:
+            self._weights = fit_shape(self._model, self._topology, observations, pose, self._weights,
+                                      silhouette=config.silhouette_points, iterations=config.shape_iterations,
+                                      noise_mm=config.shape_noise_mm, robust_scale_mm=self._robust_scale)
+            self._vertices = self._model.instance(self._weights)
+            self._shape_fixed = True
+            pose, refinement = self._optimise_pose(observations, pose, counter, global_search=config.mode == "paper")
+        return pose, refinement
+
+    def _assess(self, views, observations, pose, refinement, evidence):
+        """``(pose, refinement, matches, PoseCheck)`` of a fitted pose."""
+        # The local optimiser's last round already matched (at convergence its
+        # step is below tolerance); the GA's result is matched once more.
+        matches = (refinement.matches if refinement is not None
+                   else match_views(pose.apply(self._vertices), self._topology, observations,
+                                    self._config.silhouette_points))
+        median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
+        check = check_pose(pose.apply(self._vertices), self._topology, views, observations, matches, median_distance,
+                           self._config, evidence, first_frame=self._frame_index == 0)
+        return pose, refinement, matches, check
 
     def _commit(self, result: FrameResult) -> None:
         # Default mode keeps the last good pose when a frame is lost, so that
@@ -557,13 +584,13 @@ class FemurTracker:
     def _robust_scale(self) -> float | None:
         return self._config.robust_scale_mm if self._config.mode == "default" else None
 
-    def _optimise_pose(self, observations, start, counter, *, global_search: bool):
+    def _optimise_pose(self, observations, start, counter, *, global_search: bool, range_factor: float = 1.0):
         """Pose of one frame and, in default mode, its local refinement (None after a bare GA)."""
         config = self._config
         if config.mode == "paper":
             return self._ga_pose(observations, start, counter, fit_scale=True), None
         fit_scale = not self._shape_known and self._frame_index == 0
-        half_range = np.asarray(config.ga_half_range)
+        half_range = np.asarray(config.ga_half_range) * range_factor
         if not global_search:
             refinement = self._refine(observations, start, counter, fit_scale)
             if refinement.median_distance <= config.lost_residual_mm:
@@ -648,6 +675,11 @@ def _side_note(side, fits, rule: str) -> str:
         return f"{side} (side parameter; landmark RMS {rms[side]:.1f} mm)"
     others = "; ".join(f"{s} model {value:.1f} mm" for s, value in rms.items() if s != side)
     return f"{side} (side auto: landmark RMS {rms[side]:.1f} mm; {others})"
+
+
+def _support_rank(check) -> tuple:
+    """Which of two fits of a frame is better: a trusted one, then the one with the better-supported view."""
+    return (not check.lost, float(np.nan_to_num(min(check.support), nan=0.0)))
 
 
 def _footprints(points, views) -> np.ndarray:

@@ -66,6 +66,14 @@ class TrackerConfig:
         alone do not show it. Parts of a true outline have no edge (folds
         inside the projection, weak or occluded outline), hence a fraction
         well below 1.
+    frame0_retry_support : float
+        Default mode: a frame 0 that is lost, or whose worse view has less
+        support than this, is searched again with the GA's spread times
+        ``recovery_range_factor`` (clicks or an initial pose farther off
+        than the spread); the better-supported fit is kept. It is also the
+        ``min_support`` of frame 0 in both modes: the first pose has no
+        history to be checked against, and a correct one is supported along
+        70-98 % of its outline on the validation DRRs.
     min_region_agreement : float
         A pose is lost if less than this fraction of its outline in a view
         has the inside brighter than the outside in the bone-bright reading
@@ -140,6 +148,7 @@ class TrackerConfig:
     min_support: float = 0.4
     support_px: float = 4.0
     min_region_agreement: float = 0.6
+    frame0_retry_support: float = 0.6
     image_polarity: str = "auto"
     field_of_view: str = "auto"
     side: str = "auto"
@@ -177,6 +186,8 @@ class TrackerConfig:
             raise ValueError(f"min_support: expected a number in [0, 1], got {self.min_support!r}")
         if not 0.0 <= self.min_inside_fraction <= 1.0:
             raise ValueError(f"min_inside_fraction: expected a number in [0, 1], got {self.min_inside_fraction!r}")
+        if not 0.0 <= self.frame0_retry_support <= 1.0:
+            raise ValueError(f"frame0_retry_support: expected a number in [0, 1], got {self.frame0_retry_support!r}")
         if not 0.0 <= self.min_region_agreement <= 1.0:
             raise ValueError(f"min_region_agreement: expected a number in [0, 1], got {self.min_region_agreement!r}")
         for name, allowed in (("image_polarity", POLARITIES), ("field_of_view", FIELD_OF_VIEW_RULES),
