@@ -23,7 +23,9 @@ Two modes share every step but the optimiser:
   matching round per view), warm-started from the previous pose, with
   correspondences re-matched ICP-style. The paper's GA runs only at t = 0
   (the landmark pose can be several mm and degrees off) and, wider, when a
-  frame is lost (:attr:`FrameResult.lost_reason`). A bone does not change
+  frame is lost (:attr:`FrameResult.lost_reason`). The converged pose is
+  refined once more on the edges within ``fine_band_px`` of its own outline,
+  where the edges of neighbouring structures no longer pull. A bone does not change
   size: the scale is fitted with the shape at t = 0 and then fixed (a known
   shape keeps scale 1), so frames are tracked with the 6 rigid degrees of
   freedom. Each pose comes with a covariance (:class:`Refinement`).
@@ -386,10 +388,13 @@ class FemurTracker:
             result = confirmed if not confirmed.lost else dataclasses.replace(
                 result, **{name: getattr(confirmed, name) for name in ("generations", "evaluations", "elapsed",
                                                                       "timings")})
+        if self._config.mode == "default" and np.isfinite(result.median_distance):
+            result = self._refine_in_fine_band(views, images, prepared, result)
         self._commit(result)
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
-        return dataclasses.replace(result, timings={**result.timings, "contours": extracted}, image_notes=notes)
+        timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
+        return dataclasses.replace(result, timings=timings, image_notes=notes)
 
     def track(self, views, contours) -> FrameResult:
         """Track one frame from its two views' contour pixels (no images: the loss tests use the contours only).
@@ -462,19 +467,19 @@ class FemurTracker:
             outer = near[self._topology.edges].any(axis=1)
         return outer
 
-    def _edges(self, views, images, prepared, *, band_px: float | None = None) -> tuple:
+    def _edges(self, views, images, prepared, *, band_px: float | None = None, pose=None) -> tuple:
         """Each view's edge pixels ``(u, v)`` (Z order) and their unit gradients, in a band around the prediction.
 
         Canny edges (:func:`femtrack_core.contours.band_edges`) of the
         bone-bright reading of each image inside its field of view, within
-        ``band_px`` of the outline of the current pose; in default mode only
+        ``band_px`` of the outline of the current pose (or ``pose``); in default mode only
         those whose gradient agrees with the outline's (bright inside). The
         two views run in two threads (the edge kernel releases the GIL).
         """
         config = self._config
         band_px = config.band_px if band_px is None else band_px
         test_polarity = config.mode == "default" and config.edge_polarity_min_cosine is not None
-        world = self._pose.apply(self._vertices)
+        world = (self._pose if pose is None else pose).apply(self._vertices)
 
         def edges(index):
             pixels, normals = contour_outline(world, self._topology, views[index],
@@ -544,6 +549,44 @@ class FemurTracker:
                            elapsed := time.perf_counter() - started,
                            {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
                            check.support, check.region_agreement)
+
+    def _refine_in_fine_band(self, views, images, prepared, result: FrameResult) -> FrameResult:
+        """The default mode's last step: the pose refined on the edges within ``fine_band_px`` of itself.
+
+        The search band (``band_px``) must hold the bone wherever it moved
+        since the last frame, so it also holds edges of neighbouring
+        structures (another bone, an implant's tray, beads) that a robust
+        loss still feels; around the converged pose a narrow band keeps only
+        the outline's own edges. The loss tests are made on them.
+        """
+        config = self._config
+        started = time.perf_counter()
+        edges = self._edges(views, images, prepared, band_px=config.fine_band_px, pose=result.pose)
+        if any(len(contour) < config.min_contour_pixels for contour, _ in edges):
+            return result
+        observations = [ContourObservation(view, contour) for view, (contour, _) in zip(views, edges)]
+        counter = _Counter()
+        extracted = time.perf_counter() - started
+        refinement = self._refine(observations, result.pose, counter, fit_scale=False)
+        evidence = tuple(ViewEvidence(image, p.field_of_view.mask, p.window.polarity, directions)
+                         for image, p, (_, directions) in zip(images, prepared, edges))
+        pose, refinement, matches, check = self._assess(views, observations, refinement.pose, refinement, evidence)
+        if matches is None:
+            return result
+        cost = float(sum(m.distances.sum() for m in matches))
+        median_distance = float(np.median(np.concatenate([m.distances for m in matches])))
+        elapsed = time.perf_counter() - started
+        timings = dict(result.timings)
+        timings["contours"] = timings.get("contours", 0.0) + extracted
+        timings["matching"] += counter.matching_s
+        timings["optimiser"] += elapsed - extracted - counter.matching_s
+        return dataclasses.replace(
+            result, pose=pose, cost=cost, mean_distance=cost / sum(len(o.contour) for o in observations),
+            median_distance=median_distance, lost_reason=check.reason,
+            generations=result.generations + counter.generations, evaluations=result.evaluations + counter.evaluations,
+            contours=tuple(o.contour for o in observations), correspondences=tuple(matches),
+            covariance=refinement.covariance, elapsed=result.elapsed + elapsed, timings=timings,
+            support=check.support, region_agreement=check.region_agreement)
 
     def _fit(self, observations, counter, *, range_factor: float = 1.0):
         """The frame's pose from the current one (GA first at frame 0, then the shape fit); ``(pose, refinement)``."""

@@ -118,6 +118,11 @@ class TrackerConfig:
     band_px : float, px
         :meth:`FemurTracker.track_images`: edges are kept within this distance
         of the silhouette predicted by the previous pose (both modes).
+    fine_band_px : float, px
+        Default mode, :meth:`FemurTracker.track_images`: the pose found in
+        ``band_px`` is refined once more on the edges within this distance of
+        its own outline (edges of neighbouring structures in the wide band
+        bias a robust fit), and the loss tests are made there.
     recovery_band_px : float, px
         Default mode, :meth:`FemurTracker.track_images`: the band of the
         second attempt at a lost frame.
@@ -161,6 +166,7 @@ class TrackerConfig:
     edge_high_threshold: float | None = 0.05
     band_px: float = 25.0
     recovery_band_px: float = 100.0
+    fine_band_px: float = 8.0
     edge_polarity_min_cosine: float | None = 0.5
     seed: int = 0
 
@@ -199,6 +205,7 @@ class TrackerConfig:
         positive("edge_sigma_px", self.edge_sigma_px)
         positive("band_px", self.band_px)
         positive("recovery_band_px", self.recovery_band_px)
+        positive("fine_band_px", self.fine_band_px)
         if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:
             raise ValueError(f"edge_polarity_min_cosine: expected None or a number in (-1, 1), "
                              f"got {self.edge_polarity_min_cosine!r}")

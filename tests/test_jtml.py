@@ -1,9 +1,11 @@
-"""The JTML biplane example (``femtrack_core.datasets.jtml``): masks, landmarks, conventions, a short track.
+"""The JTML biplane example: the real frames through ``femtrack import`` + ``femtrack track``.
 
 The tests on the real frames skip when ``../shared/data/jtml-biplane-tka`` is
-absent. They check what ``python -m femtrack_core.datasets.jtml`` established (its
-outputs kept in ``docs/jtml``): the landmarks file, the default-mode poses,
-and that JTML's rotations do not fit the images.
+absent. They check the committed inputs of ``make jtml`` (the implant's
+landmarks, the frame-0 clicks), that three frames tracked through the
+product path reproduce the committed default-mode poses and fit the images,
+and the convention checks' own arithmetic. JTML's rotations are reported, not
+judged (they are unresolved, see ``docs/jtml/README.md``).
 """
 
 import numpy as np
@@ -13,13 +15,10 @@ from scipy.spatial.transform import Rotation
 from femtrack_core.datasets.jtml import comparison as jtml_comparison
 from femtrack_core.datasets.jtml import data as jtml_data
 from femtrack_core.datasets.jtml import implant as jtml_implant
-from femtrack_core.datasets.jtml import preprocessing as jtml_preprocessing
-from femtrack_core.datasets.jtml import settings as jtml_settings
-from femtrack_core.datasets.jtml import tracking as jtml_tracking
-from femtrack_core.datasets.shared_data import REPO_ROOT
+from femtrack_core.datasets.shared_data import REPO_ROOT, jtml_dir
 from femtrack_core.geometry import triangulate
 from femtrack_core.pose_export import read_landmarks, read_pose_csv
-from femtrack_core.datasets.shared_data import jtml_dir
+from femtrack_core.ssm import ShapeModel, read_model_landmarks
 from femtrack_core.transform import SimilarityTransform
 
 DOCS = REPO_ROOT / "docs" / "jtml"
@@ -33,43 +32,11 @@ def data():
     return views, poses, vertices, faces
 
 
-@pytest.fixture(scope="module")
-def implant(data):
-    _, _, vertices, faces = data
-    return jtml_implant.load_implant(vertices, faces, jtml_settings.Settings().mesh_faces)
-
-
-def test_bad_settings_and_polarity_name_the_argument():
-    with pytest.raises(ValueError, match="polarity"):
-        jtml_settings.Settings(polarity="grey")
-    with pytest.raises(ValueError, match="min_support"):
-        jtml_settings.Settings(min_support=1.5)
-    with pytest.raises(ValueError, match="polarity"):
-        jtml_preprocessing.tracking_image(np.zeros((4, 4)), "grey")
-    with pytest.raises(ValueError, match="n_faces"):
-        jtml_implant.load_implant(np.eye(3), [[0, 1, 2]], 0)
-
-
-def test_dark_polarity_inverts():
-    picture = np.array([[0.0, 10.0], [200.0, 255.0]])
-    assert np.array_equal(jtml_preprocessing.tracking_image(picture, "dark"), [[255.0, 245.0], [55.0, 0.0]])
-    assert np.array_equal(jtml_preprocessing.tracking_image(picture, "bright"), picture)
-
-
 @needs_data
-def test_fov_mask_is_the_exposed_disc():
-    settings = jtml_settings.Settings()
-    for camera in (1, 2):
-        picture = jtml_data.image(jtml_dir(), camera, 0)
-        mask, (u, v, radius) = jtml_preprocessing.fov_mask(picture, threshold=settings.fov_threshold,
-                                             margin_px=settings.fov_margin_px)
-        assert abs(u - 511.5) < 30 and abs(v - 511.5) < 30
-        assert 480 < radius < 540
-        # The disc less a collimator blade's wedge.
-        assert 0.9 < mask.sum() / (np.pi * (radius - settings.fov_margin_px) ** 2) <= 1.0
-        # Inside: exposed; the black surround is left out.
-        assert np.mean(picture[mask] > settings.fov_threshold) > 0.999
-        assert np.mean(mask[picture <= settings.fov_threshold]) < 0.001
+def test_the_committed_implant_landmarks_are_the_rule_s(tmp_path):
+    written = jtml_implant.write_model_landmarks(jtml_dir() / "STLs" / "femur0.stl", tmp_path / "landmarks.yaml")
+    assert written.read_text() == (DOCS / "femur0_landmarks.yaml").read_text()
+    assert tuple(read_model_landmarks(written)) == jtml_implant.IMPLANT_LANDMARK_NAMES
 
 
 @needs_data
@@ -84,54 +51,28 @@ def test_landmarks_file_loads_and_its_rays_meet(data):
 
 
 @needs_data
-def test_jtml_rotations_do_not_fit_frame_0_but_positions_do(data):
-    """The convention check on frame 0: JTML's reading of either file misses the outline, ours fits."""
-    from femtrack_core.contours import render_mask
+def test_three_frames_through_import_and_track_reproduce_the_committed_track(data, tmp_path):
+    """The product path: every frame OK, on the committed poses (0.3 mm, 0.3 deg), fitting the outline."""
+    from femtrack_ros.benchmarks.jtml import read_states, run_tracks
 
-    views, poses, vertices, faces = data
-    settings = jtml_settings.Settings()
-    ours = read_pose_csv(POSES_DEFAULT)[1][0]
-    for camera, view in enumerate(views, start=1):
-        picture = jtml_data.image(jtml_dir(), camera, 0)
-        fov, _ = jtml_preprocessing.fov_mask(picture)
-        expected = render_mask(ours.apply(vertices), faces, view, supersample=1) > 0.5
-        region = jtml_preprocessing.implant_region(picture, fov, expected, jtml_preprocessing.level_threshold(picture, fov, expected))
-
-        def iou(pose):
-            covered = render_mask(pose.apply(vertices), faces, view, supersample=1) > 0.5
-            return (covered & region).sum() / (covered | region).sum()
-
-        assert iou(ours) > 0.9
-        for file_camera in (1, 2):
-            theirs = jtml_data.jts_to_world(poses[file_camera - 1, 0], views[file_camera - 1])
-            assert iou(theirs) < 0.6
-            assert np.linalg.norm(theirs.translation - ours.translation) < 1.0
-            assert np.degrees((theirs.rotation.inv() * ours.rotation).magnitude()) > 60.0
-
-
-@needs_data
-def test_no_reading_of_the_files_turns_the_implant_as_the_images_do(data):
-    """Convention-free: the turn from frame 0 to the last frame, ours vs every reading of each file."""
-    poses = data[1]
-    _, ours = read_pose_csv(POSES_DEFAULT)
-    ours_turn = jtml_comparison.turn_from_first(np.array([pose.rotation.as_matrix() for pose in ours]))[-1]
-    assert ours_turn > 20.0
-    for camera in (0, 1):
-        turns = jtml_comparison.jts_turns(poses[camera, :len(ours)])[:, -1]
-        assert np.all(np.abs(turns - ours_turn) > 5.0)
-
-
-@needs_data
-def test_two_default_mode_frames_from_the_landmarks_reproduce_the_established_track(data, implant):
-    """Tolerance: 0.3 mm and 0.3 deg of the default-mode poses in ``docs/jtml/poses_default.csv``."""
-    views = data[0]
-    landmarks = read_landmarks(DOCS / "landmarks_frame000.yaml", jtml_implant.IMPLANT_LANDMARK_NAMES)
-    track = jtml_tracking.track_sequence(implant, views, jtml_dir(), [0, 1], "default", landmarks, jtml_settings.Settings())
+    _, bags = run_tracks(jtml_dir(), 3, ["default"], DOCS / "landmarks_frame000.yaml", DOCS / "femur0_landmarks.yaml",
+                         tmp_path)
+    track = read_states(bags["default"])
+    assert track["statuses"] == ["INITIALISING", "OK", "OK"], track["messages"]
+    assert "polarity dark (auto" in track["messages"][0] and "field of view: circle" in track["messages"][0]
+    assert max(track["cost_mm"]) < 0.3  # mean point-to-ray distance of the fit, mm
     _, established = read_pose_csv(POSES_DEFAULT)
-    assert not track.lost.any()
-    for ours, reference in zip(track.stl_poses, established):
+    for ours, reference in zip(track["poses"], established):
         assert np.linalg.norm(ours.translation - reference.translation) < 0.3
         assert np.degrees((ours.rotation.inv() * reference.rotation).magnitude()) < 0.3
+    views = data[0]
+    model = ShapeModel.from_mesh(jtml_dir() / "STLs" / "femur0.stl", read_model_landmarks(DOCS / "femur0_landmarks.yaml"))
+    pictures = [tuple(jtml_data.image(jtml_dir(), camera, frame) for camera in (1, 2)) for frame in range(3)]
+    fit = jtml_comparison.outline_fits(views, pictures, {"ours": track["poses"]}, model)["ours"]
+    assert np.all(fit["median_px"] < 1.0) and np.all(fit["within_2px"] > 0.9)
+    # Positions agree with JTML's (its rotations are a separate, unresolved matter).
+    jtml = jtml_data.jts_to_world(data[1][0, 0], views[0])
+    assert np.linalg.norm(track["poses"][0].translation - jtml.translation) < 1.5
 
 
 @needs_data

@@ -82,6 +82,54 @@ def pose_error(estimate: SimilarityTransform, truth: SimilarityTransform, *,
     return np.concatenate([rotation.as_euler("xyz", degrees=True), translation])
 
 
+def outline_edge_distances(image, view, world_vertices, topology, *, polarity: str, field_of_view=None,
+                           band_px: float = 15.0, sigma: float = 2.0, low_threshold: float = 0.02,
+                           high_threshold: float = 0.05, min_cosine: float = 0.5) -> np.ndarray:
+    """How far a posed model's outline is from the image's edges: a fit measure that needs no segmentation.
+
+    For each point of the model's projected *outer* outline
+    (:func:`~femtrack_core.silhouette.outer_contour_edges`), the distance to
+    the nearest Canny edge pixel within ``band_px`` whose gradient agrees with
+    the outline's polarity (:func:`~femtrack_core.contours.band_edges` on the
+    image read through its robust window). It scores any pose (ours, another
+    tracker's) against the same image, with no threshold on grey levels.
+
+    Parameters
+    ----------
+    image : (H, W) array
+    view : XRayView
+    world_vertices : (V, 3) float, mm
+    topology : MeshTopology
+    polarity : {"bright", "dark"}
+        How the image shows the object.
+    field_of_view : (H, W) bool, optional
+    band_px, sigma, low_threshold, high_threshold, min_cosine
+        The edge detector's settings (the tracker's defaults).
+
+    Returns
+    -------
+    distances : (J,) float, px
+        ``inf`` where no such edge lies within the band.
+    """
+    from femtrack_core.contours import band_edges
+    from femtrack_core.imaging import IntensityWindow
+    from femtrack_core.kernels import nearest_neighbours
+    from femtrack_core.silhouette import contour_outline, outer_contour_edges
+
+    pixels, normals = contour_outline(world_vertices, topology, view,
+                                      outer_contour_edges(world_vertices, topology, view))
+    if len(pixels) == 0:
+        raise ValueError("world_vertices: the model has no outline in the view")
+    window = IntensityWindow.from_image(image, field_of_view, polarity=polarity)
+    edges, _ = band_edges(image, pixels, normals, band_px=band_px, sigma=sigma, low_threshold=low_threshold,
+                          high_threshold=high_threshold, min_cosine=min_cosine, mask=field_of_view,
+                          intensity_window=window.as_endpoints())
+    if len(edges) == 0:
+        return np.full(len(pixels), np.inf)
+    distances = np.linalg.norm(edges[nearest_neighbours(edges, pixels)] - pixels, axis=1)
+    return np.where(distances <= band_px, distances, np.inf)
+
+
 def precision(errors, sequence_ids) -> np.ndarray:
     """The paper's precision: SD of the errors after removing each sequence's mean.
 

@@ -1,4 +1,4 @@
-"""Our poses against JTML's: residuals in the images, positions, and the rotation conventions tried."""
+"""Our poses against JTML's: the fit to the images, positions, and the rotation conventions tried."""
 
 from __future__ import annotations
 
@@ -9,86 +9,52 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array
-from femtrack_core.datasets.jtml.data import JT_ANGLE_COLUMN, JT_TO_OPENCV, N_CAMERAS, image
-from femtrack_core.datasets.jtml.implant import Implant
-from femtrack_core.datasets.jtml.preprocessing import tracking_image
-from femtrack_core.datasets.jtml.settings import Settings
-from femtrack_core.datasets.jtml.tracking import fields_of_view, frame_masks, tracker_config
+from femtrack_core.datasets.jtml.data import JT_ANGLE_COLUMN, JT_TO_OPENCV
 
 
-@dataclass(frozen=True)
-class Residuals:
-    """Reprojection residuals of one pose sequence against the images.
+def outline_fits(views, pictures, pose_sets: dict, model, *, polarity: str = "dark") -> dict:
+    """How well each pose sequence's outline sits on the images' edges, with no segmentation.
 
-    Attributes
-    ----------
-    mean_mm, median_mm : (N,) float, mm
-        Per frame, mean and median over both views of the point-to-ray
-        distance ``D_k`` (paper Eq. 5) of each image contour pixel to its
-        nearest projected silhouette point (sampled every 0.5 mm along the
-        contour edges).
-    iou : (N,) float
-        Per frame, mean over the views of the IoU of the projected implant
-        with the implant region.
-    """
-
-    mean_mm: np.ndarray
-    median_mm: np.ndarray
-    iou: np.ndarray
-
-
-def evaluate(implant: Implant, views, root, frames, pose_sets: dict, reference: str, settings: Settings) -> dict:
-    """Residuals (:class:`Residuals`) of several pose sequences against the same image contours.
-
-    The image contour of a frame is the Canny edge set (the tracker's
-    settings) of the tracking image within ``outline_width_px`` of the outline
-    of the implant region (no band around a prediction, no polarity test); the
-    region is the one :func:`frame_masks` finds where ``pose_sets[reference]``
-    projects (it only selects the dark region and sets its threshold).
+    :func:`femtrack_core.validation.evaluation.outline_edge_distances` per
+    frame and view (the implant is dark on these radiographs; edges inside the
+    detected field of view).
 
     Parameters
     ----------
-    implant : Implant
     views : (XRayView, XRayView)
-    root : path
-    frames : sequence of int
+    pictures : sequence of (image a, image b)
+        The frames' radiographs.
     pose_sets : dict of str to list of SimilarityTransform
         Per name, the STL frame's pose per frame.
-    reference : str
-        Key of ``pose_sets`` that selects the region.
-    settings : Settings
+    model : ShapeModel
+        The implant (:meth:`~femtrack_core.ssm.ShapeModel.from_mesh`; its
+        ``source_frame`` maps it to the STL's coordinates).
+    polarity : {"dark", "bright"}
 
     Returns
     -------
-    dict of str to Residuals
+    dict of str to dict
+        Per name, ``"median_px"`` (N,): per frame, the median distance (px)
+        over both views' outline points; ``"within_2px"`` (N,): the fraction
+        of them within 2 px of an edge.
     """
-    from femtrack_core.contours import extract_edges, render_mask
-    from femtrack_core.cost import ContourObservation, match_view
+    from femtrack_core.imaging import detect_field_of_view
     from femtrack_core.silhouette import MeshTopology
+    from femtrack_core.validation.evaluation import outline_edge_distances
 
-    config = tracker_config("default", settings)
-    topology = MeshTopology.from_faces(implant.model.faces, len(implant.model.mean))
-    stl_vertices, faces = implant.stl_vertices, implant.model.faces
-    values = {name: ([], [], []) for name in pose_sets}
-    fovs = fields_of_view(root, settings)
-    for index, frame in enumerate(frames):
-        pictures = [image(root, camera, frame) for camera in range(1, N_CAMERAS + 1)]
-        masks, regions = frame_masks(pictures, views, fovs, pose_sets[reference][index].apply(stl_vertices), faces,
-                                     settings)
-        observations = [ContourObservation(view, extract_edges(
-            tracking_image(picture, settings.polarity), sigma=config.edge_sigma_px,
-            low_threshold=config.edge_low_threshold, high_threshold=config.edge_high_threshold, mask=mask))
-            for view, picture, mask in zip(views, pictures, masks)]
+    topology = MeshTopology.from_faces(model.faces, model.n_vertices)
+    stl_vertices = model.source_frame.apply(model.mean)
+    fields = [detect_field_of_view(picture).mask for picture in pictures[0]]
+    results = {name: {"median_px": [], "within_2px": []} for name in pose_sets}
+    for index, frame_pictures in enumerate(pictures):
         for name, poses in pose_sets.items():
             world = poses[index].apply(stl_vertices)
-            matches = [match_view(world, topology, observation, silhouette="contour_edges")
-                       for observation in observations]
-            distances = np.concatenate([m.distances for m in matches if m is not None] or [np.array([np.inf])])
-            covered = [render_mask(world, faces, view, supersample=1) > 0.5 for view in views]
-            iou = np.mean([(c & r).sum() / max((c | r).sum(), 1) for c, r in zip(covered, regions)])
-            for store, value in zip(values[name], (distances.mean(), np.median(distances), iou)):
-                store.append(value)
-    return {name: Residuals(*(np.array(v) for v in stores)) for name, stores in values.items()}
+            distances = np.concatenate([outline_edge_distances(picture, view, world, topology, polarity=polarity,
+                                                               field_of_view=field)
+                                        for picture, view, field in zip(frame_pictures, views, fields)])
+            results[name]["median_px"].append(float(np.median(distances)))
+            results[name]["within_2px"].append(float(np.mean(distances <= 2.0)))
+    return {name: {key: np.array(values) for key, values in entry.items()} for name, entry in results.items()}
 
 
 def position_differences(ours, reference, views) -> dict:

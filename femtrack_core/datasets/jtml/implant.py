@@ -1,52 +1,18 @@
-"""The femoral component ``STLs/femur0.stl`` as a zero-mode tracker model, with its landmarks."""
+"""The femoral component ``STLs/femur0.stl``: its landmarks, and the file that names them for the tracker."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import trimesh
-from scipy.spatial.transform import Rotation
 
-from femtrack_core._checks import as_array, positive_int
-from femtrack_core.transform import SimilarityTransform
-
+from femtrack_core._checks import as_array
 
 #: Landmarks of the implant (:func:`implant_landmark_vertices`), in the STL's axes: x medio-lateral,
 #: y antero-posterior, z proximal.
 IMPLANT_LANDMARK_NAMES = ("distal_condyle_x_neg", "distal_condyle_x_pos", "posterior_condyle_x_neg",
                           "posterior_condyle_x_pos", "anterior_flange_tip", "side_x_neg", "side_x_pos")
-
-
-@dataclass(frozen=True)
-class Implant:
-    """The femoral component as a tracker model.
-
-    Attributes
-    ----------
-    model : ShapeModel
-        Zero-mode model of the decimated STL; model frame = the STL's axes
-        with the origin at :attr:`centroid`; landmarks
-        :data:`IMPLANT_LANDMARK_NAMES`.
-    centroid : (3,) float, mm
-        STL-frame position of the model origin (the vertex centroid).
-    """
-
-    model: object
-    centroid: np.ndarray
-
-    @property
-    def stl_vertices(self) -> np.ndarray:
-        """Decimated vertices in the STL frame, (V, 3) mm."""
-        return self.model.mean + self.centroid
-
-    def stl_pose(self, pose: SimilarityTransform) -> SimilarityTransform:
-        """A tracker pose (model frame to world) as the STL frame's pose (what JTML reports)."""
-        return pose * SimilarityTransform(Rotation.identity(), -self.centroid, 1.0)
-
-    def model_pose(self, stl_pose: SimilarityTransform) -> SimilarityTransform:
-        """The inverse of :meth:`stl_pose`."""
-        return stl_pose * SimilarityTransform(Rotation.identity(), self.centroid, 1.0)
 
 
 def implant_landmark_vertices(vertices) -> np.ndarray:
@@ -76,28 +42,17 @@ def implant_landmark_vertices(vertices) -> np.ndarray:
     return np.array(ids, dtype=np.int64)
 
 
-def load_implant(vertices, faces, n_faces: int) -> Implant:
-    """The decimated implant model (:class:`Implant`).
-
-    Parameters
-    ----------
-    vertices : (V, 3) float, mm
-        The STL's vertices.
-    faces : (F, 3) int
-    n_faces : int
-        Triangles of the decimated mesh (trimesh's quadric decimation, by
-        ``fast-simplification``: 0.07 s for the 73k-triangle STL, so no cache).
-    """
-    from femtrack_core.ssm import ShapeModel
-
-    vertices = as_array("vertices", vertices, (None, 3))
-    faces = np.asarray(faces)
-    n_faces = positive_int("n_faces", n_faces)
-    reduced = trimesh.Trimesh(vertices, faces, process=False).simplify_quadric_decimation(face_count=n_faces)
-    reduced_vertices, reduced_faces = np.asarray(reduced.vertices), np.asarray(reduced.faces)
-    centroid = reduced_vertices.mean(axis=0)
-    model = ShapeModel(reduced_vertices - centroid, np.zeros((0, len(reduced_vertices), 3)), np.zeros(0),
-                       reduced_faces, IMPLANT_LANDMARK_NAMES, implant_landmark_vertices(reduced_vertices),
-                       ("femur0",), {"source": "jtml-biplane-tka STLs/femur0.stl (BSD-3)",
-                                     "decimation": f"trimesh quadric decimation to {n_faces} faces"})
-    return Implant(model, centroid)
+def write_model_landmarks(stl_path, output) -> Path:
+    """The ``model_landmarks`` YAML of the STL (``name: [x, y, z]`` mm in its coordinates, :func:`implant_landmark_vertices`)."""
+    mesh = trimesh.load(stl_path, force="mesh", process=True)
+    ids = implant_landmark_vertices(np.asarray(mesh.vertices))
+    lines = [f"# Landmarks of {Path(stl_path).name} (JTML, BSD-3), mm in the STL's own coordinates (x medio-lateral,",
+             "# y antero-posterior, z proximal): the vertices femtrack_core.datasets.jtml.implant.implant_landmark_vertices",
+             "# picks (distal condyles: lowest z either side of x = 0; posterior condyles: extreme y away from the",
+             "# flange; anterior flange tip: highest z; sides: extreme x). For model_path:=.../femur0.stl",
+             "# model_landmarks:=docs/jtml/femur0_landmarks.yaml."]
+    lines += [f"{name}: [{x:.3f}, {y:.3f}, {z:.3f}]" for name, (x, y, z) in
+              zip(IMPLANT_LANDMARK_NAMES, np.asarray(mesh.vertices)[ids])]
+    output = Path(output)
+    output.write_text("\n".join(lines) + "\n")
+    return output
