@@ -17,13 +17,22 @@ Nearest neighbours
 ------------------
 The points are bucketed into a uniform grid of about
 :data:`_CELLS_PER_POINT` cells per point (a counting sort, no comparisons).
-A query's search window is the square of half-width ``r`` around it, with
-``r`` its distance to a first candidate: the previous query's nearest point,
-which for queries in contour order is close, so the window holds only the
-outline next to the query. The cells of one grid row are contiguous, so a
-window is scanned row by row as plain runs of points. Every point within
-``r`` is examined, so the result is the exact nearest point; among points at
-exactly the same distance the lowest index wins.
+The queries are matched run by run: a run is a maximal stretch of
+consecutive queries in one :data:`_TILE_PX` square tile (queries in Z order,
+as the tracker gives its contour pixels, make every tile one run). For a
+run's bounding box ``B``, ``U = min_s maxdist(B, s)`` over the points ``s``
+bounds the distance from any query of the run to its nearest point, so only
+the points with ``mindist(B, s) <= U`` can be a query's nearest (triangle
+inequality): a handful, found in the grid cells within ``U`` of the box
+(``U`` shrinks while they are scanned, from a first candidate: the previous
+run's best point, or one from the nearest non-empty ring of cells when that
+is far). Each query then takes the nearest of those candidates. The margin on
+``U`` (relative 1e-9, far above the rounding of the squared distances) keeps
+every point that can be a query's computed nearest, ties included, so the
+result is the exact nearest point; among points at exactly the same distance
+the lowest index wins. A query costs a few distance evaluations instead of a
+grid search of its own (about 4x faster on the DRR benchmark's band edges:
+~1900 runs of ~3.6 pixels per biplane frame, ~2 candidates each).
 """
 
 from __future__ import annotations
@@ -41,6 +50,11 @@ _MIN_DEPTH = 1e-12
 #: on outlines of 150 to 2000 points matched by 1300 contour pixels).
 _CELLS_PER_POINT = 2.0
 
+#: Side of the square tiles that group queries into runs, px (4 to 16 are
+#: about equally fast on 1024^2 band edges; a power of two, so that the tile
+#: of a pixel is computed exactly by a multiplication).
+_TILE_PX = 8.0
+
 
 def nearest_neighbours(points, queries) -> np.ndarray:
     """Index of the nearest point for each query (exact, Euclidean, 2D).
@@ -50,8 +64,9 @@ def nearest_neighbours(points, queries) -> np.ndarray:
     points : (J, 2) float
         Candidate points ``(u, v)``, ``J >= 1``.
     queries : (K, 2) float
-        Query points ``(u, v)``. Any order gives the same answer; contour
-        order (neighbouring queries next to each other) is fastest.
+        Query points ``(u, v)``. Any order gives the same answer; Z order
+        (neighbouring queries next to each other, runs of them in one
+        :data:`_TILE_PX` tile) is fastest.
 
     Returns
     -------
@@ -223,7 +238,7 @@ def _ring_candidate(grid, qu, qv, best, best_d2):
     return best, best_d2
 
 
-# Inlined at the Numba level: a call per query would cost more than the search.
+# Inlined at the Numba level: a call per run would cost a good part of the search.
 @numba.njit(nogil=True, cache=True, inline="always")
 def _cell_range(low, high, origin, scale, n):
     """First and last of ``n`` grid cells overlapping ``[low, high]`` (clamped to the grid)."""
@@ -233,39 +248,80 @@ def _cell_range(low, high, origin, scale, n):
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _nearest_in_grid(grid, qu, qv, guess):
-    """Grid position of the point nearest to ``(qu, qv)``; ``guess``: the first candidate's."""
+def _padded(limit):
+    """Squared bound ``limit`` with the margin that keeps ties and rounding inside (see the module notes)."""
+    return limit * (1.0 + 1e-9) + 1e-18
+
+
+@numba.njit(nogil=True, cache=True)
+def _match(grid, queries, nearest):
+    """Original index of each query's nearest grid point, into ``nearest`` (K,), run by run (module notes)."""
     u, v, ids, start, u0, v0, scale, nx, ny = grid
-    best, best_d2 = guess, (u[guess] - qu) ** 2 + (v[guess] - qv) ** 2
-    if best_d2 * scale * scale > 4.0:
-        # The guess is more than two cells away (queries not in outline order,
-        # e.g. row-major edge pixels): a closer first candidate from the
-        # nearest non-empty ring of cells keeps the window small.
-        best, best_d2 = _ring_candidate(grid, qu, qv, best, best_d2)
-    # The margins (relative, and absolute for near-zero distances) keep
-    # points at exactly the first candidate's distance (ties) inside the
-    # window despite the rounding of sqrt and of the cell arithmetic.
-    reach = np.sqrt(best_d2) * (1.0 + 1e-9) + 1e-9
-    first_u, last_u = _cell_range(qu - reach, qu + reach, u0, scale, nx)
-    first_v, last_v = _cell_range(qv - reach, qv + reach, v0, scale, ny)
-    for row in range(first_v, last_v + 1):
-        for t in range(start[row * nx + first_u], start[row * nx + last_u + 1]):
-            d2 = (u[t] - qu) ** 2 + (v[t] - qv) ** 2
-            if d2 < best_d2 or (d2 == best_d2 and ids[t] < ids[best]):
-                best, best_d2 = t, d2
-    return best
+    candidates = np.empty(len(u), dtype=np.int64)
+    # The run's candidates in increasing original index, so that the first
+    # strict minimum is the lowest index among equally near points.
+    near_u, near_v, near_id = np.empty(len(u)), np.empty(len(u)), np.empty(len(u), dtype=np.int64)
+    inverse = 1.0 / _TILE_PX
+    guess, first = 0, 0
+    while first < len(queries):
+        tile_u, tile_v = np.floor(queries[first, 0] * inverse), np.floor(queries[first, 1] * inverse)
+        low_u = high_u = queries[first, 0]
+        low_v = high_v = queries[first, 1]
+        last = first + 1
+        while (last < len(queries) and np.floor(queries[last, 0] * inverse) == tile_u
+               and np.floor(queries[last, 1] * inverse) == tile_v):
+            low_u, high_u = min(low_u, queries[last, 0]), max(high_u, queries[last, 0])
+            low_v, high_v = min(low_v, queries[last, 1]), max(high_v, queries[last, 1])
+            last += 1
+        # U^2 from the first candidate; from the ring of cells around the box if that is far.
+        limit = max(u[guess] - low_u, high_u - u[guess]) ** 2 + max(v[guess] - low_v, high_v - v[guess]) ** 2
+        if limit * scale * scale > 4.0:
+            centre_u, centre_v = 0.5 * (low_u + high_u), 0.5 * (low_v + high_v)
+            guess, _ = _ring_candidate(grid, centre_u, centre_v, guess,
+                                       (u[guess] - centre_u) ** 2 + (v[guess] - centre_v) ** 2)
+            limit = max(u[guess] - low_u, high_u - u[guess]) ** 2 + max(v[guess] - low_v, high_v - v[guess]) ** 2
+        padded = _padded(limit)
+        reach = np.sqrt(padded) + 1e-9
+        first_u, last_u = _cell_range(low_u - reach, high_u + reach, u0, scale, nx)
+        first_v, last_v = _cell_range(low_v - reach, high_v + reach, v0, scale, ny)
+        n = 0
+        for row in range(first_v, last_v + 1):
+            for t in range(start[row * nx + first_u], start[row * nx + last_u + 1]):
+                candidates[n] = t
+                # Branch-free append of the points within the current bound.
+                n += (max(low_u - u[t], u[t] - high_u, 0.0) ** 2
+                      + max(low_v - v[t], v[t] - high_v, 0.0) ** 2) <= padded
+                farthest = max(u[t] - low_u, high_u - u[t]) ** 2 + max(v[t] - low_v, high_v - v[t]) ** 2
+                if farthest < limit:
+                    limit, guess = farthest, t
+                    padded = _padded(limit)
+        kept = 0
+        for i in range(n):
+            t = candidates[i]
+            if max(low_u - u[t], u[t] - high_u, 0.0) ** 2 + max(low_v - v[t], v[t] - high_v, 0.0) ** 2 <= padded:
+                position = kept
+                while position > 0 and near_id[position - 1] > ids[t]:
+                    near_u[position], near_v[position] = near_u[position - 1], near_v[position - 1]
+                    near_id[position] = near_id[position - 1]
+                    position -= 1
+                near_u[position], near_v[position], near_id[position] = u[t], v[t], ids[t]
+                kept += 1
+        for k in range(first, last):
+            # The same squared distances as a search of all points would compare.
+            best, best_d2 = near_id[0], (near_u[0] - queries[k, 0]) ** 2 + (near_v[0] - queries[k, 1]) ** 2
+            for i in range(1, kept):
+                d2 = (near_u[i] - queries[k, 0]) ** 2 + (near_v[i] - queries[k, 1]) ** 2
+                if d2 < best_d2:
+                    best, best_d2 = near_id[i], d2
+            nearest[k] = best
+        first = last
 
 
 @numba.njit(nogil=True, cache=True)
 def _nearest_neighbours(points, queries):
     """Kernel of :func:`nearest_neighbours` (``points`` non-empty)."""
-    grid = _grid(points)
-    ids = grid[2]
     nearest = np.empty(len(queries), dtype=np.int64)
-    best = 0
-    for k in range(len(queries)):
-        best = _nearest_in_grid(grid, queries[k, 0], queries[k, 1], best)
-        nearest[k] = ids[best]
+    _match(_grid(points), queries, nearest)
     return nearest
 
 
@@ -364,13 +420,11 @@ def _view_cost(points, source, projection, contour, ray_origins, ray_directions)
             return np.inf
         pixels[j, 0] = (projection[0, 0] * dx + projection[0, 1] * dy + projection[0, 2] * dz) / depth
         pixels[j, 1] = (projection[1, 0] * dx + projection[1, 1] * dy + projection[1, 2] * dz) / depth
-    grid = _grid(pixels)
-    ids = grid[2]
+    nearest = np.empty(len(contour), dtype=np.int64)
+    _match(_grid(pixels), contour, nearest)
     total = 0.0
-    best = 0
     for k in range(len(contour)):
-        best = _nearest_in_grid(grid, contour[k, 0], contour[k, 1], best)
-        j = ids[best]
+        j = nearest[k]
         ox = points[j, 0] - ray_origins[k, 0]
         oy = points[j, 1] - ray_origins[k, 1]
         oz = points[j, 2] - ray_origins[k, 2]
@@ -495,15 +549,12 @@ def _gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, conto
             return ends, along, points, pixels, nearest, distances, 0.0, -1
         pixels[j, 0] = (projection[0, 0] * dx + projection[0, 1] * dy + projection[0, 2] * dz) / depth
         pixels[j, 1] = (projection[1, 0] * dx + projection[1, 1] * dy + projection[1, 2] * dz) / depth
-    grid = _grid(pixels)
-    ids = grid[2]
+    _match(_grid(pixels), contour, nearest)
     n_parameters = len(gradient)
     row = np.empty(7)
-    best, weighted, used = 0, 0.0, 0
+    weighted, used = 0.0, 0
     for k in range(len(contour)):
-        best = _nearest_in_grid(grid, contour[k, 0], contour[k, 1], best)
-        j = ids[best]
-        nearest[k] = j
+        j = nearest[k]
         ox, oy, oz = points[j, 0] - ray_origins[k, 0], points[j, 1] - ray_origins[k, 1], points[j, 2] - ray_origins[k, 2]
         dx, dy, dz = ray_directions[k, 0], ray_directions[k, 1], ray_directions[k, 2]
         t = ox * dx + oy * dy + oz * dz

@@ -57,6 +57,19 @@ def test_nearest_neighbours_breaks_ties_by_lowest_index():
     np.testing.assert_array_equal(np.linalg.norm(points[nearest] - queries, axis=1), distance)
 
 
+def test_nearest_neighbours_exact_on_runs_of_pixels():
+    """Integer pixels grouped by tile (as the tracker's Z-ordered contours are), many ties among repeated points."""
+    rng = np.random.default_rng(8)
+    points = rng.integers(0, 60, (80, 2)).astype(float)
+    pixels = np.unique(rng.integers(-30, 90, (4000, 2)), axis=0)
+    pixels = pixels[np.lexsort((pixels[:, 1], pixels[:, 0], pixels[:, 1] // 8, pixels[:, 0] // 8))].astype(float)
+    nearest = nearest_neighbours(points, pixels)
+    squared = np.sum((points[None, :, :] - pixels[:, None, :]) ** 2, axis=2)
+    np.testing.assert_array_equal(nearest, np.argmin(squared, axis=1))  # argmin: the first minimum
+    # Some runs have equally near points: the tie rule is exercised.
+    assert np.sum(squared == squared.min(axis=1, keepdims=True)) > len(pixels)
+
+
 def test_nearest_neighbours_bad_input_raises():
     with pytest.raises(ValueError, match="points: expected at least 1 point, got 0"):
         nearest_neighbours(np.zeros((0, 2)), np.zeros((3, 2)))
