@@ -15,6 +15,7 @@ from skimage import feature, measure
 
 from femtrack_core import _canny_band
 from femtrack_core._checks import as_array, as_mask, positive, positive_int
+from femtrack_core.reproducible import exp
 from femtrack_core.geometry import XRayView
 
 
@@ -330,7 +331,7 @@ def band_edges(image, silhouette_pixels, silhouette_normals=None, *, band_px: fl
                  else np.ascontiguousarray(mask[top:bottom, left:right], dtype=bool).view(np.uint8))
     scaled, weight, region = _canny_band.masked_window(image[top:bottom, left:right], lowest, 1.0 / (highest - lowest),
                                             user_mask, band, radius)
-    taps = np.exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)
+    taps = exp(-0.5 * (np.arange(-radius, radius + 1) / sigma) ** 2)  # not np.exp: its bits vary by CPU
     taps = (taps / taps.sum()).astype(np.float32)
     # scikit-image passes the low threshold as a C float, and 0 as 1e-14 (no zero magnitudes).
     low = np.float32(low_threshold) if low_threshold > 0 else np.float32(1e-14)

@@ -24,6 +24,7 @@ import numpy as np
 import scipy.linalg
 
 from femtrack_core._checks import as_array, positive
+from femtrack_core.reproducible import inverse3
 
 _PARALLEL_TOLERANCE = 1e-12
 
@@ -251,8 +252,8 @@ class XRayView:
         ``w > 0`` for points on the detector side of the source; ``w = 1`` on
         the detector plane itself.
         """
-        inverse = np.linalg.inv(self._frame())
-        return np.column_stack([inverse, -inverse @ self.source])
+        inverse = inverse3(self._frame())
+        return np.column_stack([inverse, -np.einsum("ij,j->i", inverse, self.source)])
 
     def as_pinhole(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Pinhole form ``(K, R, t)`` with ``x ~ K (R X + t)``.
@@ -299,7 +300,8 @@ class XRayView:
             If a point lies on or behind the source plane.
         """
         points = as_array("points", points, (None, 3))
-        homogeneous = (points - self.source) @ np.linalg.inv(self._frame()).T
+        # Without BLAS (femtrack_core.reproducible): the same pixels on every machine.
+        homogeneous = np.einsum("ij,nj->ni", inverse3(self._frame()), points - self.source)
         depth = homogeneous[:, 2]
         if np.any(depth <= 1e-12):
             raise ValueError(f"points: expected points in front of the source, got "
@@ -309,7 +311,7 @@ class XRayView:
     def in_front(self, points) -> np.ndarray:
         """Mask (N,) of world points (N, 3) mm on the detector side of the source."""
         points = as_array("points", points, (None, 3))
-        return (points - self.source) @ np.linalg.inv(self._frame())[2] > 1e-12
+        return np.einsum("j,nj->n", inverse3(self._frame())[2], points - self.source) > 1e-12
 
     def pixels_to_world(self, pixels) -> np.ndarray:
         """Detector-plane points of pixels ``(u, v)`` (N, 2), returned (N, 3) mm."""

@@ -8,6 +8,8 @@
   no Python-level work per individual. It repeats the arithmetic of the NumPy
   reference (:func:`~femtrack_core.cost.match_view`), so the costs agree to
   rounding (only the summation order of the distances differs).
+* :func:`posed_vertices`: a population of similarity transforms applied to
+  a mesh, in a fixed order of operations (no BLAS).
 * :func:`gauss_newton_view`: one view's matching round of the default mode's
   local optimiser (:func:`femtrack_core.local_optimiser.refine_pose`): the same
   silhouette samples and matches as ``match_view``, plus the robust
@@ -451,6 +453,46 @@ def _population_costs(vertices, faces, edges, edge_faces, sources, projections, 
                                ray_origins[first:last], ray_directions[first:last])
         costs[p] = cost
     return costs
+
+
+def posed_vertices(vertices, rotations, scales, translations) -> np.ndarray:
+    """``scales[p] * rotations[p] @ x + translations[p]`` for every vertex ``x`` and pose ``p``.
+
+    The same multiplications and additions in the same order on every CPU
+    (NumPy's ``@`` goes through BLAS, whose rounding depends on the CPU and
+    the thread count; see :mod:`femtrack_core.reproducible`), and faster than
+    ``einsum``.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+    rotations : (P, 3, 3) float
+    scales : (P,) float
+    translations : (P, 3) float, mm
+
+    Returns
+    -------
+    posed : (P, V, 3) float, mm
+    """
+    vertices = as_array("vertices", vertices, (None, 3))
+    rotations = as_array("rotations", rotations, (None, 3, 3))
+    scales = as_array("scales", scales, (len(rotations),))
+    translations = as_array("translations", translations, (len(rotations), 3))
+    return _posed_vertices(np.ascontiguousarray(vertices), np.ascontiguousarray(rotations), scales,
+                           np.ascontiguousarray(translations))
+
+
+@numba.njit(nogil=True, cache=True)
+def _posed_vertices(vertices, rotations, scales, translations):
+    posed = np.empty((len(rotations), len(vertices), 3))
+    for p in range(len(rotations)):
+        r = rotations[p]
+        for i in range(len(vertices)):
+            x, y, z = vertices[i, 0], vertices[i, 1], vertices[i, 2]
+            for axis in range(3):
+                posed[p, i, axis] = (scales[p] * (r[axis, 0] * x + r[axis, 1] * y + r[axis, 2] * z)
+                                     + translations[p, axis])
+    return posed
 
 
 def gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, contour, ray_origins, ray_directions,

@@ -18,8 +18,9 @@ from scipy.spatial.transform import Rotation
 from femtrack_core._checks import as_array
 from femtrack_core.cost import silhouette_cost
 from femtrack_core.ga import GAConfig, minimise_ga
+from femtrack_core.kernels import posed_vertices
 from femtrack_core.silhouette import MeshTopology
-from femtrack_core.transform import EULER_SEQUENCE, SimilarityTransform
+from femtrack_core.transform import SimilarityTransform, euler_quaternions
 
 
 @dataclass(frozen=True)
@@ -106,10 +107,9 @@ def posed_population(vertices, start: SimilarityTransform, deltas) -> tuple[np.n
         False where the scale would not be positive (those rows are garbage).
     """
     deltas = as_array("deltas", deltas, (None, 7))
-    rotations = (start.rotation * Rotation.from_euler(EULER_SEQUENCE, deltas[:, :3], degrees=True)).as_matrix()
+    # As SimilarityTransform.perturbed, batched; without libm's sin/cos or
+    # BLAS, so that the GA sees the same bits on every machine.
+    rotations = (start.rotation * Rotation.from_quat(euler_quaternions(deltas[:, :3]))).as_matrix()
     scales = start.scale + deltas[:, 6]
     translations = start.translation + deltas[:, 3:6]
-    # Batched matmul (BLAS per individual), several times faster than the equivalent einsum.
-    posed = scales[:, None, None] * (vertices @ rotations.transpose(0, 2, 1)) + translations[:, None, :]
-    return posed, scales > 0
-
+    return posed_vertices(vertices, rotations, scales, translations), scales > 0

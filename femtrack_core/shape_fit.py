@@ -6,6 +6,7 @@ import numpy as np
 
 from femtrack_core._checks import as_array, positive, positive_int
 from femtrack_core.cost import match_views
+from femtrack_core.reproducible import solve_spd
 from femtrack_core.silhouette import MeshTopology
 from femtrack_core.transform import SimilarityTransform
 
@@ -68,8 +69,9 @@ def fit_shape(model, topology: MeshTopology, observations, pose: SimilarityTrans
             scale = 1.0 if robust_scale_mm is None else 1.0 / np.sqrt(1.0 + (match.distances / robust_scale_mm) ** 2)
             row_weights.append(np.repeat(scale * np.ones(len(ids)), 3))
         design, target, row_weights = np.concatenate(design), np.concatenate(target), np.concatenate(row_weights)
-        normal = design.T @ (row_weights[:, None] * design) + np.diag(prior)
-        weights = np.linalg.solve(normal, design.T @ (row_weights * target))
+        # einsum and Cholesky, not BLAS and LAPACK: the same weights on every machine.
+        normal = np.einsum("ki,kj->ij", design, row_weights[:, None] * design) + np.diag(prior)
+        weights = solve_spd(normal, np.einsum("ki,k->i", design, row_weights * target))
     vertices = model.instance(weights)
     matches = match_views(pose.apply(vertices), topology, observations, silhouette)
     if matches is not None and sum(m.distances.sum() for m in matches) < best_cost:

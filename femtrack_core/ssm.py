@@ -236,7 +236,8 @@ class ShapeModel:
         vertices : (V, 3) float, mm, model frame
         """
         weights = self._weights(weights)
-        return self.mean + np.tensordot(weights, self.modes[:len(weights)], axes=1)
+        # einsum, not tensordot (BLAS): the same bits on every machine (femtrack_core.reproducible).
+        return self.mean + np.einsum("m,mvk->vk", weights, self.modes[:len(weights)])
 
     def landmarks(self, weights=None) -> np.ndarray:
         """(L, 3) float, mm: the landmark vertices of :meth:`instance`, in ``landmark_names`` order."""

@@ -14,9 +14,39 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array, positive
+from femtrack_core.reproducible import det3, sin_cos_degrees, svd3
 
 #: Euler convention of pose parameters: extrinsic rotations about x, then y, then z.
 EULER_SEQUENCE = "xyz"
+
+
+def euler_quaternions(angles) -> np.ndarray:
+    """Unit quaternions ``(x, y, z, w)`` of :data:`EULER_SEQUENCE` angles, as ``Rotation.from_euler``.
+
+    With :func:`~femtrack_core.reproducible.sin_cos_degrees` rather than
+    libm's ``sin``/``cos`` (which differ in the last bit between CPUs), so
+    that the optimisers' increments give the same bits on every machine.
+
+    Parameters
+    ----------
+    angles : (..., 3) float, deg
+        Rotations about x, y and z (extrinsic: ``R = Rz Ry Rx``).
+
+    Returns
+    -------
+    quaternions : (..., 4) float
+    """
+    angles = np.asarray(angles, dtype=float)
+    if angles.shape[-1:] != (3,):
+        raise ValueError(f"angles: expected shape (..., 3), got {angles.shape}")
+    (sx, sy, sz), (cx, cy, cz) = (np.moveaxis(half, -1, 0) for half in sin_cos_degrees(angles / 2.0))
+    return np.stack([sx * cy * cz - cx * sy * sz, cx * sy * cz + sx * cy * sz,
+                     cx * cy * sz - sx * sy * cz, cx * cy * cz + sx * sy * sz], axis=-1)
+
+
+def rotate(matrix, points) -> np.ndarray:
+    """``points @ matrix.T`` for (3, 3) ``matrix`` and (N, 3) ``points``, without BLAS (see :mod:`~femtrack_core.reproducible`)."""
+    return np.einsum("ij,nj->ni", matrix, points)
 
 
 @dataclass(frozen=True)
@@ -67,7 +97,7 @@ class SimilarityTransform:
     def from_params(cls, params) -> "SimilarityTransform":
         """From ``(rx, ry, rz, tx, ty, tz, s)``: Euler deg (:data:`EULER_SEQUENCE`), mm, scale."""
         params = as_array("params", params, (7,))
-        return cls(Rotation.from_euler(EULER_SEQUENCE, params[:3], degrees=True), params[3:6], params[6])
+        return cls(Rotation.from_quat(euler_quaternions(params[:3])), params[3:6], params[6])
 
     # ------------------------------------------------------------------ readers
     def as_matrix(self) -> np.ndarray:
@@ -90,11 +120,12 @@ class SimilarityTransform:
     def apply(self, points) -> np.ndarray:
         """Transform points (N, 3) mm (model frame) to (N, 3) mm (world)."""
         points = as_array("points", points, (None, 3))
-        return self.scale * self.rotation.apply(points) + self.translation
+        return self.scale * rotate(self.rotation.as_matrix(), points) + self.translation
 
     def inverse(self) -> "SimilarityTransform":
         inverse_rotation = self.rotation.inv()
-        return SimilarityTransform(inverse_rotation, -inverse_rotation.apply(self.translation) / self.scale,
+        return SimilarityTransform(inverse_rotation,
+                                   -rotate(inverse_rotation.as_matrix(), self.translation[None])[0] / self.scale,
                                    1.0 / self.scale)
 
     def __mul__(self, other: "SimilarityTransform") -> "SimilarityTransform":
@@ -118,7 +149,7 @@ class SimilarityTransform:
             increment never meets the Euler singularity of absolute angles.
         """
         delta = as_array("delta", delta, (7,))
-        return SimilarityTransform(self.rotation * Rotation.from_euler(EULER_SEQUENCE, delta[:3], degrees=True),
+        return SimilarityTransform(self.rotation * Rotation.from_quat(euler_quaternions(delta[:3])),
                                    self.translation + delta[3:6], self.scale + delta[6])
 
 
@@ -151,17 +182,18 @@ def register_similarity(source, target, *, with_scale: bool = True) -> Similarit
         raise ValueError(f"source: expected at least 3 point pairs, got {len(source)}")
     mean_source, mean_target = source.mean(axis=0), target.mean(axis=0)
     centred_source, centred_target = source - mean_source, target - mean_target
-    covariance = centred_target.T @ centred_source / len(source)
-    u, singular, vt = np.linalg.svd(covariance)
+    # Without BLAS or LAPACK: the same bits on every machine (femtrack_core.reproducible).
+    covariance = np.einsum("ni,nj->ij", centred_target, centred_source) / len(source)
+    u, singular, vt = svd3(covariance)
     if singular[1] < 1e-9 * max(singular[0], 1e-300):
         raise ValueError("source: expected at least 3 non-collinear points, got collinear ones")
-    reflection = np.eye(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        reflection[2, 2] = -1.0
-    rotation_matrix = u @ reflection @ vt
+    reflection = np.ones(3)
+    if det3(u) * det3(vt) < 0:
+        reflection[2] = -1.0
+    rotation_matrix = np.einsum("ik,k,kj->ij", u, reflection, vt)
     variance = np.mean(np.sum(centred_source ** 2, axis=1))
-    scale = float(np.trace(np.diag(singular) @ reflection) / variance) if with_scale else 1.0
-    translation = mean_target - scale * rotation_matrix @ mean_source
+    scale = float(np.sum(singular * reflection) / variance) if with_scale else 1.0
+    translation = mean_target - scale * rotate(rotation_matrix, mean_source[None])[0]
     return SimilarityTransform(Rotation.from_matrix(rotation_matrix), translation, scale)
 
 

@@ -59,7 +59,8 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         ``stages`` {stage: s}, ``errors`` (deg, deg, deg, mm, mm, mm; the pose
         error in the true anatomical frame), ``lost``, ``status`` (the
         state's status name), ``mean_distance_mm``, ``scale``,
-        ``predicted_sd`` (mm, mm, mm, deg, deg, deg; 0 where not estimated);
+        ``predicted_sd`` (mm, mm, mm, deg, deg, deg; 0 where not estimated),
+        ``pose`` (the tracked ``[s R | t]``, (3, 4) row by row, mm);
         and ``initial_error`` (6,) of the landmark initialisation and
         ``surface`` (:func:`~femtrack_core.validation.evaluation.summarise_distances`
         of the shape fitted at t = 0 against the true femur).
@@ -70,7 +71,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
                                                 Header(stamp=ns_to_stamp(_FIRST_STAMP_NS), frame_id="world")))
     patient = sequence.patient
     run = {"end_to_end_s": [], "elapsed_s": [], "stages": {stage: [] for stage in STAGES}, "errors": [],
-           "lost": [], "status": [], "mean_distance_mm": [], "scale": [], "predicted_sd": [],
+           "lost": [], "status": [], "mean_distance_mm": [], "scale": [], "predicted_sd": [], "pose": [],
            "initial_error": None, "surface": None}
     calibrated = [None, None]  # projection matrix of each view's last calibration message
     for frame in sequence.frames:
@@ -125,6 +126,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         run["status"].append(STATUS_NAMES.get(outputs.state.status, str(outputs.state.status)))
         run["mean_distance_mm"].append(float(result.mean_distance))
         run["scale"].append(float(result.pose.scale))
+        run["pose"].append(result.pose.as_matrix()[:3].ravel().tolist())
         sd = np.sqrt(np.clip(np.diag(result.covariance), 0.0, None))
         run["predicted_sd"].append(np.concatenate([sd[:3], np.degrees(sd[3:])]).tolist())
         if progress is not None:
