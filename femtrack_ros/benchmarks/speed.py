@@ -20,18 +20,23 @@ parameters but ``mode``). Stages:
 Frame 0 (landmarks, global search, shape fit) is an initialisation reported
 on its own; the frame rates are over frames 1..T-1. Accuracy is the pose
 error in the true anatomical frame (as the validation benchmark), both
-modes on the same frames. Peak memory is the process's maximum resident set.
-Writes ``SPEED.md`` and ``speed.json`` to ``--output``.
+modes on the same frames. Peak memory is the maximum resident set of the process
+that tracks: the SSM and the DRRs are built (or loaded) first in this process,
+then a fresh one (spawned, not forked) loads the cached images and tracks, so
+that rendering's memory (~3.7 GB for a cold cache) is not counted as the
+tracker's. Writes ``SPEED.md`` and ``speed.json`` to ``--output``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing
 import os
 import platform
 import resource
 import sys
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -98,8 +103,9 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
               "|---|" + "---|" * len(STAGES)]
     for mode, row in summary.items():
         lines.append(f"| {mode} | " + " | ".join(f"{row['stages_median_ms'][s]:.1f}" for s in STAGES) + " |")
-    lines += ["", f"Peak resident memory of the benchmark process: {settings['peak_rss_mib']:.0f} MiB "
-                  f"(target < {TARGETS['memory_mib']:.0f} MiB).", "",
+    lines += ["", f"Peak resident memory of the process that tracks: {settings['peak_rss_mib']:.0f} MiB "
+                  f"(target < {TARGETS['memory_mib']:.0f} MiB); the SSM and the DRRs were built or loaded "
+                  f"before, in another process (its peak: {settings['preparation_peak_rss_mib']:.0f} MiB).", "",
               "Accuracy on the same frames: median |error| per axis in the true anatomical frame "
               "(" + ", ".join(f"{a} {u}" for a, u in zip(AXES, UNITS)) + "):", "",
               "| set-up | " + " | ".join(f"{mode} {a}" for mode in summary for a in AXES) + " |",
@@ -144,6 +150,37 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
     return readme
 
 
+def peak_rss_mib() -> float:
+    """Maximum resident set of this process so far, MiB."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def track_all(patients, setups, shapes, modes, frames: int, overlays: bool, work: Path) -> tuple[list, float]:
+    """Every sequence through the node's path in each mode, from the cached DRRs; the runs and this process's peak MiB.
+
+    Runs in a process of its own (see the module notes); the images must be in
+    ``work``'s cache already.
+    """
+    config = ProtocolConfig(n_frames=frames)
+    ssm = benchmark_ssm(patients, work)
+    runs = []
+    for patient_id in patients:
+        patient = load_patient(patient_id, ssm)
+        recording = record(patient, "flexion", config, cache_dir=work / "images")
+        for setup in setups:
+            sequence = recording.sequence(setup)
+            for shape in shapes:
+                model = patient.ct_model if shape == "CT" else ssm
+                for mode in modes:
+                    run = run_sequence(sequence, model, default_config(mode=mode, publish_overlays=overlays))
+                    run.update(patient=patient_id, setup=setup, shape=shape, mode=mode)
+                    runs.append(run)
+                    times = np.array(run["end_to_end_s"][1:]) * 1e3
+                    print(f"{patient_id} {setup} {shape} {mode}: frame 0 {run['end_to_end_s'][0]:.2f} s, "
+                          f"then median {np.median(times):.1f} ms, max {times.max():.1f} ms", flush=True)
+    return runs, peak_rss_mib()
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m femtrack_ros.benchmarks.speed",
                                      description=__doc__.split("\n")[0])
@@ -159,28 +196,21 @@ def main(argv=None) -> int:
     if lower_limb_dir() is None:
         parser.error("the llp26 data (../shared/data/llp26-lower-limb) was not found")
     load_before = " ".join(f"{v:.2f}" for v in os.getloadavg())
-    config = ProtocolConfig(n_frames=arguments.frames)
+    # Preparation here: the SSM and the DRRs into the cache (rendered on first use).
     ssm = benchmark_ssm(arguments.patients, arguments.work)
-    runs = []
     for patient_id in arguments.patients:
-        patient = load_patient(patient_id, ssm)
-        recording = record(patient, "flexion", config, cache_dir=arguments.work / "images")
-        for setup in arguments.setups:
-            sequence = recording.sequence(setup)
-            for shape in arguments.shapes:
-                model = patient.ct_model if shape == "CT" else ssm
-                for mode in arguments.modes:
-                    run = run_sequence(sequence, model, default_config(mode=mode, publish_overlays=arguments.overlays))
-                    run.update(patient=patient_id, setup=setup, shape=shape, mode=mode)
-                    runs.append(run)
-                    times = np.array(run["end_to_end_s"][1:]) * 1e3
-                    print(f"{patient_id} {setup} {shape} {mode}: frame 0 {run['end_to_end_s'][0]:.2f} s, "
-                          f"then median {np.median(times):.1f} ms, max {times.max():.1f} ms", flush=True)
+        record(load_patient(patient_id, ssm), "flexion", ProtocolConfig(n_frames=arguments.frames),
+               cache_dir=arguments.work / "images")
+    # Measurement in a fresh process that only tracks.
+    with ProcessPoolExecutor(max_workers=1, mp_context=multiprocessing.get_context("spawn")) as pool:
+        runs, tracking_peak = pool.submit(track_all, arguments.patients, arguments.setups, arguments.shapes,
+                                          arguments.modes, arguments.frames, arguments.overlays,
+                                          arguments.work).result()
     summary = summarise(runs)
     settings = {"patients": arguments.patients, "frames": arguments.frames, "overlays": arguments.overlays,
                 "machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
                 "load_before": load_before, "load_after": " ".join(f"{v:.2f}" for v in os.getloadavg()),
-                "peak_rss_mib": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0}
+                "peak_rss_mib": tracking_peak, "preparation_peak_rss_mib": peak_rss_mib()}
     command = "python -m femtrack_ros.benchmarks.speed " + " ".join(argv if argv is not None else sys.argv[1:])
     readme = write_report(runs, summary, arguments.output, command.strip(), settings)
     print(readme.read_text())
