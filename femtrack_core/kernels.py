@@ -331,24 +331,18 @@ def _nearest_neighbours(points, queries):
 def _facing(mesh, faces, sources):
     """(N, F) 0/1: face turned towards each of N sources (as in ``contour_edge_mask``).
 
-    The face normals are computed once for all views.
+    Each face's normal is computed once and tested against every source.
     """
-    normals = np.empty((len(faces), 3))
-    for f in range(len(faces)):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        e1x, e1y, e1z = mesh[b, 0] - mesh[a, 0], mesh[b, 1] - mesh[a, 1], mesh[b, 2] - mesh[a, 2]
-        e2x, e2y, e2z = mesh[c, 0] - mesh[a, 0], mesh[c, 1] - mesh[a, 1], mesh[c, 2] - mesh[a, 2]
-        normals[f, 0] = e1y * e2z - e1z * e2y
-        normals[f, 1] = e1z * e2x - e1x * e2z
-        normals[f, 2] = e1x * e2y - e1y * e2x
     # uint8 rather than bool: Numba loads and compares bytes faster than i1 flags.
     facing = np.empty((len(sources), len(faces)), dtype=np.uint8)
-    for n in range(len(sources)):
-        sx, sy, sz = sources[n, 0], sources[n, 1], sources[n, 2]
-        for f in range(len(faces)):
-            a = faces[f, 0]
-            facing[n, f] = (normals[f, 0] * (mesh[a, 0] - sx) + normals[f, 1] * (mesh[a, 1] - sy)
-                            + normals[f, 2] * (mesh[a, 2] - sz)) < 0.0
+    for f in range(len(faces)):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        ax, ay, az = mesh[a, 0], mesh[a, 1], mesh[a, 2]
+        e1x, e1y, e1z = mesh[b, 0] - ax, mesh[b, 1] - ay, mesh[b, 2] - az
+        e2x, e2y, e2z = mesh[c, 0] - ax, mesh[c, 1] - ay, mesh[c, 2] - az
+        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+        for n in range(len(sources)):
+            facing[n, f] = (nx * (ax - sources[n, 0]) + ny * (ay - sources[n, 1]) + nz * (az - sources[n, 2])) < 0.0
     return facing
 
 
