@@ -168,7 +168,7 @@ def match_views(vertices, topology: MeshTopology, observations, silhouette: str 
 
 
 def silhouette_cost(vertices, topology: MeshTopology, observations, *,
-                    silhouette: str = "contour_vertices") -> np.ndarray:
+                    silhouette: str = "contour_vertices", executor=None) -> np.ndarray:
     """``F = sum_n sum_k D_k`` (mm) for one posed mesh or a population of them.
 
     Parameters
@@ -179,6 +179,8 @@ def silhouette_cost(vertices, topology: MeshTopology, observations, *,
     observations : sequence of ContourObservation
         Usually the two views of a frame.
     silhouette : {"contour_vertices", "contour_edges"}
+    executor : concurrent.futures.Executor, optional
+        Threads for the two halves of a population (:func:`population_costs`).
 
     Returns
     -------
@@ -204,7 +206,7 @@ def silhouette_cost(vertices, topology: MeshTopology, observations, *,
         np.cumsum([0] + [len(o.contour) for o in observations]),
         np.concatenate([o.rays.origins for o in observations]),
         np.concatenate([o.rays.directions for o in observations]),
-        edge_spacing_mm=EDGE_SAMPLE_SPACING_MM if silhouette == "contour_edges" else None)
+        edge_spacing_mm=EDGE_SAMPLE_SPACING_MM if silhouette == "contour_edges" else None, executor=executor)
     return costs if batched else float(costs[0])
 
 

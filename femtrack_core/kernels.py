@@ -3,7 +3,8 @@
 * :func:`nearest_neighbours`: the exact Euclidean nearest 2D point of many
   queries, the matching step of F.
 * :func:`population_costs`: F (Eq. 5) of a whole population of posed meshes
-  in all views at once, in parallel over the population: silhouette,
+  in all views at once (its two halves in two threads if given an executor;
+  the kernel releases the GIL): silhouette,
   projection, matching and point-to-ray distances in one compiled pass, with
   no Python-level work per individual. It repeats the arithmetic of the NumPy
   reference (:func:`~femtrack_core.cost.match_view`), so the costs agree to
@@ -89,7 +90,8 @@ def nearest_neighbours(points, queries) -> np.ndarray:
 
 
 def population_costs(vertices, faces, edges, edge_faces, sources, projections, contours, view_starts,
-                     ray_origins, ray_directions, *, edge_spacing_mm: float | None = None) -> np.ndarray:
+                     ray_origins, ray_directions, *, edge_spacing_mm: float | None = None,
+                     executor=None) -> np.ndarray:
     """``F = sum_n sum_k D_k`` of each mesh of a population over N views.
 
     For each mesh and view: the contour edges seen from the view's source
@@ -128,6 +130,10 @@ def population_costs(vertices, faces, edges, edge_faces, sources, projections, c
         (the paper). A spacing: samples along every contour edge, its two end
         points included, ``ceil(length / spacing)`` equal segments (at least
         one), as :func:`~femtrack_core.silhouette.sample_contour_edges`.
+    executor : concurrent.futures.Executor, optional
+        Evaluates the two halves of the population in two of its threads
+        (e.g. the tracker's two view threads); ``None``: in this thread. The
+        costs are the same either way: each is computed by one thread alone.
 
     Returns
     -------
@@ -158,9 +164,16 @@ def population_costs(vertices, faces, edges, edge_faces, sources, projections, c
     ray_origins = as_array("ray_origins", ray_origins, (len(contours), 3))
     ray_directions = as_array("ray_directions", ray_directions, (len(contours), 3))
     spacing = 0.0 if edge_spacing_mm is None else positive("edge_spacing_mm", edge_spacing_mm)
-    arrays = (vertices, faces, edges, edge_faces, sources, projections, contours, starts.astype(np.int64),
-              ray_origins, ray_directions)
-    return _population_costs(*(np.ascontiguousarray(a) for a in arrays), spacing)
+    vertices, *arrays = (np.ascontiguousarray(a) for a in (vertices, faces, edges, edge_faces, sources, projections,
+                                                          contours, starts.astype(np.int64), ray_origins,
+                                                          ray_directions))
+    if executor is None or len(vertices) < 2:
+        return _population_costs(vertices, *arrays, spacing)
+    # Threads that sleep between generations, not Numba's OpenMP pool, whose
+    # spinning threads made a GA frame ~1.4x slower on two busy cores.
+    half = len(vertices) // 2
+    return np.concatenate(list(executor.map(lambda part: _population_costs(part, *arrays, spacing),
+                                            (vertices[:half], vertices[half:]))))
 
 
 def _indices(name: str, value, width: int, bound: int) -> np.ndarray:
@@ -432,12 +445,12 @@ def _view_cost(points, source, projection, contour, ray_origins, ray_directions)
     return total
 
 
-@numba.njit(parallel=True, nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True)
 def _population_costs(vertices, faces, edges, edge_faces, sources, projections, contours, view_starts,
                       ray_origins, ray_directions, spacing):
     """Kernel of :func:`population_costs` (``spacing == 0``: contour-edge vertices)."""
     costs = np.empty(len(vertices))
-    for p in numba.prange(len(vertices)):
+    for p in range(len(vertices)):
         facing = _facing(vertices[p], faces, sources)
         cost = 0.0
         for n in range(len(sources)):

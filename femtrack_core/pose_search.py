@@ -45,7 +45,7 @@ class PoseSearch:
 
 def search_pose_ga(vertices, topology: MeshTopology, observations, start: SimilarityTransform,
                    rng: np.random.Generator, *, config: GAConfig, half_range, silhouette: str,
-                   fit_scale: bool) -> PoseSearch:
+                   fit_scale: bool, executor=None) -> PoseSearch:
     """Minimise F_pose with the GA around ``start``.
 
     Parameters
@@ -64,6 +64,9 @@ def search_pose_ga(vertices, topology: MeshTopology, observations, start: Simila
     fit_scale : bool
         Search the scale too; otherwise its gene is held at 0 (the GA still
         draws it, harmlessly, so a seed gives the same draws either way).
+    executor : concurrent.futures.Executor, optional
+        Threads for the cost of each generation (two halves of the
+        population); the result does not depend on it.
 
     Returns
     -------
@@ -81,7 +84,8 @@ def search_pose_ga(vertices, topology: MeshTopology, observations, start: Simila
         deltas = deltas * gene_mask
         posed, valid = posed_population(vertices, start, deltas)
         costs = np.full(len(deltas), np.inf)
-        costs[valid] = silhouette_cost(posed[valid], topology, observations, silhouette=silhouette)
+        costs[valid] = silhouette_cost(posed[valid], topology, observations, silhouette=silhouette,
+                                       executor=executor)
         matching_s += time.perf_counter() - started
         return costs
 

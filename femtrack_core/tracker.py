@@ -504,7 +504,7 @@ class FemurTracker:
 
     # ------------------------------------------------------------- internals
     def _views_executor(self) -> ThreadPoolExecutor:
-        """Two threads for per-view work whose compiled kernels release the GIL (made on first use)."""
+        """Two threads for per-view work and halves of GA populations (kernels release the GIL; made on first use)."""
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="femtrack-views")
         return self._executor
@@ -600,7 +600,7 @@ class FemurTracker:
         config = self._config
         search = search_pose_ga(self._vertices, self._topology, observations, start, self._rng, config=config.ga,
                                 half_range=config.ga_half_range if half_range is None else half_range,
-                                silhouette=config.silhouette, fit_scale=fit_scale)
+                                silhouette=config.silhouette, fit_scale=fit_scale, executor=self._views_executor())
         counter.generations += search.generations
         counter.evaluations += search.evaluations
         counter.matching_s += search.matching_s

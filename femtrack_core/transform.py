@@ -45,7 +45,7 @@ def euler_quaternions(angles) -> np.ndarray:
 
 
 def rotate(matrix, points) -> np.ndarray:
-    """``points @ matrix.T`` for (3, 3) ``matrix`` and (N, 3) ``points``, without BLAS (see :mod:`~femtrack_core.reproducible`)."""
+    """``points @ matrix.T`` for (3, 3) ``matrix``, (N, 3) ``points``; no BLAS (:mod:`~femtrack_core.reproducible`)."""
     return np.einsum("ij,nj->ni", matrix, points)
 
 

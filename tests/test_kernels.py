@@ -1,5 +1,7 @@
 """The Numba kernels against their references: cKDTree matching and the per-mesh NumPy cost."""
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 from scipy.spatial import cKDTree
@@ -102,6 +104,9 @@ def test_population_cost_equals_per_mesh_reference(scene, silhouette):
     costs = silhouette_cost(population, topology, observations, silhouette=silhouette)
     assert costs.shape == (len(population),)
     np.testing.assert_allclose(costs, expected, rtol=1e-9)
+    with ThreadPoolExecutor(max_workers=2) as executor:  # the population in two halves, two threads: the same bits
+        assert silhouette_cost(population, topology, observations, silhouette=silhouette,
+                               executor=executor).tobytes() == costs.tobytes()
     assert silhouette_cost(population[0], topology, observations, silhouette=silhouette) == costs[0]
     assert silhouette_cost(population[:0], topology, observations, silhouette=silhouette).shape == (0,)
 

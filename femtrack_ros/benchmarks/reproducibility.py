@@ -115,9 +115,9 @@ def run_variants(names, source: str, frames: int, work: Path, *, cache_root: Pat
         if "NUMBA_CPU_NAME" in VARIANTS[name]:
             env["NUMBA_CACHE_DIR"] = str(cache_root / f"numba-{VARIANTS[name]['NUMBA_CPU_NAME']}")
         started = time.perf_counter()
-        completed = subprocess.run([sys.executable, "-m", "femtrack_ros.benchmarks.reproducibility", "--child", "--source", source,
-                                    "--frames", str(frames), "--work", str(work)],
-                                   env=env, capture_output=True, text=True, check=False)
+        command = [sys.executable, "-m", "femtrack_ros.benchmarks.reproducibility", "--child", "--source", source,
+                   "--frames", str(frames), "--work", str(work)]
+        completed = subprocess.run(command, env=env, capture_output=True, text=True, check=False)
         if completed.returncode != 0:
             raise RuntimeError(f"variant {name!r} failed:\n{completed.stderr[-2000:]}")
         results[name] = {"track": json.loads(completed.stdout.strip().splitlines()[-1]),
