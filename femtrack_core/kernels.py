@@ -269,15 +269,16 @@ def _padded(limit):
 
 
 @numba.njit(nogil=True, cache=True)
-def _match(grid, queries, nearest):
-    """Original index of each query's nearest grid point, into ``nearest`` (K,), run by run (module notes)."""
-    u, v, ids, start, u0, v0, scale, nx, ny = grid
-    candidates = np.empty(len(u), dtype=np.int64)
-    # The run's candidates in increasing original index, so that the first
-    # strict minimum is the lowest index among equally near points.
-    near_u, near_v, near_id = np.empty(len(u)), np.empty(len(u)), np.empty(len(u), dtype=np.int64)
+def _runs(queries):
+    """The runs of ``queries`` (module notes): ``starts`` (R + 1,), run ``r`` being
+    ``queries[starts[r]:starts[r + 1]]``, and their bounding boxes (R, 4) ``(u_min, u_max, v_min, v_max)``.
+
+    They depend on the queries only: computed once for a whole population.
+    """
     inverse = 1.0 / _TILE_PX
-    guess, first = 0, 0
+    starts = np.empty(len(queries) + 1, dtype=np.int64)
+    boxes = np.empty((len(queries), 4))
+    n, first = 0, 0
     while first < len(queries):
         tile_u, tile_v = np.floor(queries[first, 0] * inverse), np.floor(queries[first, 1] * inverse)
         low_u = high_u = queries[first, 0]
@@ -288,6 +289,30 @@ def _match(grid, queries, nearest):
             low_u, high_u = min(low_u, queries[last, 0]), max(high_u, queries[last, 0])
             low_v, high_v = min(low_v, queries[last, 1]), max(high_v, queries[last, 1])
             last += 1
+        starts[n] = first
+        boxes[n, 0], boxes[n, 1], boxes[n, 2], boxes[n, 3] = low_u, high_u, low_v, high_v
+        n += 1
+        first = last
+    starts[n] = len(queries)
+    return starts[:n + 1].copy(), boxes[:n].copy()
+
+
+@numba.njit(nogil=True, cache=True)
+def _match(grid, queries, runs, nearest):
+    """Original index of each query's nearest grid point, into ``nearest`` (K,), run by run (module notes).
+
+    ``runs``: :func:`_runs` of ``queries``.
+    """
+    u, v, ids, start, u0, v0, scale, nx, ny = grid
+    starts, boxes = runs
+    candidates = np.empty(len(u), dtype=np.int64)
+    # The run's candidates in increasing original index, so that the first
+    # strict minimum is the lowest index among equally near points.
+    near_u, near_v, near_id = np.empty(len(u)), np.empty(len(u)), np.empty(len(u), dtype=np.int64)
+    guess = 0
+    for run in range(len(boxes)):
+        first, last = starts[run], starts[run + 1]
+        low_u, high_u, low_v, high_v = boxes[run, 0], boxes[run, 1], boxes[run, 2], boxes[run, 3]
         # U^2 from the first candidate; from the ring of cells around the box if that is far.
         limit = max(u[guess] - low_u, high_u - u[guess]) ** 2 + max(v[guess] - low_v, high_v - v[guess]) ** 2
         if limit * scale * scale > 4.0:
@@ -329,14 +354,13 @@ def _match(grid, queries, nearest):
                 if d2 < best_d2:
                     best, best_d2 = near_id[i], d2
             nearest[k] = best
-        first = last
 
 
 @numba.njit(nogil=True, cache=True)
 def _nearest_neighbours(points, queries):
     """Kernel of :func:`nearest_neighbours` (``points`` non-empty)."""
     nearest = np.empty(len(queries), dtype=np.int64)
-    _match(_grid(points), queries, nearest)
+    _match(_grid(points), queries, _runs(queries), nearest)
     return nearest
 
 
@@ -415,8 +439,11 @@ def _edge_samples(mesh, edges, edge_faces, facing, spacing):
 
 
 @numba.njit(nogil=True, cache=True)
-def _view_cost(points, source, projection, contour, ray_origins, ray_directions):
-    """One view's F for silhouette ``points`` (``inf`` where match_view returns None)."""
+def _view_cost(points, source, projection, contour, ray_origins, ray_directions, runs):
+    """One view's F for silhouette ``points`` (``inf`` where match_view returns None).
+
+    ``runs``: :func:`_runs` of ``contour``.
+    """
     if len(points) == 0:
         return np.inf
     # Project as XRayView.project does: the inverse detector frame (the
@@ -430,7 +457,7 @@ def _view_cost(points, source, projection, contour, ray_origins, ray_directions)
         pixels[j, 0] = (projection[0, 0] * dx + projection[0, 1] * dy + projection[0, 2] * dz) / depth
         pixels[j, 1] = (projection[1, 0] * dx + projection[1, 1] * dy + projection[1, 2] * dz) / depth
     nearest = np.empty(len(contour), dtype=np.int64)
-    _match(_grid(pixels), contour, nearest)
+    _match(_grid(pixels), contour, runs, nearest)
     total = 0.0
     for k in range(len(contour)):
         j = nearest[k]
@@ -449,6 +476,7 @@ def _view_cost(points, source, projection, contour, ray_origins, ray_directions)
 def _population_costs(vertices, faces, edges, edge_faces, sources, projections, contours, view_starts,
                       ray_origins, ray_directions, spacing):
     """Kernel of :func:`population_costs` (``spacing == 0``: contour-edge vertices)."""
+    runs = [_runs(contours[view_starts[n]:view_starts[n + 1]]) for n in range(len(sources))]
     costs = np.empty(len(vertices))
     for p in range(len(vertices)):
         facing = _facing(vertices[p], faces, sources)
@@ -457,7 +485,7 @@ def _population_costs(vertices, faces, edges, edge_faces, sources, projections, 
             first, last = view_starts[n], view_starts[n + 1]
             cost += _view_cost(_silhouette_points(vertices[p], edges, edge_faces, facing[n], spacing),
                                sources[n], projections[n], contours[first:last],
-                               ray_origins[first:last], ray_directions[first:last])
+                               ray_origins[first:last], ray_directions[first:last], runs[n])
         costs[p] = cost
     return costs
 
@@ -598,7 +626,7 @@ def _gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, conto
             return ends, along, points, pixels, nearest, distances, 0.0, -1
         pixels[j, 0] = (projection[0, 0] * dx + projection[0, 1] * dy + projection[0, 2] * dz) / depth
         pixels[j, 1] = (projection[1, 0] * dx + projection[1, 1] * dy + projection[1, 2] * dz) / depth
-    _match(_grid(pixels), contour, nearest)
+    _match(_grid(pixels), contour, _runs(contour), nearest)
     n_parameters = len(gradient)
     row = np.empty(7)
     weighted, used = 0.0, 0
