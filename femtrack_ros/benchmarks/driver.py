@@ -55,7 +55,9 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
     Returns
     -------
     run : dict (JSON-serialisable)
-        Per frame: ``end_to_end_s``, ``elapsed_s`` (the tracker's own time),
+        Per frame: ``end_to_end_s``, ``cpu_s`` (CPU time of the process over
+        the same span, all threads: what the frame costs, whatever else the
+        machine runs), ``elapsed_s`` (the tracker's own time),
         ``stages`` {stage: s}, ``errors`` (deg, deg, deg, mm, mm, mm; the pose
         error in the true anatomical frame), ``lost``, ``status`` (the
         state's status name), ``mean_distance_mm``, ``scale``,
@@ -70,7 +72,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
     processor.set_landmarks(arrays_to_landmarks(model.landmark_names, *sequence.clicks,
                                                 Header(stamp=ns_to_stamp(_FIRST_STAMP_NS), frame_id="world")))
     patient = sequence.patient
-    run = {"end_to_end_s": [], "elapsed_s": [], "stages": {stage: [] for stage in STAGES}, "errors": [],
+    run = {"end_to_end_s": [], "cpu_s": [], "elapsed_s": [], "stages": {stage: [] for stage in STAGES}, "errors": [],
            "lost": [], "status": [], "mean_distance_mm": [], "scale": [], "predicted_sd": [], "pose": [],
            "initial_error": None, "surface": None}
     calibrated = [None, None]  # projection matrix of each view's last calibration message
@@ -85,7 +87,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         header = Header(stamp=stamp, frame_id="view")
         messages = [array_to_image(image, _ENCODING[np.dtype(image.dtype)], header) for image in frame.images]
         # Step 1: two images in (as the subscriptions hand them over).
-        started = time.perf_counter()
+        started, cpu_started = time.perf_counter(), time.process_time()
         paired = assembler.add_image(0, messages[0], time.monotonic())
         paired += assembler.add_image(1, messages[1], time.monotonic())
         if len(paired) != 1:
@@ -98,7 +100,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
                         *outputs.overlays, outputs.mesh):
             if message is not None:
                 serialize_message(message)
-        finished = time.perf_counter()
+        finished, cpu_finished = time.perf_counter(), time.process_time()
         result = processor.last_result
         if result is None:
             raise RuntimeError(f"frame {frame.index}: not tracked: {outputs.state.message}")
@@ -114,6 +116,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
             run["surface"] = summarise_distances(signed_surface_distances(fitted, truth))
         timings = result.timings
         run["end_to_end_s"].append(finished - started)
+        run["cpu_s"].append(cpu_finished - cpu_started)
         run["elapsed_s"].append(result.elapsed)
         run["stages"]["contours"].append(timings["contours"])
         run["stages"]["matching"].append(timings["matching"])

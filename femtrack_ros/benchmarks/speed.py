@@ -62,6 +62,7 @@ def summarise(runs: list) -> dict:
     for mode in sorted({run["mode"] for run in runs}):
         mine = [run for run in runs if run["mode"] == mode]
         totals = np.concatenate([run["end_to_end_s"][1:] for run in mine])
+        cpu = np.concatenate([run["cpu_s"][1:] for run in mine])
         first = np.array([run["end_to_end_s"][0] for run in mine])
         stages = {stage: float(np.median(np.concatenate([run["stages"][stage][1:] for run in mine])))
                   for stage in STAGES}
@@ -76,6 +77,7 @@ def summarise(runs: list) -> dict:
             "frames": int(totals.size), "median_ms": 1e3 * float(np.median(totals)),
             "p95_ms": 1e3 * float(np.percentile(totals, 95)), "fps_median": float(1.0 / np.median(totals)),
             "fps_mean": float(totals.size / totals.sum()), "frame0_median_s": float(np.median(first)),
+            "cpu_median_ms": 1e3 * float(np.median(cpu)),
             "stages_median_ms": {stage: 1e3 * value for stage, value in stages.items()},
             "lost_frames": int(sum(sum(run["lost"]) for run in mine)), "median_abs_error": errors}
     return summary
@@ -91,11 +93,16 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
              f"load average before the run {settings['load_before']}, after {settings['load_after']}.", "",
              "End-to-end time per biplane frame (two 1024 x 1024 images in -> pose and outputs serialised), "
              "frames 1..T-1 of every sequence; frame 0 (landmarks, global search, shape fit) separately.", "",
-             "| mode | frames | median ms | p95 ms | frames/s (median) | frame 0 median s | lost frames |",
-             "|---|---|---|---|---|---|---|"]
+             "| mode | frames | median ms | p95 ms | frames/s (median) | CPU ms per frame (median) | "
+             "frame 0 median s | lost frames |",
+             "|---|---|---|---|---|---|---|---|"]
     for mode, row in summary.items():
         lines.append(f"| {mode} | {row['frames']} | {row['median_ms']:.1f} | {row['p95_ms']:.1f} | "
-                     f"{row['fps_median']:.1f} | {row['frame0_median_s']:.2f} | {row['lost_frames']} |")
+                     f"{row['fps_median']:.2f} | {row['cpu_median_ms']:.1f} | {row['frame0_median_s']:.2f} | "
+                     f"{row['lost_frames']} |")
+    lines += ["", "CPU ms per frame: CPU time of the process over the frame, all its threads (the tracker uses two); "
+                  "unlike the wall-clock times it does not grow with what else the machine runs (see the load "
+                  "average above)."]
     if {"default", "paper"} <= summary.keys():
         lines += ["", f"Speed ratio paper / default (median frame): "
                       f"{summary['paper']['median_ms'] / summary['default']['median_ms']:.0f}x."]
