@@ -19,15 +19,16 @@ nor reorders floating-point operations). Paper mode's path (the pose,
 the shape fit, the landmark registration and the geometry they use) is written
 with those only; this module supplies what they lack:
 
-* :func:`sin_cos_degrees` and :func:`exp` by fixed polynomials (within ~1 ulp
-  of the correctly rounded values);
+* :func:`sin_cos_degrees` and :func:`exp` by fixed polynomials (within 2e-16
+  and 1 ulp of the exact values);
 * :func:`svd3`, the SVD of a 3 x 3 matrix by one-sided Jacobi rotations, and
   :func:`det3`;
 * :func:`solve_spd`, a symmetric positive definite solve by Cholesky.
 
-``tests/test_reproducibility.py`` runs a paper-mode track in subprocesses
-with other OpenBLAS kernels, NumPy and glibc CPU features, Numba CPU targets
-and thread counts and compares the poses bit for bit.
+``python -m femtrack_ros.benchmarks.reproducibility`` runs a paper-mode track
+in subprocesses with other OpenBLAS kernels, NumPy and glibc CPU features,
+Numba CPU targets and thread counts and compares the poses bit for bit
+(``tests/test_reproducibility.py``: the variants that need no compilation).
 """
 
 from __future__ import annotations
@@ -67,7 +68,8 @@ def sin_cos_degrees(angles) -> tuple[np.ndarray, np.ndarray]:
     Returns
     -------
     sin, cos : ndarray
-        Same shape as ``angles``; within ~1 ulp of the correctly rounded values.
+        Same shape as ``angles``; within 2e-16 of the exact values (exact at
+        multiples of 90 deg).
     """
     angles = np.asarray(angles, dtype=float)
     if not np.all(np.isfinite(angles)):
@@ -86,7 +88,7 @@ def sin_cos_degrees(angles) -> tuple[np.ndarray, np.ndarray]:
 
 
 def exp(values) -> np.ndarray:
-    """``e ** values``, the same bits on every machine (within ~1 ulp of the correctly rounded value).
+    """``e ** values``, the same bits on every machine (within 1 ulp of the exact value).
 
     Parameters
     ----------
