@@ -82,8 +82,10 @@ _ROS_NAME = r"[a-zA-Z][a-zA-Z0-9_]*"
 _TYPE_NAME = re.compile(rf"^({_ROS_NAME})/(?:({_ROS_NAME})/)?({_ROS_NAME})$")
 _MAX_DEFINITION_DEPTH = 50
 # What the mcap library raises on damaged bytes: its own errors, short reads (struct.error), bad
-# lengths and text, and MemoryError when a damaged length field asks for an impossible buffer.
-MCAP_READ_ERRORS = (McapError, ValueError, EOFError, KeyError, UnicodeDecodeError, struct.error, MemoryError)
+# lengths and text, and MemoryError or OverflowError when a damaged length field asks for an
+# impossible buffer (OverflowError: a length beyond the index range, e.g. 2^63 + 3128).
+MCAP_READ_ERRORS = (McapError, ValueError, EOFError, KeyError, UnicodeDecodeError, struct.error, MemoryError,
+                    OverflowError)
 
 
 class BagError(ValueError):
