@@ -3,11 +3,14 @@
 * :func:`nearest_neighbours`: the exact Euclidean nearest 2D point of many
   queries, the matching step of F.
 * :func:`population_costs`: F (Eq. 5) of a whole population of posed meshes
-  in all views at once, in parallel over the population: silhouette,
+  in all views at once (its two halves in two threads if given an executor;
+  the kernel releases the GIL): silhouette,
   projection, matching and point-to-ray distances in one compiled pass, with
   no Python-level work per individual. It repeats the arithmetic of the NumPy
   reference (:func:`~femtrack_core.cost.match_view`), so the costs agree to
   rounding (only the summation order of the distances differs).
+* :func:`posed_vertices`: a population of similarity transforms applied to
+  a mesh, in a fixed order of operations (no BLAS).
 * :func:`gauss_newton_view`: one view's matching round of the default mode's
   local optimiser (:func:`femtrack_core.local_optimiser.refine_pose`): the same
   silhouette samples and matches as ``match_view``, plus the robust
@@ -17,13 +20,22 @@ Nearest neighbours
 ------------------
 The points are bucketed into a uniform grid of about
 :data:`_CELLS_PER_POINT` cells per point (a counting sort, no comparisons).
-A query's search window is the square of half-width ``r`` around it, with
-``r`` its distance to a first candidate: the previous query's nearest point,
-which for queries in contour order is close, so the window holds only the
-outline next to the query. The cells of one grid row are contiguous, so a
-window is scanned row by row as plain runs of points. Every point within
-``r`` is examined, so the result is the exact nearest point; among points at
-exactly the same distance the lowest index wins.
+The queries are matched run by run: a run is a maximal stretch of
+consecutive queries in one :data:`_TILE_PX` square tile (queries in Z order,
+as the tracker gives its contour pixels, make every tile one run). For a
+run's bounding box ``B``, ``U = min_s maxdist(B, s)`` over the points ``s``
+bounds the distance from any query of the run to its nearest point, so only
+the points with ``mindist(B, s) <= U`` can be a query's nearest (triangle
+inequality): a handful, found in the grid cells within ``U`` of the box
+(``U`` shrinks while they are scanned, from a first candidate: the previous
+run's best point, or one from the nearest non-empty ring of cells when that
+is far). Each query then takes the nearest of those candidates. The margin on
+``U`` (relative 1e-9, far above the rounding of the squared distances) keeps
+every point that can be a query's computed nearest, ties included, so the
+result is the exact nearest point; among points at exactly the same distance
+the lowest index wins. A query costs a few distance evaluations instead of a
+grid search of its own (about 4x faster on the DRR benchmark's band edges:
+~1900 runs of ~3.6 pixels per biplane frame, ~2 candidates each).
 """
 
 from __future__ import annotations
@@ -41,6 +53,11 @@ _MIN_DEPTH = 1e-12
 #: on outlines of 150 to 2000 points matched by 1300 contour pixels).
 _CELLS_PER_POINT = 2.0
 
+#: Side of the square tiles that group queries into runs, px (4 to 16 are
+#: about equally fast on 1024^2 band edges; a power of two, so that the tile
+#: of a pixel is computed exactly by a multiplication).
+_TILE_PX = 8.0
+
 
 def nearest_neighbours(points, queries) -> np.ndarray:
     """Index of the nearest point for each query (exact, Euclidean, 2D).
@@ -50,8 +67,9 @@ def nearest_neighbours(points, queries) -> np.ndarray:
     points : (J, 2) float
         Candidate points ``(u, v)``, ``J >= 1``.
     queries : (K, 2) float
-        Query points ``(u, v)``. Any order gives the same answer; contour
-        order (neighbouring queries next to each other) is fastest.
+        Query points ``(u, v)``. Any order gives the same answer; Z order
+        (neighbouring queries next to each other, runs of them in one
+        :data:`_TILE_PX` tile) is fastest.
 
     Returns
     -------
@@ -72,7 +90,8 @@ def nearest_neighbours(points, queries) -> np.ndarray:
 
 
 def population_costs(vertices, faces, edges, edge_faces, sources, projections, contours, view_starts,
-                     ray_origins, ray_directions, *, edge_spacing_mm: float | None = None) -> np.ndarray:
+                     ray_origins, ray_directions, *, edge_spacing_mm: float | None = None,
+                     executor=None) -> np.ndarray:
     """``F = sum_n sum_k D_k`` of each mesh of a population over N views.
 
     For each mesh and view: the contour edges seen from the view's source
@@ -111,6 +130,10 @@ def population_costs(vertices, faces, edges, edge_faces, sources, projections, c
         (the paper). A spacing: samples along every contour edge, its two end
         points included, ``ceil(length / spacing)`` equal segments (at least
         one), as :func:`~femtrack_core.silhouette.sample_contour_edges`.
+    executor : concurrent.futures.Executor, optional
+        Evaluates the two halves of the population in two of its threads
+        (e.g. the tracker's two view threads); ``None``: in this thread. The
+        costs are the same either way: each is computed by one thread alone.
 
     Returns
     -------
@@ -141,9 +164,16 @@ def population_costs(vertices, faces, edges, edge_faces, sources, projections, c
     ray_origins = as_array("ray_origins", ray_origins, (len(contours), 3))
     ray_directions = as_array("ray_directions", ray_directions, (len(contours), 3))
     spacing = 0.0 if edge_spacing_mm is None else positive("edge_spacing_mm", edge_spacing_mm)
-    arrays = (vertices, faces, edges, edge_faces, sources, projections, contours, starts.astype(np.int64),
-              ray_origins, ray_directions)
-    return _population_costs(*(np.ascontiguousarray(a) for a in arrays), spacing)
+    vertices, *arrays = (np.ascontiguousarray(a) for a in (vertices, faces, edges, edge_faces, sources, projections,
+                                                          contours, starts.astype(np.int64), ray_origins,
+                                                          ray_directions))
+    if executor is None or len(vertices) < 2:
+        return _population_costs(vertices, *arrays, spacing)
+    # Threads that sleep between generations, not Numba's OpenMP pool, whose
+    # spinning threads made a GA frame ~1.4x slower on two busy cores.
+    half = len(vertices) // 2
+    return np.concatenate(list(executor.map(lambda part: _population_costs(part, *arrays, spacing),
+                                            (vertices[:half], vertices[half:]))))
 
 
 def _indices(name: str, value, width: int, bound: int) -> np.ndarray:
@@ -223,7 +253,7 @@ def _ring_candidate(grid, qu, qv, best, best_d2):
     return best, best_d2
 
 
-# Inlined at the Numba level: a call per query would cost more than the search.
+# Inlined at the Numba level: a call per run would cost a good part of the search.
 @numba.njit(nogil=True, cache=True, inline="always")
 def _cell_range(low, high, origin, scale, n):
     """First and last of ``n`` grid cells overlapping ``[low, high]`` (clamped to the grid)."""
@@ -233,39 +263,104 @@ def _cell_range(low, high, origin, scale, n):
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _nearest_in_grid(grid, qu, qv, guess):
-    """Grid position of the point nearest to ``(qu, qv)``; ``guess``: the first candidate's."""
+def _padded(limit):
+    """Squared bound ``limit`` with the margin that keeps ties and rounding inside (see the module notes)."""
+    return limit * (1.0 + 1e-9) + 1e-18
+
+
+@numba.njit(nogil=True, cache=True)
+def _runs(queries):
+    """The runs of ``queries`` (module notes): ``starts`` (R + 1,), run ``r`` being
+    ``queries[starts[r]:starts[r + 1]]``, and their bounding boxes (R, 4) ``(u_min, u_max, v_min, v_max)``.
+
+    They depend on the queries only: computed once for a whole population.
+    """
+    inverse = 1.0 / _TILE_PX
+    starts = np.empty(len(queries) + 1, dtype=np.int64)
+    boxes = np.empty((len(queries), 4))
+    n, first = 0, 0
+    while first < len(queries):
+        tile_u, tile_v = np.floor(queries[first, 0] * inverse), np.floor(queries[first, 1] * inverse)
+        low_u = high_u = queries[first, 0]
+        low_v = high_v = queries[first, 1]
+        last = first + 1
+        while (last < len(queries) and np.floor(queries[last, 0] * inverse) == tile_u
+               and np.floor(queries[last, 1] * inverse) == tile_v):
+            low_u, high_u = min(low_u, queries[last, 0]), max(high_u, queries[last, 0])
+            low_v, high_v = min(low_v, queries[last, 1]), max(high_v, queries[last, 1])
+            last += 1
+        starts[n] = first
+        boxes[n, 0], boxes[n, 1], boxes[n, 2], boxes[n, 3] = low_u, high_u, low_v, high_v
+        n += 1
+        first = last
+    starts[n] = len(queries)
+    return starts[:n + 1].copy(), boxes[:n].copy()
+
+
+@numba.njit(nogil=True, cache=True)
+def _match(grid, queries, runs, nearest):
+    """Original index of each query's nearest grid point, into ``nearest`` (K,), run by run (module notes).
+
+    ``runs``: :func:`_runs` of ``queries``.
+    """
     u, v, ids, start, u0, v0, scale, nx, ny = grid
-    best, best_d2 = guess, (u[guess] - qu) ** 2 + (v[guess] - qv) ** 2
-    if best_d2 * scale * scale > 4.0:
-        # The guess is more than two cells away (queries not in outline order,
-        # e.g. row-major edge pixels): a closer first candidate from the
-        # nearest non-empty ring of cells keeps the window small.
-        best, best_d2 = _ring_candidate(grid, qu, qv, best, best_d2)
-    # The margins (relative, and absolute for near-zero distances) keep
-    # points at exactly the first candidate's distance (ties) inside the
-    # window despite the rounding of sqrt and of the cell arithmetic.
-    reach = np.sqrt(best_d2) * (1.0 + 1e-9) + 1e-9
-    first_u, last_u = _cell_range(qu - reach, qu + reach, u0, scale, nx)
-    first_v, last_v = _cell_range(qv - reach, qv + reach, v0, scale, ny)
-    for row in range(first_v, last_v + 1):
-        for t in range(start[row * nx + first_u], start[row * nx + last_u + 1]):
-            d2 = (u[t] - qu) ** 2 + (v[t] - qv) ** 2
-            if d2 < best_d2 or (d2 == best_d2 and ids[t] < ids[best]):
-                best, best_d2 = t, d2
-    return best
+    starts, boxes = runs
+    candidates = np.empty(len(u), dtype=np.int64)
+    # The run's candidates in increasing original index, so that the first
+    # strict minimum is the lowest index among equally near points.
+    near_u, near_v, near_id = np.empty(len(u)), np.empty(len(u)), np.empty(len(u), dtype=np.int64)
+    guess = 0
+    for run in range(len(boxes)):
+        first, last = starts[run], starts[run + 1]
+        low_u, high_u, low_v, high_v = boxes[run, 0], boxes[run, 1], boxes[run, 2], boxes[run, 3]
+        # U^2 from the first candidate; from the ring of cells around the box if that is far.
+        limit = max(u[guess] - low_u, high_u - u[guess]) ** 2 + max(v[guess] - low_v, high_v - v[guess]) ** 2
+        if limit * scale * scale > 4.0:
+            centre_u, centre_v = 0.5 * (low_u + high_u), 0.5 * (low_v + high_v)
+            guess, _ = _ring_candidate(grid, centre_u, centre_v, guess,
+                                       (u[guess] - centre_u) ** 2 + (v[guess] - centre_v) ** 2)
+            limit = max(u[guess] - low_u, high_u - u[guess]) ** 2 + max(v[guess] - low_v, high_v - v[guess]) ** 2
+        padded = _padded(limit)
+        reach = np.sqrt(padded) + 1e-9
+        first_u, last_u = _cell_range(low_u - reach, high_u + reach, u0, scale, nx)
+        first_v, last_v = _cell_range(low_v - reach, high_v + reach, v0, scale, ny)
+        n = 0
+        for row in range(first_v, last_v + 1):
+            for t in range(start[row * nx + first_u], start[row * nx + last_u + 1]):
+                candidates[n] = t
+                # Branch-free append of the points within the current bound.
+                n += (max(low_u - u[t], u[t] - high_u, 0.0) ** 2
+                      + max(low_v - v[t], v[t] - high_v, 0.0) ** 2) <= padded
+                farthest = max(u[t] - low_u, high_u - u[t]) ** 2 + max(v[t] - low_v, high_v - v[t]) ** 2
+                if farthest < limit:
+                    limit, guess = farthest, t
+                    padded = _padded(limit)
+        kept = 0
+        for i in range(n):
+            t = candidates[i]
+            if max(low_u - u[t], u[t] - high_u, 0.0) ** 2 + max(low_v - v[t], v[t] - high_v, 0.0) ** 2 <= padded:
+                position = kept
+                while position > 0 and near_id[position - 1] > ids[t]:
+                    near_u[position], near_v[position] = near_u[position - 1], near_v[position - 1]
+                    near_id[position] = near_id[position - 1]
+                    position -= 1
+                near_u[position], near_v[position], near_id[position] = u[t], v[t], ids[t]
+                kept += 1
+        for k in range(first, last):
+            # The same squared distances as a search of all points would compare.
+            best, best_d2 = near_id[0], (near_u[0] - queries[k, 0]) ** 2 + (near_v[0] - queries[k, 1]) ** 2
+            for i in range(1, kept):
+                d2 = (near_u[i] - queries[k, 0]) ** 2 + (near_v[i] - queries[k, 1]) ** 2
+                if d2 < best_d2:
+                    best, best_d2 = near_id[i], d2
+            nearest[k] = best
 
 
 @numba.njit(nogil=True, cache=True)
 def _nearest_neighbours(points, queries):
     """Kernel of :func:`nearest_neighbours` (``points`` non-empty)."""
-    grid = _grid(points)
-    ids = grid[2]
     nearest = np.empty(len(queries), dtype=np.int64)
-    best = 0
-    for k in range(len(queries)):
-        best = _nearest_in_grid(grid, queries[k, 0], queries[k, 1], best)
-        nearest[k] = ids[best]
+    _match(_grid(points), queries, _runs(queries), nearest)
     return nearest
 
 
@@ -273,24 +368,18 @@ def _nearest_neighbours(points, queries):
 def _facing(mesh, faces, sources):
     """(N, F) 0/1: face turned towards each of N sources (as in ``contour_edge_mask``).
 
-    The face normals are computed once for all views.
+    Each face's normal is computed once and tested against every source.
     """
-    normals = np.empty((len(faces), 3))
-    for f in range(len(faces)):
-        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
-        e1x, e1y, e1z = mesh[b, 0] - mesh[a, 0], mesh[b, 1] - mesh[a, 1], mesh[b, 2] - mesh[a, 2]
-        e2x, e2y, e2z = mesh[c, 0] - mesh[a, 0], mesh[c, 1] - mesh[a, 1], mesh[c, 2] - mesh[a, 2]
-        normals[f, 0] = e1y * e2z - e1z * e2y
-        normals[f, 1] = e1z * e2x - e1x * e2z
-        normals[f, 2] = e1x * e2y - e1y * e2x
     # uint8 rather than bool: Numba loads and compares bytes faster than i1 flags.
     facing = np.empty((len(sources), len(faces)), dtype=np.uint8)
-    for n in range(len(sources)):
-        sx, sy, sz = sources[n, 0], sources[n, 1], sources[n, 2]
-        for f in range(len(faces)):
-            a = faces[f, 0]
-            facing[n, f] = (normals[f, 0] * (mesh[a, 0] - sx) + normals[f, 1] * (mesh[a, 1] - sy)
-                            + normals[f, 2] * (mesh[a, 2] - sz)) < 0.0
+    for f in range(len(faces)):
+        a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+        ax, ay, az = mesh[a, 0], mesh[a, 1], mesh[a, 2]
+        e1x, e1y, e1z = mesh[b, 0] - ax, mesh[b, 1] - ay, mesh[b, 2] - az
+        e2x, e2y, e2z = mesh[c, 0] - ax, mesh[c, 1] - ay, mesh[c, 2] - az
+        nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+        for n in range(len(sources)):
+            facing[n, f] = (nx * (ax - sources[n, 0]) + ny * (ay - sources[n, 1]) + nz * (az - sources[n, 2])) < 0.0
     return facing
 
 
@@ -350,8 +439,11 @@ def _edge_samples(mesh, edges, edge_faces, facing, spacing):
 
 
 @numba.njit(nogil=True, cache=True)
-def _view_cost(points, source, projection, contour, ray_origins, ray_directions):
-    """One view's F for silhouette ``points`` (``inf`` where match_view returns None)."""
+def _view_cost(points, source, projection, contour, ray_origins, ray_directions, runs):
+    """One view's F for silhouette ``points`` (``inf`` where match_view returns None).
+
+    ``runs``: :func:`_runs` of ``contour``.
+    """
     if len(points) == 0:
         return np.inf
     # Project as XRayView.project does: the inverse detector frame (the
@@ -364,13 +456,11 @@ def _view_cost(points, source, projection, contour, ray_origins, ray_directions)
             return np.inf
         pixels[j, 0] = (projection[0, 0] * dx + projection[0, 1] * dy + projection[0, 2] * dz) / depth
         pixels[j, 1] = (projection[1, 0] * dx + projection[1, 1] * dy + projection[1, 2] * dz) / depth
-    grid = _grid(pixels)
-    ids = grid[2]
+    nearest = np.empty(len(contour), dtype=np.int64)
+    _match(_grid(pixels), contour, runs, nearest)
     total = 0.0
-    best = 0
     for k in range(len(contour)):
-        best = _nearest_in_grid(grid, contour[k, 0], contour[k, 1], best)
-        j = ids[best]
+        j = nearest[k]
         ox = points[j, 0] - ray_origins[k, 0]
         oy = points[j, 1] - ray_origins[k, 1]
         oz = points[j, 2] - ray_origins[k, 2]
@@ -382,21 +472,62 @@ def _view_cost(points, source, projection, contour, ray_origins, ray_directions)
     return total
 
 
-@numba.njit(parallel=True, nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True)
 def _population_costs(vertices, faces, edges, edge_faces, sources, projections, contours, view_starts,
                       ray_origins, ray_directions, spacing):
     """Kernel of :func:`population_costs` (``spacing == 0``: contour-edge vertices)."""
+    runs = [_runs(contours[view_starts[n]:view_starts[n + 1]]) for n in range(len(sources))]
     costs = np.empty(len(vertices))
-    for p in numba.prange(len(vertices)):
+    for p in range(len(vertices)):
         facing = _facing(vertices[p], faces, sources)
         cost = 0.0
         for n in range(len(sources)):
             first, last = view_starts[n], view_starts[n + 1]
             cost += _view_cost(_silhouette_points(vertices[p], edges, edge_faces, facing[n], spacing),
                                sources[n], projections[n], contours[first:last],
-                               ray_origins[first:last], ray_directions[first:last])
+                               ray_origins[first:last], ray_directions[first:last], runs[n])
         costs[p] = cost
     return costs
+
+
+def posed_vertices(vertices, rotations, scales, translations) -> np.ndarray:
+    """``scales[p] * rotations[p] @ x + translations[p]`` for every vertex ``x`` and pose ``p``.
+
+    The same multiplications and additions in the same order on every CPU
+    (NumPy's ``@`` goes through BLAS, whose rounding depends on the CPU and
+    the thread count; see :mod:`femtrack_core.reproducible`), and faster than
+    ``einsum``.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+    rotations : (P, 3, 3) float
+    scales : (P,) float
+    translations : (P, 3) float, mm
+
+    Returns
+    -------
+    posed : (P, V, 3) float, mm
+    """
+    vertices = as_array("vertices", vertices, (None, 3))
+    rotations = as_array("rotations", rotations, (None, 3, 3))
+    scales = as_array("scales", scales, (len(rotations),))
+    translations = as_array("translations", translations, (len(rotations), 3))
+    return _posed_vertices(np.ascontiguousarray(vertices), np.ascontiguousarray(rotations), scales,
+                           np.ascontiguousarray(translations))
+
+
+@numba.njit(nogil=True, cache=True)
+def _posed_vertices(vertices, rotations, scales, translations):
+    posed = np.empty((len(rotations), len(vertices), 3))
+    for p in range(len(rotations)):
+        r = rotations[p]
+        for i in range(len(vertices)):
+            x, y, z = vertices[i, 0], vertices[i, 1], vertices[i, 2]
+            for axis in range(3):
+                posed[p, i, axis] = (scales[p] * (r[axis, 0] * x + r[axis, 1] * y + r[axis, 2] * z)
+                                     + translations[p, axis])
+    return posed
 
 
 def gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, contour, ray_origins, ray_directions,
@@ -495,15 +626,12 @@ def _gauss_newton_view(mesh, faces, edges, edge_faces, source, projection, conto
             return ends, along, points, pixels, nearest, distances, 0.0, -1
         pixels[j, 0] = (projection[0, 0] * dx + projection[0, 1] * dy + projection[0, 2] * dz) / depth
         pixels[j, 1] = (projection[1, 0] * dx + projection[1, 1] * dy + projection[1, 2] * dz) / depth
-    grid = _grid(pixels)
-    ids = grid[2]
+    _match(_grid(pixels), contour, _runs(contour), nearest)
     n_parameters = len(gradient)
     row = np.empty(7)
-    best, weighted, used = 0, 0.0, 0
+    weighted, used = 0.0, 0
     for k in range(len(contour)):
-        best = _nearest_in_grid(grid, contour[k, 0], contour[k, 1], best)
-        j = ids[best]
-        nearest[k] = j
+        j = nearest[k]
         ox, oy, oz = points[j, 0] - ray_origins[k, 0], points[j, 1] - ray_origins[k, 1], points[j, 2] - ray_origins[k, 2]
         dx, dy, dz = ray_directions[k, 0], ray_directions[k, 1], ray_directions[k, 2]
         t = ox * dx + oy * dy + oz * dz

@@ -18,8 +18,9 @@ from scipy.spatial.transform import Rotation
 from femtrack_core._checks import as_array
 from femtrack_core.cost import silhouette_cost
 from femtrack_core.ga import GAConfig, minimise_ga
+from femtrack_core.kernels import posed_vertices
 from femtrack_core.silhouette import MeshTopology
-from femtrack_core.transform import EULER_SEQUENCE, SimilarityTransform
+from femtrack_core.transform import SimilarityTransform, euler_quaternions
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,7 @@ class PoseSearch:
 
 def search_pose_ga(vertices, topology: MeshTopology, observations, start: SimilarityTransform,
                    rng: np.random.Generator, *, config: GAConfig, half_range, silhouette: str,
-                   fit_scale: bool) -> PoseSearch:
+                   fit_scale: bool, executor=None) -> PoseSearch:
     """Minimise F_pose with the GA around ``start``.
 
     Parameters
@@ -63,6 +64,9 @@ def search_pose_ga(vertices, topology: MeshTopology, observations, start: Simila
     fit_scale : bool
         Search the scale too; otherwise its gene is held at 0 (the GA still
         draws it, harmlessly, so a seed gives the same draws either way).
+    executor : concurrent.futures.Executor, optional
+        Threads for the cost of each generation (two halves of the
+        population); the result does not depend on it.
 
     Returns
     -------
@@ -80,7 +84,8 @@ def search_pose_ga(vertices, topology: MeshTopology, observations, start: Simila
         deltas = deltas * gene_mask
         posed, valid = posed_population(vertices, start, deltas)
         costs = np.full(len(deltas), np.inf)
-        costs[valid] = silhouette_cost(posed[valid], topology, observations, silhouette=silhouette)
+        costs[valid] = silhouette_cost(posed[valid], topology, observations, silhouette=silhouette,
+                                       executor=executor)
         matching_s += time.perf_counter() - started
         return costs
 
@@ -106,10 +111,9 @@ def posed_population(vertices, start: SimilarityTransform, deltas) -> tuple[np.n
         False where the scale would not be positive (those rows are garbage).
     """
     deltas = as_array("deltas", deltas, (None, 7))
-    rotations = (start.rotation * Rotation.from_euler(EULER_SEQUENCE, deltas[:, :3], degrees=True)).as_matrix()
+    # As SimilarityTransform.perturbed, batched; without libm's sin/cos or
+    # BLAS, so that the GA sees the same bits on every machine.
+    rotations = (start.rotation * Rotation.from_quat(euler_quaternions(deltas[:, :3]))).as_matrix()
     scales = start.scale + deltas[:, 6]
     translations = start.translation + deltas[:, 3:6]
-    # Batched matmul (BLAS per individual), several times faster than the equivalent einsum.
-    posed = scales[:, None, None] * (vertices @ rotations.transpose(0, 2, 1)) + translations[:, None, :]
-    return posed, scales > 0
-
+    return posed_vertices(vertices, rotations, scales, translations), scales > 0
