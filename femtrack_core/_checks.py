@@ -48,6 +48,19 @@ def as_array(name: str, value, shape: tuple, *, dtype=float) -> np.ndarray:
     return array
 
 
+def as_image(name: str, image, *, finite: bool = True) -> np.ndarray:
+    """Return ``image`` as a non-empty (H, W) real array (no copy); with ``finite``, NaN and infinities refused."""
+    array = np.asarray(image)
+    if array.ndim != 2 or array.size == 0:
+        raise ValueError(f"{name}: expected a non-empty (H, W) array, got shape {array.shape}")
+    if array.dtype.kind not in "biuf":
+        raise ValueError(f"{name}: expected a real numeric array, got dtype {array.dtype}")
+    if finite and array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+        raise ValueError(f"{name}: expected finite values, got {int(np.count_nonzero(~np.isfinite(array)))} "
+                         "NaN or infinite pixels")
+    return array
+
+
 def as_mask(name: str, mask, shape) -> np.ndarray:
     """Return ``mask`` as a bool array after checking that its shape is ``shape`` (an image's)."""
     mask = np.asarray(mask)

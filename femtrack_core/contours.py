@@ -14,7 +14,7 @@ from scipy import ndimage
 from skimage import feature, measure
 
 from femtrack_core import _canny_band
-from femtrack_core._checks import as_array, as_mask, positive, positive_int
+from femtrack_core._checks import as_array, as_image, as_mask, positive, positive_int
 from femtrack_core.reproducible import exp
 from femtrack_core.geometry import XRayView
 
@@ -360,11 +360,8 @@ def band_edges(image, silhouette_pixels, silhouette_normals=None, *, band_px: fl
 
 
 def _as_kernel_image(image) -> np.ndarray:
-    array = np.asarray(image)
-    if array.ndim != 2 or array.size == 0:
-        raise ValueError(f"image: expected a non-empty (H, W) array, got shape {array.shape}")
-    if array.dtype.kind not in "biuf":
-        raise ValueError(f"image: expected a real numeric array, got dtype {array.dtype}")
+    # Finiteness is checked with the image's range in band_edges (one pass for both).
+    array = as_image("image", image, finite=False)
     if array.dtype == bool:
         return array.view(np.uint8)
     if array.dtype.type not in _KERNEL_DTYPES or not array.dtype.isnative:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import ndimage
 
-from femtrack_core._checks import as_array, as_mask, positive
+from femtrack_core._checks import as_array, as_image, as_mask, positive
 
 #: Image polarities: ``"bright"`` (bone bright, as DRRs), ``"dark"`` (bone dark, the usual fluoroscopy
 #: display), ``"auto"`` (decided per view from the image at initialisation).
@@ -112,7 +112,7 @@ def detect_field_of_view(image, *, margin_px: float = 6.0) -> FieldOfView:
     -------
     FieldOfView
     """
-    image = _as_image(image)
+    image = as_image("image", image)
     if not margin_px >= 0:
         raise ValueError(f"margin_px: expected a number >= 0, got {margin_px!r}")
     height, width = image.shape
@@ -189,7 +189,7 @@ class IntensityWindow:
         ValueError
             If the mask leaves no pixel.
         """
-        image = _as_image(image)
+        image = as_image("image", image)
         low_pct, high_pct = (float(p) for p in (WINDOW_PERCENTILES if percentiles is None else percentiles))
         if not 0.0 <= low_pct < high_pct <= 100.0:
             raise ValueError(f"percentiles: expected 0 <= low < high <= 100, got {percentiles!r}")
@@ -245,7 +245,7 @@ def outline_contrast(image, pixels, normals, *, mask=None, depths_px=(2.0, 4.0, 
     contrast : (J,) float
         In the image's grey levels; NaN where a side had no usable sample.
     """
-    image = _as_image(image)
+    image = as_image("image", image)
     pixels = as_array("pixels", pixels, (None, 2))
     normals = as_array("normals", normals, (len(pixels), 2))
     depths = np.asarray([positive("depths_px", d) for d in depths_px])
@@ -287,18 +287,6 @@ def bright_fraction(contrast) -> tuple[float, int]:
 
 
 # ----------------------------------------------------------------- internals
-def _as_image(image) -> np.ndarray:
-    array = np.asarray(image)
-    if array.ndim != 2 or array.size == 0:
-        raise ValueError(f"image: expected a non-empty (H, W) array, got shape {array.shape}")
-    if array.dtype.kind not in "biuf":
-        raise ValueError(f"image: expected a real numeric array, got dtype {array.dtype}")
-    if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
-        raise ValueError(f"image: expected finite values, got {int(np.count_nonzero(~np.isfinite(array)))} "
-                         "NaN or infinite pixels")
-    return array
-
-
 def _block_mean(image: np.ndarray, factor: int) -> np.ndarray:
     """Mean over ``factor`` x ``factor`` blocks (the ragged last row/column of blocks is averaged too)."""
     if factor == 1:
