@@ -62,3 +62,24 @@ def test_an_interrupted_run_leaves_nothing_that_blocks_the_next(bags, tmp_path, 
     assert "interrupted; no output written" in stderr and "Traceback" not in stderr
     assert not output.exists()
     assert track(source, "-o", output).returncode == 0  # the rerun is not blocked
+
+
+def test_a_signal_during_deserialisation_is_an_interruption(bags, tmp_path, monkeypatch):
+    # Before: a SIGTERM that arrived while rclpy deserialised a message became the bag reader's
+    # "cannot deserialize" error (exit 1, the output left behind) instead of an interruption.
+    from femtrack_ros.bag import reader
+    from femtrack_ros.tools import track_command
+
+    def signal_arrives(data, cls):
+        track_command._raise_interrupted(signal.SIGTERM, None)
+
+    monkeypatch.setattr(reader, "deserialize_message", signal_arrives)
+    source, _ = bags
+    output = tmp_path / "out"
+    previous = {number: signal.getsignal(number) for number in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)}
+    try:
+        assert track_command.main([str(source), "-o", str(output)]) == 130
+    finally:
+        for number, handler in previous.items():
+            signal.signal(number, handler)
+    assert not output.exists()

@@ -43,8 +43,12 @@ OUTPUT_TOPICS = {
 _POSED = (TrackerState.STATUS_OK, TrackerState.STATUS_INITIALISING)
 
 
-class _Interrupted(Exception):
-    """SIGTERM or SIGHUP: stop as on Ctrl-C."""
+class _Interrupted(BaseException):
+    """SIGTERM or SIGHUP: stop as on Ctrl-C.
+
+    A BaseException, like KeyboardInterrupt, so that no ``except Exception`` on the way (the bag
+    reader's deserialisation guard, say) turns the signal into an ordinary error.
+    """
 
 
 def track_bag(input_path, output_path, config: NodeConfig, *, progress=None, with_inputs: bool = False,
