@@ -20,7 +20,7 @@ export ROS_DOMAIN_ID
 # The demo uses a fixed domain so that a second terminal can watch it (see README).
 DEMO_DOMAIN_ID ?= 42
 
-.PHONY: venv test demo ssm benchmark benchmark-speed jtml clean distclean
+.PHONY: venv test demo ssm benchmark benchmark-speed benchmark-live jtml clean distclean
 
 venv: $(STAMP)
 
@@ -48,6 +48,12 @@ benchmark: $(STAMP)
 # make benchmark-speed SPEED_ARGS="--patients S05 --modes default"
 benchmark-speed: $(STAMP)
 	$(PY) -m femtrack_ros.benchmarks.speed --output docs/benchmark $(SPEED_ARGS)
+
+# Live (issue 15): a 1024^2 femur sequence at 30 Hz into the node over DDS on loopback for
+# 3 minutes; prints one `live: ...` line, writes docs/benchmark/live.json. E.g.
+# make benchmark-live LIVE_ARGS="--seconds 60 -p queue_policy:=all"
+benchmark-live: $(STAMP)
+	$(PY) -m femtrack_ros.benchmarks.live --output docs/benchmark $(LIVE_ARGS)
 
 # The real JTML biplane example (../shared/data/jtml-biplane-tka): tracks the
 # femoral implant through its 40 frames in both modes, checks JTML's pose

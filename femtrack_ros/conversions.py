@@ -21,6 +21,7 @@ the rays and is given separately (:func:`camera_info_to_view`).
 
 from __future__ import annotations
 
+import array as pyarray
 import math
 
 import numpy as np
@@ -63,7 +64,11 @@ def ns_to_stamp(nanoseconds: int) -> Time:
 
 # ------------------------------------------------------------------- images
 def image_to_array(message: Image, *, max_pixels: int = MAX_IMAGE_PIXELS) -> np.ndarray:
-    """``sensor_msgs/Image`` (mono8, mono16, 32FC1) to a (H, W) array (a copy).
+    """``sensor_msgs/Image`` (mono8, mono16, 32FC1) to a (H, W) array.
+
+    A read-only view of the message's data where it can be (packed rows,
+    native byte order): no copy of a 1024^2 image at 30 Hz per view. Rows
+    padded by ``step`` or big-endian data are copied.
 
     Raises
     ------
@@ -85,10 +90,14 @@ def image_to_array(message: Image, *, max_pixels: int = MAX_IMAGE_PIXELS) -> np.
     data = message.data
     if len(data) != step * height:
         raise ConversionError(f"data: expected step * height = {step * height} bytes, got {len(data)}")
-    buffer = np.frombuffer(bytes(data) if not isinstance(data, (bytes, bytearray)) else data, dtype=np.uint8)
+    buffer = np.frombuffer(data, dtype=np.uint8)  # bytes or the array.array rclpy deserialises to: a view
     rows = buffer.reshape(height, step)[:, :row_bytes]
-    array = rows.copy().view(dtype.newbyteorder(">" if message.is_bigendian else "<")).reshape(height, width)
-    array = array.astype(dtype.newbyteorder("="))
+    array = rows.view(dtype.newbyteorder(">" if message.is_bigendian else "<"))
+    if not array.dtype.isnative:
+        array = array.astype(dtype)
+    elif step != row_bytes:
+        array = np.ascontiguousarray(array)
+    array.flags.writeable = False  # it may be the message's own memory
     if dtype.kind == "f" and not np.all(np.isfinite(array)):
         raise ConversionError("data: expected finite 32FC1 pixels, got NaN or infinite values")
     return array
@@ -259,8 +268,13 @@ def silhouette_to_msg(view_name: str, silhouette_pixels, contour_pixels, header:
     silhouette_pixels = np.asarray(silhouette_pixels, dtype=np.float32).reshape(-1, 2)
     contour_pixels = np.asarray(contour_pixels, dtype=np.float32).reshape(-1, 2)
     return Silhouette(header=header, view=view_name,
-                      silhouette_u=silhouette_pixels[:, 0].tolist(), silhouette_v=silhouette_pixels[:, 1].tolist(),
-                      contour_u=contour_pixels[:, 0].tolist(), contour_v=contour_pixels[:, 1].tolist())
+                      silhouette_u=_floats(silhouette_pixels[:, 0]), silhouette_v=_floats(silhouette_pixels[:, 1]),
+                      contour_u=_floats(contour_pixels[:, 0]), contour_v=_floats(contour_pixels[:, 1]))
+
+
+def _floats(values: np.ndarray) -> pyarray.array:
+    """A float32[] field's value as an array.array: 20x faster than a list (5 ms for 10^4 points)."""
+    return pyarray.array("f", np.ascontiguousarray(values, dtype=np.float32).tobytes())
 
 
 def mesh_points(vertices_mm, faces) -> list:

@@ -41,7 +41,9 @@
     side: "auto"
     # Contour edges fitted in default mode: 'all' (bone) or 'outer' (only the outer outline: solid implants show no folds inside their shadow); one of 'all', 'outer'; read-only
     silhouette: "all"
-    # Paired frames waiting for the tracker before new ones are refused (each refused frame still gets a LOST state); an integer in [1, 100000]
+    # Frames arriving while the tracker is busy: 'latest' (live: only the newest pair waits, each pair it replaces gets a LOST state 'skipped: tracker busy') or 'all' (replays, validation: every frame tracked in order); one of 'latest', 'all'; read-only
+    queue_policy: "latest"
+    # With queue_policy 'all': paired frames waiting for the tracker before new ones are refused (each refused frame still gets a LOST state); an integer in [1, 100000]
     max_pending_frames: 100
     # Publish overlay images (X-ray, contour green, silhouette red): for inspection; about 8 ms and 6 MB per 1024^2 frame; true or false
     publish_overlays: false

@@ -18,10 +18,16 @@ from the next frame); the others are read-only.
 Names are relative to the node's namespace (``/femtrack`` by default, so the
 topics are ``/femtrack/...``; ``-r __ns:=/knee1`` moves them all). Image
 callbacks only pair messages (:class:`~femtrack_ros.sync.PairSynchroniser`) and
-queue the pair; a worker thread tracks frames in order, so a slow frame (the
-GA at t = 0) never makes DDS drop images. Every paired frame yields one
-``state``; a frame that cannot be queued (``max_pending_frames``) still gets its
-state, with status LOST and the reason.
+hand the pair to a worker thread that tracks, so a slow frame (the GA at
+t = 0 or on recovery) never makes DDS drop images. ``queue_policy``: with
+``latest`` (live) only the newest pair waits for the worker, a pair it replaces
+is answered at once, LOST "skipped: tracker busy", and the worker then takes the
+newest; with ``all`` (replays) every pair is tracked in order, and a pair that
+cannot be queued (``max_pending_frames``) is answered LOST with the reason.
+Every paired frame yields one ``state`` (``header.stamp`` the pair's stamp,
+``frame_index`` its place in pairing order). Images DDS lost before the callback
+saw them are counted per view from the publication sequence numbers
+(:class:`~femtrack_ros.sync.PublicationGaps`) and reported in ``/diagnostics``.
 
 Run: ``femtrack node [--ros-args -p mode:=paper ...]``, ``python -m femtrack_ros.node``
 or, on a full ROS install, ``ros2 run femtrack femtrack_node``.
@@ -53,9 +59,12 @@ from femtrack_ros import topics
 from femtrack_ros.conversions import ConversionError
 from femtrack_ros.parameters import BY_NAME, SPECS, NodeConfig, ParameterError, config_from_values, help_text
 from femtrack_ros.processing import FrameOutputs, FrameProcessor, InputAssembler, PairedFrame
+from femtrack_ros.sync import PublicationGaps
 
 NODE_NAME = topics.NODE_NAME
 IMAGE_QOS_CHECK_PERIOD_S = 0.5  # how soon `image_qos: auto` follows a new image publisher's QoS
+#: The state message of a frame ``queue_policy: latest`` did not track.
+SKIPPED = "skipped: tracker busy"
 
 
 class FemtrackNode(LifecycleNode):
@@ -86,6 +95,8 @@ class FemtrackNode(LifecycleNode):
         self._inputs: InputAssembler | None = None
         self._lock = threading.Lock()
         self._work: queue.Queue = queue.Queue()
+        # queue_policy latest: the newest pair waiting for the worker (a "latest" item in _work announces it).
+        self._pending: PairedFrame | None = None
         self._worker: threading.Thread | None = None
         self._active = False
         self._image_subscriptions: list = []
@@ -95,6 +106,9 @@ class FemtrackNode(LifecycleNode):
         self._outputs = {}
         self._input_errors = 0
         self._frames_out = 0
+        self._skipped = 0
+        self._refused = 0
+        self._dds_lost = (PublicationGaps(), PublicationGaps())
         self._last_error = ""
 
     # ------------------------------------------------------------ parameters
@@ -233,8 +247,10 @@ class FemtrackNode(LifecycleNode):
             self._timers.append(self.create_timer(IMAGE_QOS_CHECK_PERIOD_S, self._follow_image_publishers))
 
     def _subscribe_image(self, view: int, qos: QoSProfile):
+        # A two-argument callback: rclpy passes the message info (publication sequence number) too.
+        self._dds_lost[view].restart()
         return self.create_subscription(Image, (topics.IMAGE_A, topics.IMAGE_B)[view],
-                                        lambda m: self._on_image(view, m), qos)
+                                        lambda message, info: self._on_image(view, message, info), qos)
 
     def _follow_image_publishers(self) -> None:
         """``image_qos: auto``: reliable unless an image publisher offers only best effort (which a reliable
@@ -262,6 +278,8 @@ class FemtrackNode(LifecycleNode):
         for subscription in self._image_subscriptions + self._input_subscriptions:
             self.destroy_subscription(subscription)
         self._image_subscriptions, self._input_subscriptions = [], []
+        with self._lock:
+            self._pending = None
         if self._reset_service is not None:
             self.destroy_service(self._reset_service)
             self._reset_service = None
@@ -278,17 +296,31 @@ class FemtrackNode(LifecycleNode):
             yield from (value if isinstance(value, tuple) else (value,))
 
     # ------------------------------------------------------------- callbacks
-    def _on_image(self, view: int, message: Image) -> None:
-        if not self._active:
-            return
+    def _on_image(self, view: int, message: Image, info: dict) -> None:
+        received = time.monotonic()
+        skipped = []
         with self._lock:
-            for frame in self._inputs.add_image(view, message, time.monotonic()):
-                # A full queue still yields the frame's state, in order, from the
-                # worker; a refused frame waits without its images (bounded memory).
-                if self._work.qsize() >= self._settings.max_pending_frames:
-                    self._work.put(("refused", PairedFrame(frame.stamp_ns, (), (), frame.received, frame.sequence)))
+            self._dds_lost[view].add(info["publication_sequence_number"])
+            if not self._active:
+                return
+            for frame in self._inputs.add_image(view, message, received):
+                if self._settings.queue_policy == "latest":
+                    replaced, self._pending = self._pending, frame
+                    if replaced is None:
+                        self._work.put(("latest",))
+                    else:
+                        skipped.append(replaced)
+                        self._skipped += 1
+                elif self._work.qsize() >= self._settings.max_pending_frames:
+                    # A full queue still yields the frame's state, in order, from the
+                    # worker; a refused frame waits without its images (bounded memory).
+                    self._refused += 1
+                    self._work.put(("refused", PairedFrame(frame.stamp_ns, (), (), frame.received, frame.sequence,
+                                                           frame.index)))
                 else:
                     self._work.put(("frame", frame))
+        for frame in skipped:  # answered now, while the worker tracks a newer one
+            self._publish(self._processor.not_tracked(frame, SKIPPED))
 
     def _on_calibration(self, view: int, message) -> None:
         try:
@@ -340,11 +372,18 @@ class FemtrackNode(LifecycleNode):
         elif kind == "apply":
             processor.apply(item[1])
         elif kind == "refused":
-            self._publish(processor.refused(
+            self._publish(processor.not_tracked(
                 item[1], f"frame not processed: {self._settings.max_pending_frames} frames already waiting"))
         else:
+            if kind == "latest":
+                with self._lock:
+                    frame, self._pending = self._pending, None
+                if frame is None:  # cleared by a cleanup
+                    return
+            else:
+                frame = item[1]
             sequences = processor.counters.sequences
-            outputs = processor.process(item[1])
+            outputs = processor.process(frame)
             if processor.counters.sequences != sequences:
                 self.get_logger().info(f"new sequence ({sequences + 1} so far): image stamps went back by more than "
                                        "sync_slop (a replay started again); tracking it from its landmarks or "
@@ -365,14 +404,15 @@ class FemtrackNode(LifecycleNode):
         for publisher, message in zip(self._outputs["overlays"], outputs.overlays):
             publisher.publish(message)
         self._outputs["state"].publish(outputs.state)
-        self._frames_out += 1
+        with self._lock:
+            self._frames_out += 1
 
     def _publish_diagnostics(self) -> None:
         if not self._active:
             return
         sync = self._inputs.synchroniser.counters
         counters = self._processor.counters
-        latencies = counters.latencies[-100:]
+        latencies = list(counters.latencies)[-100:]
         level = DiagnosticStatus.OK
         message = "tracking"
         if counters.bad_input or self._input_errors:
@@ -383,7 +423,11 @@ class FemtrackNode(LifecycleNode):
         values = {
             "images received (view a, view b)": f"{sync.received_a}, {sync.received_b}",
             "frames paired": sync.paired, "frames out (state messages)": self._frames_out,
+            "images lost by DDS (view a, view b)": f"{self._dds_lost[0].lost}, {self._dds_lost[1].lost}",
             "images not paired (view a, view b)": f"{sync.dropped_a}, {sync.dropped_b}",
+            "queue policy": self._settings.queue_policy,
+            "frames skipped (tracker busy)": self._skipped,
+            "frames refused (queue full)": self._refused,
             "stamps out of order": sync.out_of_order, "sequences started (stamps jumped back)": counters.sequences,
             "frames waiting": self._work.qsize(), "image QoS (view a, view b)": image_qos,
             "ok": counters.ok, "initialising": counters.initialising, "lost": counters.lost,

@@ -38,6 +38,9 @@ from femtrack_core.tracker import MODES, TrackerConfig
 from femtrack_core.tracker_config import SIDE_RULES, SILHOUETTE_RULES
 from femtrack_ros.topics import DEFAULT_NAMESPACE, IMAGE_QOS_CHOICES, NODE_NAME
 
+#: ``queue_policy`` values: keep the newest pair only, or every pair in order.
+QUEUE_POLICIES = ("latest", "all")
+
 
 class ParameterError(ValueError):
     """A parameter value is refused; the message names the parameter, the value and what is allowed."""
@@ -227,8 +230,11 @@ SPECS = (
          "(the shape model is mirrored for the other knee)", choices=SIDE_RULES, tracker=True),
     Spec("silhouette", "all", "Contour edges fitted in default mode: 'all' (bone) or 'outer' (only the outer "
          "outline: solid implants show no folds inside their shadow)", choices=SILHOUETTE_RULES, tracker=True),
-    Spec("max_pending_frames", 100, "Paired frames waiting for the tracker before new ones are refused "
-         "(each refused frame still gets a LOST state)", low=1, high=100000, live=True),
+    Spec("queue_policy", "latest", "Frames arriving while the tracker is busy: 'latest' (live: only the newest "
+         "pair waits, each pair it replaces gets a LOST state 'skipped: tracker busy') or 'all' (replays, "
+         "validation: every frame tracked in order)", choices=QUEUE_POLICIES),
+    Spec("max_pending_frames", 100, "With queue_policy 'all': paired frames waiting for the tracker before new "
+         "ones are refused (each refused frame still gets a LOST state)", low=1, high=100000, live=True),
     Spec("publish_overlays", False, "Publish overlay images (X-ray, contour green, silhouette red): for "
          "inspection; about 8 ms and 6 MB per 1024^2 frame", live=True),
     Spec("world_frame", "world", "frame_id of the poses and parent of model_frame on /tf: the frame of the "

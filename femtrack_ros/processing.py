@@ -13,6 +13,7 @@ only when the status is OK or INITIALISING, and with it the anatomical pose,
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -35,6 +36,8 @@ from femtrack_ros.parameters import NodeConfig, field_of_view_masks
 from femtrack_ros.sync import CalibrationBuffer, PairSynchroniser
 
 VIEW_NAMES = ("view_a", "view_b")
+#: Latencies kept for diagnostics (the last ones).
+LATENCIES_KEPT = 1000
 
 
 @dataclass(frozen=True)
@@ -46,6 +49,7 @@ class PairedFrame:
     views: tuple
     received: float
     sequence: int = 0  # stamps that jumped back start a new one (a replay started again)
+    index: int = 0  # paired frames before this one (the state's frame_index)
 
 
 class InputAssembler:
@@ -68,6 +72,7 @@ class InputAssembler:
         self.synchroniser = PairSynchroniser(slop_ns, queue_size)
         self._calibrations = (CalibrationBuffer(), CalibrationBuffer())
         self._pixel_spacing = camera_info_pixel_spacing_m
+        self._paired = 0
 
     @classmethod
     def from_config(cls, config: NodeConfig) -> "InputAssembler":
@@ -84,9 +89,13 @@ class InputAssembler:
 
     def add_image(self, view: int, message: Image, received: float) -> list[PairedFrame]:
         """Add one view's image; returns the frames it completes."""
-        pairs = self.synchroniser.add(view, stamp_to_ns(message.header.stamp), message)
-        return [PairedFrame(stamp, (image_a, image_b), tuple(b.lookup(stamp) for b in self._calibrations), received,
-                            sequence) for stamp, image_a, image_b, sequence in pairs]
+        frames = []
+        for stamp, image_a, image_b, sequence in self.synchroniser.add(view, stamp_to_ns(message.header.stamp),
+                                                                        message):
+            frames.append(PairedFrame(stamp, (image_a, image_b), tuple(b.lookup(stamp) for b in self._calibrations),
+                                      received, sequence, self._paired))
+            self._paired += 1
+        return frames
 
     def clear(self) -> None:
         """Forget waiting images (calibrations stay: a static rig publishes them once)."""
@@ -121,7 +130,8 @@ class ProcessorCounters:
     last_lost_reason: str = ""
     #: Per view, how the last tracked frame's image was read (polarity, field of view, window).
     image_notes: tuple = ()
-    latencies: list = field(default_factory=list)
+    #: Latencies (s) of the last processed frames, bounded (a node runs for hours).
+    latencies: deque = field(default_factory=lambda: deque(maxlen=LATENCIES_KEPT))
 
 
 class FrameProcessor:
@@ -171,7 +181,6 @@ class FrameProcessor:
         # The latest landmarks or initial pose, and the stamp of the last one used.
         self._initialisation: Landmarks | PoseWithCovarianceStamped | None = None
         self._initialisation_used_ns: int | None = None
-        self._frame_index = 0
         self.counters = ProcessorCounters()
         #: The tracker's result of the last processed frame (None if it was not tracked).
         self.last_result: FrameResult | None = None
@@ -238,8 +247,7 @@ class FrameProcessor:
         stamp_ns, images, views, received = frame.stamp_ns, frame.images, frame.views, frame.received
         if frame.sequence != self._sequence:
             self._start_sequence(frame.sequence)
-        index = self._frame_index
-        self._frame_index += 1
+        index = frame.index
         self.counters.frames += 1
         self.last_result = None
         header = Header(stamp=ns_to_stamp(stamp_ns), frame_id=self._world_frame)
@@ -324,14 +332,15 @@ class FrameProcessor:
         self.last_initialisation = self._tracker.initialise(views, pixels_a, pixels_b)
         return True
 
-    def refused(self, frame: PairedFrame, reason: str) -> FrameOutputs:
-        """The state of a frame that is not tracked (e.g. the node's queue is full): LOST with the reason."""
-        index = self._frame_index
-        self._frame_index += 1
-        self.counters.frames += 1
-        self.counters.lost += 1
+    def not_tracked(self, frame: PairedFrame, reason: str) -> FrameOutputs:
+        """The state of a frame the tracker does not see (skipped, queue full): LOST with the reason.
+
+        It changes nothing in the processor (the track's last pose stays the
+        warm start; the caller counts such frames), so the node may call it
+        from its image callbacks while the worker tracks.
+        """
         header = Header(stamp=ns_to_stamp(frame.stamp_ns), frame_id=self._world_frame)
-        return FrameOutputs(self._state(header, index, TrackerState.STATUS_LOST, reason, frame.received))
+        return FrameOutputs(self._state(header, frame.index, TrackerState.STATUS_LOST, reason, frame.received))
 
     def _state(self, header, index, status, text, received, result=None) -> TrackerState:
         state = TrackerState(header=header, status=status, message=text, frame_index=index)

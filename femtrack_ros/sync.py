@@ -16,6 +16,9 @@ its sequence number, and the first pair of a new one says so.
 :class:`CalibrationBuffer` keeps each view's recent calibrations, so that an
 image is processed with the calibration valid at its stamp (in the paper's
 protocol the views move every frame).
+
+:class:`PublicationGaps` counts the messages of a topic that the middleware
+lost before the subscription saw them, from the publisher's sequence numbers.
 """
 
 from __future__ import annotations
@@ -196,3 +199,40 @@ class CalibrationBuffer:
 
     def clear(self) -> None:
         self._entries.clear()
+
+
+#: rmw's sequence number when the middleware does not provide one (``RMW_MESSAGE_INFO_SEQUENCE_NUMBER_UNSUPPORTED``).
+SEQUENCE_NUMBER_UNSUPPORTED = 2 ** 64 - 1
+
+
+class PublicationGaps:
+    """Messages of one topic lost before they were taken, counted from publication sequence numbers.
+
+    A DDS writer numbers its messages 1, 2, 3, ... (``publication_sequence_number``
+    in rclpy's message info, Fast DDS and Cyclone DDS provide it); a jump from
+    ``n`` to ``n + k`` means ``k - 1`` messages were published and never reached
+    the callback (lost on the way, or overwritten in a full KEEP_LAST history).
+    rclpy does not say which writer sent a message, so a number at or below the
+    last one is taken as a new publisher (restarted): counting starts again
+    there. One publisher per topic is assumed (several interleave their numbers).
+    """
+
+    def __init__(self):
+        self._last: int | None = None
+        #: Messages lost so far.
+        self.lost = 0
+
+    def add(self, sequence_number: int) -> int:
+        """Note a message's publication sequence number; returns how many were lost just before it."""
+        if sequence_number == SEQUENCE_NUMBER_UNSUPPORTED:
+            return 0
+        last, self._last = self._last, sequence_number
+        if last is None or sequence_number <= last:
+            return 0
+        gap = sequence_number - last - 1
+        self.lost += gap
+        return gap
+
+    def restart(self) -> None:
+        """Forget the last number (the subscription was re-created: what was published meanwhile is not lost)."""
+        self._last = None

@@ -7,7 +7,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 #: Test modules that start DDS participants, each with its own domain (see :func:`domain_for`).
 _DOMAIN_OFFSETS = ("test_bag", "test_topic_commands", "test_node", "test_bad_input", "test_soak", "test_lifecycle",
-                   "test_names", "test_replay", "test_parameters")
+                   "test_names", "test_replay", "test_parameters", "test_queue_policy")
 
 
 def domain_for(module: str) -> str:

@@ -40,7 +40,8 @@ def test_two_namespaced_nodes_track_two_bags_side_by_side(bags, tmp_path):
     environment = loopback_environment(DOMAIN)
     processes = [subprocess.Popen([sys.executable, "-m", "femtrack_ros.cli", "node", "--ros-args", "-r",
                                    f"__ns:={ns}", "-p", f"model_frame:={ns.strip('/')}/femur",
-                                   "-p", f"anatomical_frame:={ns.strip('/')}/femur_anatomical"],
+                                   "-p", f"anatomical_frame:={ns.strip('/')}/femur_anatomical",
+                                   "-p", "queue_policy:=all"],
                                   cwd=REPO, env=environment) for ns in KNEES]
     with loopback_process_environment(DOMAIN):
         context = rclpy.Context()

@@ -108,7 +108,8 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
     processes = []
     try:
         processes.append(subprocess.Popen([sys.executable, "-m", "femtrack_ros.node", "--ros-args",
-                                           "-p", "image_qos:=reliable"], env=environment))
+                                           "-p", "image_qos:=reliable", "-p", "queue_policy:=all"],
+                                          env=environment))
         assert spin_until(executor, lambda: diagnostics, 60.0), "the node did not become active"
         # Types and QoS as documented.
         for topic, type_name in ((topics.STATE, "femtrack/msg/TrackerState"),

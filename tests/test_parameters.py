@@ -32,6 +32,7 @@ BAD_VALUES = {
     "band_px:=1000.0": "parameter 'band_px': got 1000.0, expected a number in [1, 500] (px)",
     "sync_slop:=abc": "parameter 'sync_slop': got 'abc' (a string), expected a number in [0, 10] (s)",
     "max_pending_frames:=0": "parameter 'max_pending_frames': got 0, expected an integer in [1, 100000]",
+    "queue_policy:=newest": "parameter 'queue_policy': got 'newest', expected one of 'latest', 'all'",
     "bnad_px:=3": "parameter 'bnad_px': not a parameter of femtrack_node; expected one of mode, model_path",
 }
 
@@ -175,7 +176,8 @@ def wait_until(condition, timeout_s=10.0):
 def test_read_only_parameters_are_refused_with_a_reason(configured_node):
     # Before: set_parameters answered successful=True for mode, world_frame and publish_overlays
     # and changed nothing (the next configure then failed on the stored value).
-    for name, value in (("mode", "paper"), ("world_frame", "map"), ("image_qos", "reliable"), ("seed", 5)):
+    for name, value in (("mode", "paper"), ("world_frame", "map"), ("image_qos", "reliable"), ("seed", 5),
+                        ("queue_policy", "all")):
         (result,) = configured_node.set_parameters([Parameter(name, value=value)])
         assert not result.successful and "read-only" in result.reason, (name, result.reason)
         assert configured_node.get_parameter(name).value == BY_NAME[name].default

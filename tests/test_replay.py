@@ -1,4 +1,4 @@
-"""The README's pair, ``femtrack node`` + ``femtrack bag play bags/demo``, live (issue 14.3).
+"""The README's pair, ``femtrack node -p queue_policy:=all`` + ``femtrack bag play bags/demo``, live (issue 14.3).
 
 Before: the node's best-effort image subscription dropped the demo's 1 MB images (1 of 6 frames paired, or
 none; measured here: 2-3 of 12 states for two replays), and a second replay or ``--loop`` produced nothing
@@ -35,11 +35,12 @@ SEQUENCE = [TrackerState.STATUS_INITIALISING] + [TrackerState.STATUS_OK] * (FRAM
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory):
-    """The node (default parameters) in its own process, and a listener here."""
+    """The node (default parameters, but every frame tracked: a replay) in its own process, and a listener here."""
     log = tmp_path_factory.mktemp("replay") / "node.log"
     environment = loopback_environment(DOMAIN)
     with open(log, "w") as stream:
-        node_process = subprocess.Popen([sys.executable, "-m", "femtrack_ros.cli", "node"], stdout=stream,
+        node_process = subprocess.Popen([sys.executable, "-m", "femtrack_ros.cli", "node", "--ros-args", "-p",
+                                         "queue_policy:=all"], stdout=stream,
                                         stderr=subprocess.STDOUT, cwd=REPO, env=environment)
     with loopback_process_environment(DOMAIN):
         context = rclpy.Context()

@@ -1,7 +1,7 @@
 """A short soak (about 20 s): image pairs at 30 Hz through the live node; count in = count out, memory flat.
 
 No landmarks are published, so the node pairs, checks and reports every frame
-(WAITING_FOR_LANDMARKS) without tracking: the pipeline (DDS, pairing, queue,
+(WAITING_FOR_LANDMARKS, or LOST "skipped" if the worker was busy) without tracking: the pipeline (DDS, pairing, queue,
 state publishing) is soaked while the CPU stays moderate. The 10-minute run with
 tracking is ``python -m femtrack_ros.benchmarks.soak --minutes 10``.
 """
@@ -17,9 +17,13 @@ def test_short_soak_loses_nothing_and_keeps_memory_flat(monkeypatch):
     result = run_soak(20.0, rate_hz=30.0, landmarks=False)
     assert result.frames_in >= 0.8 * 20 * 30, result.summary()
     assert result.frames_out == result.frames_in, result.summary()  # every pair yields one state
-    assert result.frame_indices_in_order, result.summary()
-    assert result.statuses == {"WAITING_FOR_LANDMARKS": result.frames_in}, result.summary()
+    assert result.frames_answered_once, result.summary()
+    # queue_policy latest: a frame that came while the worker was busy is skipped (LOST, answered at once).
+    assert result.statuses.get("LOST", 0) == result.skipped, result.summary()
+    assert result.statuses.get("WAITING_FOR_LANDMARKS", 0) + result.skipped == result.frames_in, result.summary()
     assert result.refused == 0, result.summary()
+    # The node's own counts: every pair formed, no image lost by DDS.
+    assert result.never_paired == 0 and result.dds_lost == (0, 0), result.summary()
     # Loose bound: 600 frames of 2 x 16 KiB must not leave more than 50 MiB behind.
     assert result.rss_start_kib and result.rss_end_kib, result.summary()
     assert result.rss_end_kib - result.rss_start_kib < 50 * 1024, result.summary()

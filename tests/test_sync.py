@@ -3,7 +3,12 @@
 import numpy as np
 import pytest
 
-from femtrack_ros.sync import CalibrationBuffer, PairSynchroniser
+from femtrack_ros.sync import (
+    SEQUENCE_NUMBER_UNSUPPORTED,
+    CalibrationBuffer,
+    PairSynchroniser,
+    PublicationGaps,
+)
 
 MS = 1_000_000
 
@@ -111,3 +116,16 @@ def test_calibration_lookup_by_stamp():
     assert buffer.lookup(300) == "calibration 300"
     # Before any calibration's stamp (a static rig latched later): the earliest.
     assert buffer.lookup(50) == "calibration 100"
+
+
+def test_publication_gaps_count_the_images_dds_lost():
+    gaps = PublicationGaps()
+    assert [gaps.add(n) for n in (1, 2, 3, 6, 7, 9)] == [0, 0, 0, 2, 0, 1]
+    assert gaps.lost == 3
+    # A number at or below the last: a new publisher (restarted), nothing counted; then counting goes on.
+    assert [gaps.add(n) for n in (1, 2, 5)] == [0, 0, 2] and gaps.lost == 5
+    # The middleware gives no number: nothing is known, nothing counted.
+    assert gaps.add(SEQUENCE_NUMBER_UNSUPPORTED) == 0 and gaps.add(6) == 0 and gaps.lost == 5
+    # A re-created subscription: what was published meanwhile was not lost by DDS.
+    gaps.restart()
+    assert gaps.add(40) == 0 and gaps.add(41) == 0 and gaps.lost == 5

@@ -1,8 +1,8 @@
 """``femtrack demo``: replay the demo bag through the live node and print the pose errors.
 
-Starts the node (``femtrack node``) and the player (``femtrack bag play``) as
-separate processes, listens to ``/femtrack/state`` here, and compares each
-tracked pose with the bag's ``/femtrack/ground_truth/pose`` in the true
+Starts the node (``femtrack node``, every frame tracked: ``queue_policy: all``) and
+the player (``femtrack bag play``) as separate processes, listens to
+``/femtrack/state`` here, and compares each tracked pose with the bag's ``/femtrack/ground_truth/pose`` in the true
 femur's anatomical frame (Grood & Suntay axes: X medio-lateral, Y
 antero-posterior, Z long axis). DDS stays on loopback
 (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``) in the domain ``ROS_DOMAIN_ID``
@@ -101,7 +101,7 @@ def run_live(bag_path, *, mode: str, model_path, timeout_s: float) -> list:
     try:
         processes.append(subprocess.Popen(
             [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", f"mode:={mode}",
-             "-p", f"model_path:={model_path}"], env=environment))
+             "-p", f"model_path:={model_path}", "-p", "queue_policy:=all"], env=environment))
         # Wait until the node is active (it publishes diagnostics only then), so
         # that the player's first frames are not ignored.
         diagnostics = []

@@ -2,18 +2,22 @@
 
 ``python -m femtrack_ros.benchmarks.soak --minutes 10`` starts the node in a process of its
 own (default parameters, overlays off), publishes a simulated biplane
-sequence (the default SSM's silhouettes, ``--frames`` frames 8 deg of flexion
-apart, ``--image-size`` px, 128 by default) forwards and backwards (so that
-the motion stays continuous for the tracker) at ``--rate`` Hz with
-increasing stamps, the rig's calibrations once and (unless
+sequence (the default SSM's silhouettes, ``--frames`` frames ``--step`` deg
+of flexion apart, 8 by default, ``--image-size`` px, 128 by default) forwards
+and backwards (so that the motion stays continuous for the tracker) at
+``--rate`` Hz with increasing stamps, the rig's calibrations once and (unless
 ``--no-landmarks``) the landmark clicks once, and listens to
-``/femtrack/state``. It prints, every ``--report-every`` seconds and at the
-end: frames in (pairs published) and out (states received), frames the node
-refused because its queue was full, drops (pairs that never got a state),
-latency p50/p95/p99 (node-reported: image received to state built; and end to
-end: pair published to state received; over the last interval in the progress
-lines, over the whole run in the final line) and the node's resident memory
-(``VmRSS`` of its process) at the start and now.
+``/femtrack/state`` and ``/diagnostics``. It prints, every ``--report-every``
+seconds and at the end: frames in (pairs published) and out (states
+received), frames the node skipped (``queue_policy: latest``, tracker busy) or
+refused (``all``, queue full), drops (pairs that never got a state), images DDS
+lost before the node saw them and pairs that never formed (the node's
+diagnostics), latency p50/p95/p99 (node-reported: image received to state
+built; and end to end: pair published to state received; over the last
+interval in the progress lines, over the whole run in the final line) and the
+node's resident memory (``VmRSS`` of its process) at the start, now and at
+most (sampled every second). ``make benchmark-live``
+(:mod:`femtrack_ros.benchmarks.live`) is this run at 1024^2 with its targets.
 
 DDS stays on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``); the
 domain is ``ROS_DOMAIN_ID`` if set, else one picked from the process id.
@@ -31,6 +35,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 NOT_PROCESSED = "frame not processed"
+SKIPPED = "skipped: tracker busy"  # femtrack_ros.node.SKIPPED (not imported: the node imports rclpy at load)
+#: Statuses of a frame the tracker gave a pose.
+TRACKED = ("OK", "INITIALISING")
 
 
 def rss_kib(pid: int) -> int | None:
@@ -57,13 +64,33 @@ class SoakResult:
     frames_in: int = 0
     frames_out: int = 0
     refused: int = 0
+    skipped: int = 0
     statuses: dict = field(default_factory=dict)
     node_latencies: list = field(default_factory=list)
     end_to_end_latencies: list = field(default_factory=list)
+    #: End-to-end latencies of the frames the tracker worked on (neither skipped nor refused), s.
+    processed_latencies: list = field(default_factory=list)
     rss_start_kib: int | None = None
     rss_end_kib: int | None = None
+    rss_max_kib: int | None = None
     frame_indices_in_order: bool = True
+    #: No frame_index answered twice (with ``queue_policy: latest`` states of skipped frames overtake).
+    frames_answered_once: bool = True
+    #: The node's last diagnostics: images DDS lost (view a, view b), pairs formed, images never paired.
+    dds_lost: tuple = (0, 0)
+    node_paired: int | None = None
+    not_paired: tuple = (0, 0)
     duration_s: float = 0.0
+
+    @property
+    def tracked(self) -> int:
+        """States with a pose (OK or INITIALISING)."""
+        return sum(self.statuses.get(name, 0) for name in TRACKED)
+
+    @property
+    def never_paired(self) -> int | None:
+        """Pairs published that the node never formed (an image of it lost or unmatched); None if unknown."""
+        return None if self.node_paired is None else self.frames_in - self.node_paired
 
     @property
     def dropped(self) -> int:
@@ -76,10 +103,19 @@ class SoakResult:
         total = percentiles(self.end_to_end_latencies[since[1]:])
         statuses = ", ".join(f"{name} {count}" for name, count in sorted(self.statuses.items()))
         return (f"{self.duration_s:.0f} s: frames in {self.frames_in}, out {self.frames_out}, "
-                f"refused (queue full) {self.refused}, dropped {self.dropped}; statuses: {statuses or '-'}; "
+                f"skipped (tracker busy) {self.skipped}, refused (queue full) {self.refused}, dropped {self.dropped}; "
+                f"DDS lost images {self.dds_lost[0]}, {self.dds_lost[1]}, never paired {self.never_paired}; "
+                f"statuses: {statuses or '-'}; "
                 f"latency node p50/p95/p99 {node[0] * 1e3:.1f}/{node[1] * 1e3:.1f}/{node[2] * 1e3:.1f} ms, "
                 f"end to end {total[0] * 1e3:.1f}/{total[1] * 1e3:.1f}/{total[2] * 1e3:.1f} ms; "
-                f"node RSS start {_mib(self.rss_start_kib)}, now {_mib(self.rss_end_kib)}")
+                f"node RSS start {_mib(self.rss_start_kib)}, now {_mib(self.rss_end_kib)}, "
+                f"max {_mib(self.rss_max_kib)}")
+
+    def sample_rss(self, pid: int) -> None:
+        """Note the node's resident memory now (and the maximum so far)."""
+        self.rss_end_kib = rss_kib(pid)
+        if self.rss_end_kib is not None:
+            self.rss_max_kib = max(self.rss_max_kib or 0, self.rss_end_kib)
 
 
 def _ping_pong(step: int, count: int) -> int:
@@ -95,10 +131,12 @@ def _mib(kib) -> str:
 
 
 def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True, n_frames: int = 4,
-             image_size=(128, 128), drain_s: float = 900.0, stall_s: float = 15.0, report_every_s: float | None = None,
-             node_parameters=(), startup_timeout_s: float = 60.0, out=None) -> SoakResult:
+             flexion_step_deg: float = 8.0, image_size=(128, 128), drain_s: float = 900.0, stall_s: float = 15.0,
+             report_every_s: float | None = None, node_parameters=(), startup_timeout_s: float = 60.0,
+             out=None) -> SoakResult:
     """Run the soak (see the module docstring); returns the counts, latencies and memory."""
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import Image
@@ -116,9 +154,11 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
     environment.setdefault("ROS_DOMAIN_ID", str(1 + (os.getpid() + 37) % 99))
     os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=environment["ROS_DOMAIN_ID"])
     model = default_model()
-    sequence = simulate_sequence(model, n_frames=n_frames, image_size=image_size,
+    sequence = simulate_sequence(model, n_frames=n_frames, flexion_step_deg=flexion_step_deg, image_size=image_size,
                                  pixel_spacing_mm=2.4 * 128 / image_size[0], seed=3)
-    arrays = [tuple((image * 255).astype(np.uint8) for image in frame.images) for frame in sequence.frames]
+    # The messages are made once; only their stamps change (the publisher's own cost stays small).
+    messages = [tuple(array_to_image((image * 255).astype(np.uint8), "mono8", Header(frame_id=name))
+                      for image, name in zip(frame.images, ("view_a", "view_b"))) for frame in sequence.frames]
     period_ns = int(round(1e9 / rate_hz))
 
     arguments = [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", "publish_overlays:=false"]
@@ -130,6 +170,7 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
     result = SoakResult()
     published_at: dict[int, float] = {}
     last_index = [-1]
+    answered: set[int] = set()
 
     names = {getattr(TrackerState, n): n[len("STATUS_"):] for n in dir(TrackerState) if n.startswith("STATUS_")}
 
@@ -137,15 +178,32 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         result.frames_out += 1
         name = names.get(state.status, str(state.status))
         result.statuses[name] = result.statuses.get(name, 0) + 1
-        if state.message.startswith(NOT_PROCESSED):
-            result.refused += 1
+        not_tracked = state.message.startswith((NOT_PROCESSED, SKIPPED))
+        result.refused += state.message.startswith(NOT_PROCESSED)
+        result.skipped += state.message.startswith(SKIPPED)
         if state.frame_index <= last_index[0]:
             result.frame_indices_in_order = False
         last_index[0] = state.frame_index
+        if state.frame_index in answered:
+            result.frames_answered_once = False
+        answered.add(state.frame_index)
         result.node_latencies.append(state.latency)
         sent = published_at.pop(stamp_to_ns(state.header.stamp), None)
         if sent is not None:
             result.end_to_end_latencies.append(time.monotonic() - sent)
+            if not not_tracked:
+                result.processed_latencies.append(result.end_to_end_latencies[-1])
+
+    diagnosed = [0.0]  # when the last diagnostics arrived (monotonic)
+
+    def on_diagnostics(array):
+        for status in array.status:
+            if status.name.endswith(": tracker"):
+                values = {value.key: value.value for value in status.values}
+                result.dds_lost = tuple(int(v) for v in values["images lost by DDS (view a, view b)"].split(","))
+                result.not_paired = tuple(int(v) for v in values["images not paired (view a, view b)"].split(","))
+                result.node_paired = int(values["frames paired"])
+                diagnosed[0] = time.monotonic()
 
     # In the node's namespace: the relative topic names resolve as the node's do.
     node = rclpy.create_node("femtrack_soak", namespace=topics.DEFAULT_NAMESPACE, context=context)
@@ -153,6 +211,7 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
     executor.add_node(node)
     try:
         node.create_subscription(TrackerState, topics.STATE, on_state, topics.OUTPUT_QOS)
+        node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics, 10)
         latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
                              durability=DurabilityPolicy.TRANSIENT_LOCAL)
         calibrations = [node.create_publisher(XRayCalibration, name, latched)
@@ -183,23 +242,28 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
                                                            sequence.landmarks_b, world))
         spin_for(0.5)
         result.rss_start_kib = rss_kib(node_process.pid)
+        result.sample_rss(node_process.pid)
         start = time.monotonic()
+        next_sample = start + 1.0
         next_report = start + report_every_s if report_every_s else None
         since = (0, 0)  # progress lines: latency percentiles over the last interval only
         frame = 0
         while time.monotonic() - start < duration_s:
             stamp = START_NS + frame * period_ns
             header_stamp = ns_to_stamp(stamp)
-            for publisher, name, array in zip(images, ("view_a", "view_b"), arrays[_ping_pong(frame, len(arrays))]):
-                publisher.publish(array_to_image(array, "mono8", Header(stamp=header_stamp, frame_id=name)))
+            for publisher, message in zip(images, messages[_ping_pong(frame, len(messages))]):
+                message.header.stamp = header_stamp
+                publisher.publish(message)
             published_at[stamp] = time.monotonic()
             result.frames_in += 1
             frame += 1
             target = start + frame / rate_hz
             spin_for(max(0.0, target - time.monotonic()))
+            if time.monotonic() >= next_sample:
+                result.sample_rss(node_process.pid)
+                next_sample += 1.0
             if next_report is not None and time.monotonic() >= next_report:
                 result.duration_s = time.monotonic() - start
-                result.rss_end_kib = rss_kib(node_process.pid)
                 print(result.summary(since), file=out or sys.stdout, flush=True)
                 since = (len(result.node_latencies), len(result.end_to_end_latencies))
                 next_report += report_every_s
@@ -214,7 +278,10 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
             elif time.monotonic() - last_change > stall_s:
                 break
         spin_for(0.5)  # nothing more should arrive: count in = count out
-        result.rss_end_kib = rss_kib(node_process.pid)
+        drained = time.monotonic()
+        while diagnosed[0] < drained and time.monotonic() < drained + 3.0:  # the node's counts after the drain
+            spin_for(0.1)
+        result.sample_rss(node_process.pid)
     finally:
         executor.shutdown()
         node.destroy_node()
@@ -235,6 +302,7 @@ def main(argv=None) -> int:
     parser.add_argument("--no-landmarks", action="store_true",
                         help="publish no landmarks: the node pairs and reports WAITING_FOR_LANDMARKS (no tracking)")
     parser.add_argument("--frames", type=int, default=4, help="frames of the simulated sequence (default 4)")
+    parser.add_argument("--step", type=float, default=8.0, metavar="DEG", help="flexion between frames (default 8)")
     parser.add_argument("--image-size", type=int, default=128, metavar="PX", help="detector side (default 128)")
     parser.add_argument("--report-every", type=float, default=60.0, metavar="S", help="progress line period, s")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
@@ -245,13 +313,14 @@ def main(argv=None) -> int:
         return 2
     try:
         result = run_soak(arguments.minutes * 60.0, rate_hz=arguments.rate, landmarks=not arguments.no_landmarks,
-                          n_frames=arguments.frames, image_size=(arguments.image_size,) * 2,
+                          n_frames=arguments.frames, flexion_step_deg=arguments.step,
+                          image_size=(arguments.image_size,) * 2,
                           report_every_s=arguments.report_every, node_parameters=arguments.param)
     except RuntimeError as error:
         print(f"soak: {error}", file=sys.stderr)
         return 1
     print("final: " + result.summary())
-    return 0 if result.dropped == 0 and result.frame_indices_in_order else 1
+    return 0 if result.dropped == 0 and result.frames_answered_once else 1
 
 
 if __name__ == "__main__":
