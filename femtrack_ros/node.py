@@ -35,6 +35,7 @@ or, on a full ROS install, ``ros2 run femtrack femtrack_node``.
 
 from __future__ import annotations
 
+import gc
 import queue
 import sys
 import threading
@@ -179,6 +180,9 @@ class FemtrackNode(LifecycleNode):
         self._create_entities(config)
         self._worker = threading.Thread(target=self._work_loop, name="femtrack-tracker", daemon=True)
         self._worker.start()
+        # The interpreter holds ~10^6 long-lived objects (numpy, scipy, numba, the model): without this the cyclic
+        # garbage collector's full passes over them took most of the image callbacks' time at 30 Hz.
+        gc.freeze()
         self.get_logger().info(f"configured: {config.mode} mode, model with {model.n_vertices} vertices and "
                                f"{model.n_modes} modes; topics in {self.get_namespace()}")
         if not self._processor.has_anatomy:

@@ -74,12 +74,17 @@ def report(result, *, rate_hz: float, arguments: dict, load_before, load_after) 
         "node_rss_mib": {"start": _mib(result.rss_start_kib), "max": _mib(result.rss_max_kib),
                          "end": _mib(result.rss_end_kib)},
         "load_average_1_5_15": {"before": list(load_before), "after": list(load_after)},
+        "cpu_s": {"node": _round(result.node_cpu_s), "publisher_and_listener": _round(result.publisher_cpu_s)},
         "cpus": os.cpu_count(),
         "targets": TARGETS,
         "met": {"tracked": tracked_fraction >= TARGETS["tracked_fraction"], "p99": p99_ms <= TARGETS["p99_ms"],
                 "count_in_equals_count_out": count_in_out,
                 "rss": rss_max_mib is not None and rss_max_mib < TARGETS["rss_mib"]},
     }
+
+
+def _round(value):
+    return None if value is None else round(value, 1)
 
 
 def _mib(kib):

@@ -52,6 +52,16 @@ def rss_kib(pid: int) -> int | None:
     return None
 
 
+def cpu_seconds(pid: int) -> float | None:
+    """CPU time (user + system, all threads) a process used so far, s (``/proc/PID/stat``); None if it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as stat:
+            fields = stat.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime, stime (fields 14, 15)
+
+
 def percentiles(values) -> tuple[float, float, float]:
     """p50, p95, p99 (NaN for no values)."""
     if not len(values):
@@ -73,6 +83,9 @@ class SoakResult:
     rss_start_kib: int | None = None
     rss_end_kib: int | None = None
     rss_max_kib: int | None = None
+    #: CPU seconds (all threads) over the publishing and draining: the node's, and this process's (publisher, listener).
+    node_cpu_s: float | None = None
+    publisher_cpu_s: float | None = None
     frame_indices_in_order: bool = True
     #: No frame_index answered twice (with ``queue_policy: latest`` states of skipped frames overtake).
     frames_answered_once: bool = True
@@ -109,7 +122,8 @@ class SoakResult:
                 f"latency node p50/p95/p99 {node[0] * 1e3:.1f}/{node[1] * 1e3:.1f}/{node[2] * 1e3:.1f} ms, "
                 f"end to end {total[0] * 1e3:.1f}/{total[1] * 1e3:.1f}/{total[2] * 1e3:.1f} ms; "
                 f"node RSS start {_mib(self.rss_start_kib)}, now {_mib(self.rss_end_kib)}, "
-                f"max {_mib(self.rss_max_kib)}")
+                f"max {_mib(self.rss_max_kib)}; CPU s node {_seconds(self.node_cpu_s)}, publisher "
+                f"{_seconds(self.publisher_cpu_s)}")
 
     def sample_rss(self, pid: int) -> None:
         """Note the node's resident memory now (and the maximum so far)."""
@@ -124,6 +138,10 @@ def _ping_pong(step: int, count: int) -> int:
         return 0
     phase = step % (2 * count - 2)
     return phase if phase < count else 2 * count - 2 - phase
+
+
+def _seconds(value) -> str:
+    return "n/a" if value is None else f"{value:.1f}"
 
 
 def _mib(kib) -> str:
@@ -243,6 +261,7 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         spin_for(0.5)
         result.rss_start_kib = rss_kib(node_process.pid)
         result.sample_rss(node_process.pid)
+        node_cpu, own_cpu = cpu_seconds(node_process.pid), time.process_time()
         start = time.monotonic()
         next_sample = start + 1.0
         next_report = start + report_every_s if report_every_s else None
@@ -282,6 +301,8 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         while diagnosed[0] < drained and time.monotonic() < drained + 3.0:  # the node's counts after the drain
             spin_for(0.1)
         result.sample_rss(node_process.pid)
+        result.node_cpu_s = cpu_seconds(node_process.pid) - node_cpu
+        result.publisher_cpu_s = time.process_time() - own_cpu
     finally:
         executor.shutdown()
         node.destroy_node()
