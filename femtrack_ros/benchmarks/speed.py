@@ -158,7 +158,21 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
 
 
 def peak_rss_mib() -> float:
-    """Maximum resident set of this process so far, MiB."""
+    """Maximum resident set of this process so far, MiB.
+
+    Linux's ``VmHWM`` (the high-water mark of this process image), not
+    ``getrusage``'s ``ru_maxrss``: that one survives ``fork`` and ``exec``, so
+    a spawned child reports its parent's peak when the parent was the larger
+    (a cold cache: the DRRs rendered in the parent showed up as the tracking
+    process's 1.4 GB).
+    """
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
