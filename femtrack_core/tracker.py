@@ -52,7 +52,7 @@ from femtrack_core.cost import ContourObservation, match_views
 from femtrack_core.geometry import XRayView, triangulate
 from femtrack_core.imaging import ImagePreparation
 from femtrack_core.local_optimiser import Refinement, refine_pose
-from femtrack_core.loss_detection import ViewEvidence, check_pose, polarity_hint
+from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_pose, polarity_hint
 from femtrack_core.pose_search import search_pose_ga
 from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import MeshTopology, contour_outline, outer_contour_edges
@@ -371,8 +371,13 @@ class FemurTracker:
                          for index, (image, mask) in enumerate(zip(images, masks)))
         edges = self._edges(views, images, prepared)
         extracted = time.perf_counter() - started
-        result = self._solve(views, edges, images, prepared)
-        if result.lost and self._config.mode == "default" and self._frame_index > 0:
+        # Default mode after frame 0: the pose is judged once, after the fine-band refinement
+        # (the loss tests are ~40 % of a frame's time; the wide band's pose is not the one reported).
+        fine = self._config.mode == "default" and self._frame_index > 0
+        result = self._solve(views, edges, images, prepared, assess=not fine)
+        if fine and np.isfinite(result.median_distance):
+            result = self._refine_in_fine_band(views, images, prepared, result)
+        if result.lost and fine:
             started = time.perf_counter()
             wider = self._edges(views, images, prepared, band_px=self._config.recovery_band_px)
             retry = self._solve(views, wider, images, prepared)
@@ -383,12 +388,14 @@ class FemurTracker:
             self._pose = last_good
             extracted += time.perf_counter() - started - retry.elapsed
             confirmed = _combined(result, retry, self._solve(views, edges, images, prepared))
+            if not confirmed.lost:
+                confirmed = self._refine_in_fine_band(views, images, prepared, confirmed)
             # Still lost: keep the first attempt (near the prediction), flagged
             # lost, rather than a far pose the wider search settled on.
             result = confirmed if not confirmed.lost else dataclasses.replace(
                 result, **{name: getattr(confirmed, name) for name in ("generations", "evaluations", "elapsed",
                                                                       "timings")})
-        if self._config.mode == "default" and np.isfinite(result.median_distance):
+        elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
         self._commit(result)
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
@@ -497,11 +504,13 @@ class FemurTracker:
 
         return tuple(self._views_executor().map(edges, range(2)))
 
-    def _solve(self, views, edges, images=None, prepared=None) -> FrameResult:
+    def _solve(self, views, edges, images=None, prepared=None, *, assess: bool = True) -> FrameResult:
         """One frame's pose (and shape at t = 0); the pose and frame index are left to :meth:`_commit`.
 
         ``edges`` holds ``(contour, directions or None)`` per view; with
         ``images`` and ``prepared`` the loss tests use the images too.
+        ``assess=False`` leaves the loss tests to the caller: the result is
+        LOST (:data:`_NOT_JUDGED`) until a later step judges a pose.
         """
         if self._pose is None:
             raise RuntimeError("track: the tracker is not initialised; call initialise() with landmarks first")
@@ -523,7 +532,7 @@ class FemurTracker:
         start = self._pose.apply(self._vertices)
         self._edge_masks = [self._outline_edges(start, view) for view in views]
         shape = (self._weights, self._vertices, self._shape_fixed)
-        fitted = self._assess(views, observations, *self._fit(observations, counter), evidence)
+        fitted = self._assess(views, observations, *self._fit(observations, counter), evidence, judge=assess)
         config = self._config
         if self._frame_index == 0 and config.mode == "default" and (
                 fitted[3].lost or min(fitted[3].support) < config.frame0_retry_support):
@@ -562,8 +571,12 @@ class FemurTracker:
         config = self._config
         started = time.perf_counter()
         edges = self._edges(views, images, prepared, band_px=config.fine_band_px, pose=result.pose)
-        if any(len(contour) < config.min_contour_pixels for contour, _ in edges):
-            return result
+        for name, (contour, _) in zip("ab", edges):
+            if len(contour) < config.min_contour_pixels:
+                # The outline has almost no edge near it: no pose to trust (whatever the wide band said).
+                return dataclasses.replace(result, lost_reason=(
+                    f"view {name}: only {len(contour)} contour pixels within fine_band_px {config.fine_band_px:g} "
+                    f"of the fitted outline (min_contour_pixels {config.min_contour_pixels})"))
         observations = [ContourObservation(view, contour) for view, (contour, _) in zip(views, edges)]
         counter = _Counter()
         extracted = time.perf_counter() - started
@@ -572,7 +585,7 @@ class FemurTracker:
                          for image, p, (_, directions) in zip(images, prepared, edges))
         pose, refinement, matches, check = self._assess(views, observations, refinement.pose, refinement, evidence)
         if matches is None:
-            return result
+            return dataclasses.replace(result, lost_reason=check.reason)
         cost = float(sum(m.distances.sum() for m in matches))
         median_distance = float(np.median(np.concatenate([m.distances for m in matches])))
         elapsed = time.perf_counter() - started
@@ -603,14 +616,16 @@ class FemurTracker:
             pose, refinement = self._optimise_pose(observations, pose, counter, global_search=config.mode == "paper")
         return pose, refinement
 
-    def _assess(self, views, observations, pose, refinement, evidence):
-        """``(pose, refinement, matches, PoseCheck)`` of a fitted pose."""
+    def _assess(self, views, observations, pose, refinement, evidence, *, judge: bool = True):
+        """``(pose, refinement, matches, PoseCheck)`` of a fitted pose (``judge=False``: :data:`_NOT_JUDGED`)."""
         # The local optimiser's last round already matched (at convergence its
         # step is below tolerance); the GA's result is matched once more.
         matches = (refinement.matches if refinement is not None
                    else match_views(pose.apply(self._vertices), self._topology, observations,
                                     self._config.silhouette_points))
         median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
+        if not judge:
+            return pose, refinement, matches, _NOT_JUDGED
         check = check_pose(pose.apply(self._vertices), self._topology, views, observations, matches, median_distance,
                            self._config, evidence, first_frame=self._frame_index == 0)
         return pose, refinement, matches, check
@@ -687,6 +702,10 @@ def _z_order(pixels) -> np.ndarray:
 
     integer = np.round(pixels).astype(np.int64)
     return np.argsort(spread(integer[:, 0]) | (spread(integer[:, 1]) << 1), kind="stable")
+
+
+#: The verdict of a pose the loss tests have not judged yet (never reported as OK).
+_NOT_JUDGED = PoseCheck("pose not judged by the loss tests", (float("nan"), float("nan")), (float("nan"), float("nan")))
 
 
 def _combined(*attempts: FrameResult) -> FrameResult:
