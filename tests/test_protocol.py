@@ -1,7 +1,9 @@
-"""The paper's protocol (femtrack_core.validation.protocol) and a small end-to-end benchmark run.
+"""The paper's protocol (femtrack_core.validation.protocol): the static and flexion variants.
 
 Small images (512 px) and coarse voxels (1 mm) keep this to well under a
-minute; the full protocol is ``make benchmark``. Skipped without the llp26 data.
+minute; the squat variant and the accuracy regression run are in
+``test_accuracy.py``, the full protocol is ``make benchmark``. Skipped
+without the llp26 data.
 """
 
 import numpy as np
@@ -100,17 +102,3 @@ def test_flexion_variant_moves_the_knee_in_a_static_rig(patient, config, cache):
     moved = np.linalg.norm(poses[1].translation - poses[0].translation)
     assert 0.0 < moved < 15.0
     assert not np.array_equal(sequence.frames[0].images[0], sequence.frames[1].images[0])
-
-
-def test_small_end_to_end_run_tracks_the_ct_shape(patient, static):
-    from femtrack_core.validation.report import aggregate
-    from femtrack_ros.benchmarks.driver import run_sequence
-    from femtrack_ros.parameters import default_config
-    run = run_sequence(static.sequence("L0-F"), patient.ct_model, default_config())
-    run.update(patient=PATIENT, variant="static", setup="L0-F", shape="CT", mode="default")
-    errors = np.abs(np.array(run["errors"]))
-    # Loose: 0.6 mm pixels and 1 mm voxels, 2-3x coarser than the benchmark.
-    assert errors[:, :3].max() < 3.0 and errors[:, 3:].max() < 3.0
-    summary = aggregate([run])["static/default"]["groups"]["CT(L0-F)"]
-    assert summary["errors"]["n"] == 2
-    assert run["surface"]["mean_abs"] < 2.0

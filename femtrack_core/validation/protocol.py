@@ -6,7 +6,7 @@ views, L0 (lateral), L10 (L0 rotated 10 deg) and F (frontal, 90 deg); over
 i.e. 80 deg of simulated flexion; the set-ups L0--L10 and L0--F share L0.
 
 Here the CT is a :func:`~femtrack_core.validation.phantom.build_knee_phantom` of a
-subject held out of the SSM, and two variants are generated:
+subject held out of the SSM, and three variants are generated:
 
 ``"static"`` (as published)
     The phantom is built once and stays put (the femur where the data has
@@ -31,6 +31,17 @@ subject held out of the SSM, and two variants are generated:
     integrals are the same), which is how the images are rendered, without
     resampling the volume; the tracker gets the static rig ``V`` and the
     truth is ``K_t`` applied to the femur.
+``"squat"`` (the benchmark's headline: a femur that really moves)
+    A static rig and the whole leg moving as in a squat: from frame to frame
+    the femur turns by 3--5 deg (``squat_step_deg``; about an axis within
+    about 10 deg of the medio-lateral axis, so that it flexes) and its knee
+    centre moves by 2--5 mm (``squat_step_mm``; down and forwards, with some
+    medio-lateral drift), descending for the first half of the frames and
+    rising again for the rest; the tibia+fibula flexes relative to the femur
+    by twice the femur's accumulated tilt (the shank tilts the other way, the
+    foot stays put), so the phantom is re-voxelised every frame. Rendered as
+    the flexion variant (views moved by ``K_t^-1``); the tracker gets the
+    static rig.
 
 Ground truth and shapes: the *CT shape* of a patient is its femur cropped
 with the benchmark SSM's kept vertex ids (a zero-mode :class:`ShapeModel`
@@ -45,9 +56,13 @@ SSM. True poses map the CT shape's model frame to the world.
 Landmark clicks at ``t = 0`` are the true landmarks' projections plus
 Gaussian pixel noise (sigma 2 px), seeded; L0's clicks are shared by both
 set-ups. Images are 8-bit DRRs (bone bright) with optional Poisson noise and
-detector blur (the paper's DRRs are noiseless: the default). Rendered images
-are cached as ``.npz`` under ``out/protocol`` (keyed by every setting that
-changes them), so reruns skip the rendering.
+detector blur (the paper's DRRs are noiseless: the default). The line
+integrals are cached as ``.npz`` under ``out/protocol`` (keyed by every
+setting that changes them and by the source of the renderer, the phantom and
+this module), so reruns skip the rendering, and other displays of the same
+projections (:mod:`femtrack_core.validation.conditions`) cost no rendering.
+:meth:`ProtocolRecording.mirrored` turns a recording into the same scene with
+a right leg (the mirror image), again without rendering.
 """
 
 from __future__ import annotations
@@ -78,10 +93,13 @@ VIEW_ANGLES_DEG = {"L0": 0.0, "L10": 10.0, "F": 90.0}
 #: The paper's two set-ups (pairs of views).
 SETUPS = {"L0-L10": ("L0", "L10"), "L0-F": ("L0", "F")}
 
-VARIANTS = ("static", "flexion")
+VARIANTS = ("static", "flexion", "squat")
 
 #: Subjects held out of the benchmark SSM: the three "patients".
 DEFAULT_PATIENTS = ("S05", "S13", "S21")
+
+#: The world reflection of the mirrored (right-leg) recordings: x negated.
+_REFLECT = np.array([-1.0, 1.0, 1.0])
 
 #: Where rendered sequences are cached by default: under the current directory.
 DEFAULT_CACHE_DIR = Path("out") / "protocol"
@@ -113,6 +131,9 @@ class ProtocolConfig:
     knee_motion_deg, knee_motion_mm : float
         Flexion variant: SD of the per-frame rigid knee motion (deg per
         axis, mm per axis).
+    squat_step_deg, squat_step_mm : (2,) float
+        Squat variant: range of the femur's rotation (deg) and of its knee
+        centre's displacement (mm) from one frame to the next (uniform).
     frame_interval_s : float, s
         Time between frames (the stamps).
     seed : int
@@ -129,6 +150,8 @@ class ProtocolConfig:
     click_noise_px: float = 2.0
     knee_motion_deg: float = 1.5
     knee_motion_mm: float = 1.5
+    squat_step_deg: tuple = (3.0, 5.0)
+    squat_step_mm: tuple = (2.0, 5.0)
     frame_interval_s: float = 0.1
     seed: int = 0
 
@@ -148,6 +171,11 @@ class ProtocolConfig:
         for name in ("step_deg", "knee_motion_deg", "knee_motion_mm"):
             if not np.isfinite(getattr(self, name)) or getattr(self, name) < 0:
                 raise ValueError(f"{name}: expected a finite number >= 0, got {getattr(self, name)!r}")
+        for name in ("squat_step_deg", "squat_step_mm"):
+            low, high = as_array(name, getattr(self, name), (2,))
+            if not 0 <= low <= high:
+                raise ValueError(f"{name}: expected (low, high) with 0 <= low <= high, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, (float(low), float(high)))
         positive("frame_interval_s", self.frame_interval_s)
 
     def digest(self) -> str:
@@ -155,8 +183,20 @@ class ProtocolConfig:
         return hashlib.sha256(json.dumps(dataclasses.asdict(self), sort_keys=True).encode()).hexdigest()[:12]
 
     def cache_key(self, subject: str, variant: str) -> str:
-        """File stem naming everything a patient variant's images depend on."""
-        return f"{subject}_{variant}_{self.image_size}px_{self.digest()}"
+        """File stem naming everything a patient variant's projections depend on (the renderer's code too)."""
+        return f"{subject}_{variant}_{self.image_size}px_{self.digest()}_{renderer_digest()}"
+
+
+def renderer_digest() -> str:
+    """Short hash of the code that renders the protocol's projections (drr, phantom, this module).
+
+    The image cache is keyed by it rather than by the repository's revision,
+    so that a change elsewhere does not force hours of rendering again.
+    """
+    digest = hashlib.sha256()
+    for module in ("drr.py", "phantom.py", "protocol.py"):
+        digest.update((Path(__file__).parent / module).read_bytes())
+    return digest.hexdigest()[:12]
 
 
 @dataclass(frozen=True)
@@ -193,6 +233,30 @@ class Patient:
         """CT model frame -> world with the femur where the data has it."""
         return SimilarityTransform(Rotation.identity(), self.ct_centroid, 1.0)
 
+    @property
+    def side(self) -> str:
+        """``"left"`` or ``"right"``: the knee (the data are left legs; :meth:`mirrored` makes a right one)."""
+        return self.ct_model.side
+
+    def mirrored(self) -> "Patient":
+        """The same subject as the other leg: everything reflected across the world's ``x = 0`` plane.
+
+        The CT shape is :meth:`ShapeModel.mirrored` (model ``x`` negated);
+        with ``M`` the world reflection, a true pose ``T`` of this patient is
+        ``M T M`` of the mirrored one (:func:`mirror_pose`).
+        """
+        whole = self.whole_femur.copy()
+        whole.apply_transform(np.diag([-1.0, 1.0, 1.0, 1.0]))
+        whole.invert()  # the reflection turned the faces inside out
+        meshes = {}
+        for name, mesh in self.meshes.items():
+            meshes[name] = mesh.copy()
+            meshes[name].apply_transform(np.diag([-1.0, 1.0, 1.0, 1.0]))
+            meshes[name].invert()
+        ct_model = self.ct_model.mirrored()
+        return Patient(self.subject, ct_model, self.ct_centroid * _REFLECT, whole, meshes,
+                       self.knee_centre * _REFLECT, model_anatomical_frame(ct_model))
+
 
 @dataclass(frozen=True)
 class Frame:
@@ -207,6 +271,8 @@ class Frame:
     images : ((H, W) uint8, (H, W) uint8)
     true_pose : SimilarityTransform
         CT model frame -> world.
+    line_integrals : ((H, W) float32, (H, W) float32)
+        The projections the images display (:func:`~femtrack_core.validation.drr.render_drr`).
     """
 
     index: int
@@ -214,6 +280,7 @@ class Frame:
     views: tuple
     images: tuple
     true_pose: SimilarityTransform
+    line_integrals: tuple
 
 
 @dataclass(frozen=True)
@@ -223,7 +290,7 @@ class Sequence:
     Attributes
     ----------
     patient : Patient
-    variant : {"static", "flexion"}
+    variant : {"static", "flexion", "squat"}
     setup : {"L0-L10", "L0-F"}
     frames : tuple of Frame
     clicks : ((7, 2) float, (7, 2) float), px
@@ -254,6 +321,8 @@ class ProtocolRecording:
     clicks : dict of str to (7, 2) float
         Per view name, the clicks at ``t = 0``.
     stamps : (T,) float, s
+    line_integrals : dict of str to (T, H, W) float32
+        The projections ``images`` display.
     """
 
     patient: Patient
@@ -263,6 +332,27 @@ class ProtocolRecording:
     true_poses: tuple
     clicks: dict
     stamps: np.ndarray
+    line_integrals: dict
+
+    def mirrored(self) -> "ProtocolRecording":
+        """The same recording with the patient's other leg: the mirror image of the scene, rig included.
+
+        With ``M`` the reflection ``x -> -x``, the mirrored leg seen by the
+        mirrored view ``M V`` gives this recording's image; ``M V`` is
+        left-handed, and re-indexing its columns from the other side makes it
+        a proper (right-handed) calibration whose image is this image with
+        its columns reversed. The clicks' ``u`` flip the same way and the true
+        poses become ``M T M`` (:func:`mirror_pose`): no rendering.
+        """
+        flip = {name: tuple(_mirrored_view(view) for view in views) for name, views in self.views.items()}
+        clicks = {}
+        for name, pixels in self.clicks.items():
+            width = self.views[name][0].image_size[0]
+            clicks[name] = np.column_stack([width - 1 - pixels[:, 0], pixels[:, 1]])
+        return ProtocolRecording(self.patient.mirrored(), self.variant, flip,
+                                 {name: stack[:, :, ::-1] for name, stack in self.images.items()},
+                                 tuple(mirror_pose(pose) for pose in self.true_poses), clicks, self.stamps,
+                                 {name: stack[:, :, ::-1] for name, stack in self.line_integrals.items()})
 
     def sequence(self, setup: str) -> Sequence:
         """The two-view :class:`Sequence` of ``setup`` (``"L0-L10"`` or ``"L0-F"``)."""
@@ -270,7 +360,8 @@ class ProtocolRecording:
             raise ValueError(f"setup: expected one of {tuple(SETUPS)}, got {setup!r}")
         names = SETUPS[setup]
         frames = tuple(Frame(index, float(self.stamps[index]), tuple(self.views[n][index] for n in names),
-                             tuple(self.images[n][index] for n in names), self.true_poses[index])
+                             tuple(self.images[n][index] for n in names), self.true_poses[index],
+                             tuple(self.line_integrals[n][index] for n in names))
                        for index in range(len(self.true_poses)))
         return Sequence(self.patient, self.variant, setup, frames, tuple(self.clicks[n] for n in names))
 
@@ -328,7 +419,8 @@ def load_patient(subject: str, ssm: ShapeModel, data_dir=None) -> Patient:
     long_axis /= np.linalg.norm(long_axis)
     metadata = {"description": f"CT shape of {subject}: its femur cropped with the benchmark SSM's kept ids",
                 "crop": ssm.metadata["crop"],
-                "anatomy": {"long_axis": long_axis.tolist(),
+                # The llp26 femurs are left femurs; the side lets the tracker mirror the shape for a right knee.
+                "anatomy": {"side": "left", "long_axis": long_axis.tolist(),
                             "femoral_head_centre_mm": (head_centre - centroid).tolist()}}
     ct_model = ShapeModel(cropped - centroid, np.zeros((0, len(cropped), 3)), np.zeros(0), ssm.faces,
                           ssm.landmark_names, ssm.landmark_vertices, (subject,), metadata)
@@ -343,7 +435,7 @@ def record(patient: Patient, variant: str, config: ProtocolConfig = ProtocolConf
     Parameters
     ----------
     patient : Patient
-    variant : {"static", "flexion"}
+    variant : {"static", "flexion", "squat"}
     config : ProtocolConfig
     cache_dir : path or None
         Folder of the image cache (``None``: no cache).
@@ -380,7 +472,11 @@ def record(patient: Patient, variant: str, config: ProtocolConfig = ProtocolConf
         true_poses = tuple(patient.rest_pose for _ in steps)
         render_views = calibrations
     else:
-        knee_motions = [_knee_motion(rng, config) for _ in steps]
+        if variant == "flexion":
+            knee_motions = [_knee_motion(rng, config) for _ in steps]
+            tibia_flexion = config.step_deg * steps
+        else:
+            knee_motions, tibia_flexion = _squat_motion(rng, config)
         calibrations = {name: tuple(view for _ in steps) for name, view in rig.items()}
         true_poses = tuple(_about(motion, patient.knee_centre) * patient.rest_pose for motion in knee_motions)
         render_views = {name: tuple(_moved_view(view, motion.inverse(), patient.knee_centre)
@@ -388,36 +484,63 @@ def record(patient: Patient, variant: str, config: ProtocolConfig = ProtocolConf
     landmarks = true_poses[0].apply(patient.ct_model.landmarks())
     clicks = {name: calibrations[name][0].project(landmarks)
               + rng.normal(0.0, config.click_noise_px, (len(landmarks), 2)) for name in VIEW_ANGLES_DEG}
-    images = _cached_images(patient, variant, config, render_views, rng, cache_dir, progress)
+    tibia = None if variant == "static" else tibia_flexion
+    line_integrals = _cached_line_integrals(patient, variant, config, render_views, tibia, cache_dir, progress)
+    # The noise stream is separate from the clicks' so that cached and fresh runs agree.
+    noise_rng = np.random.default_rng([config.seed, int(patient.subject.lstrip("S") or 0), 99])
+    images = {name: np.stack([to_radiograph(projection, photons_per_pixel=config.photons_per_pixel,
+                                            blur_sigma_px=config.blur_sigma_px, bits=8, rng=noise_rng)
+                              for projection in stack]) for name, stack in line_integrals.items()}
     return ProtocolRecording(patient, variant, calibrations, images, true_poses, clicks,
-                             steps * config.frame_interval_s)
+                             steps * config.frame_interval_s, line_integrals)
 
 
-def _cached_images(patient, variant, config, render_views, rng, cache_dir, progress) -> dict:
+def mirror_pose(pose: SimilarityTransform) -> SimilarityTransform:
+    """``M T M`` with ``M`` the reflection ``x -> -x``: a pose of a left model as the pose of its mirror image.
+
+    Maps the mirrored model's frame (model ``x`` negated,
+    :meth:`~femtrack_core.ssm.ShapeModel.mirrored`) to the mirrored world.
+    """
+    reflection = np.diag(_REFLECT)
+    rotation = Rotation.from_matrix(reflection @ pose.rotation.as_matrix() @ reflection)
+    return SimilarityTransform(rotation, pose.translation * _REFLECT, pose.scale)
+
+
+def _mirrored_view(view: XRayView) -> XRayView:
+    """``M view`` re-indexed right-handed: its pixel ``(u, v)`` sees what ``view``'s ``(W - 1 - u, v)`` sees, mirrored."""
+    width = view.image_size[0]
+    axis_u = view.detector_u * _REFLECT
+    origin = view.detector_origin * _REFLECT + (width - 1) * view.pixel_spacing[0] * axis_u
+    return XRayView(view.source * _REFLECT, origin, -axis_u, view.detector_v * _REFLECT, view.pixel_spacing,
+                    view.image_size)
+
+
+def _cached_line_integrals(patient, variant, config, render_views, tibia_flexion, cache_dir, progress) -> dict:
+    """Each view's (T, H, W) float32 projections, rendered or from the cache.
+
+    ``tibia_flexion`` (T,) deg: the tibia's flexion at each step (the
+    phantom is re-voxelised for each); ``None``: one phantom for all steps.
+    """
     path = None if cache_dir is None else Path(cache_dir) / f"{config.cache_key(patient.subject, variant)}.npz"
     if path is not None and path.is_file():
         with np.load(path) as archive:
             return {name: archive[name] for name in VIEW_ANGLES_DEG}
-    # The noise stream is separate from the clicks' so that cached and fresh runs agree.
-    noise_rng = np.random.default_rng([config.seed, int(patient.subject.lstrip("S") or 0), 99])
-    images = {name: [] for name in VIEW_ANGLES_DEG}
+    projections = {name: [] for name in VIEW_ANGLES_DEG}
     phantom = None
     for step in range(config.n_frames):
         if progress is not None:
             progress(f"{patient.subject} {variant}: rendering step {step}")
-        if variant == "flexion" or phantom is None:
-            tibia = flexion_transform(patient.meshes["femur"], config.step_deg * step) if variant == "flexion" else None
+        if tibia_flexion is not None or phantom is None:
+            tibia = None if tibia_flexion is None else flexion_transform(patient.meshes["femur"], tibia_flexion[step])
             phantom = build_knee_phantom(patient.subject, config.voxel_mm, tibia_transform=tibia,
                                          meshes=patient.meshes)
         for name in VIEW_ANGLES_DEG:
-            line_integrals = render_drr(phantom.volume, render_views[name][step])
-            images[name].append(to_radiograph(line_integrals, photons_per_pixel=config.photons_per_pixel,
-                                              blur_sigma_px=config.blur_sigma_px, bits=8, rng=noise_rng))
-    images = {name: np.stack(stack) for name, stack in images.items()}
+            projections[name].append(render_drr(phantom.volume, render_views[name][step]).astype(np.float32))
+    projections = {name: np.stack(stack) for name, stack in projections.items()}
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(path, **images)
-    return images
+        np.savez_compressed(path, **projections)
+    return projections
 
 
 def _knee_motion(rng, config) -> SimilarityTransform:
@@ -425,6 +548,32 @@ def _knee_motion(rng, config) -> SimilarityTransform:
     angles = rng.normal(0.0, config.knee_motion_deg, 3)
     return SimilarityTransform(Rotation.from_euler("xyz", angles, degrees=True),
                                rng.normal(0.0, config.knee_motion_mm, 3))
+
+
+def _squat_motion(rng, config):
+    """The squat variant's femur motions (about the origin, for :func:`_about`) and tibia flexions (deg).
+
+    Step ``t`` composes a rotation of ``|w|`` in ``squat_step_deg`` (its
+    axis within about 10 deg of world ``x``, the medio-lateral axis) after
+    the previous rotation, and moves the knee centre by ``squat_step_mm``
+    (down, forwards and a little sideways); the first half descends (the
+    femur tilts: its shaft's proximal end goes posteriorly), the rest rises.
+    The tibia flexes by twice the accumulated tilt, never below 0.
+    """
+    rotation, translation, tilt = Rotation.identity(), np.zeros(3), 0.0
+    motions, flexions = [], []
+    for step in range(config.n_frames):
+        if step > 0:
+            sign = 1.0 if step <= config.n_frames // 2 else -1.0
+            angle = rng.uniform(*config.squat_step_deg)
+            axis = np.array([-1.0, *rng.normal(0.0, 0.15, 2)])
+            rotation = Rotation.from_rotvec(np.radians(angle) * sign * axis / np.linalg.norm(axis)) * rotation
+            tilt += sign * angle * abs(axis[0]) / np.linalg.norm(axis)
+            direction = np.array([rng.normal(0.0, 0.3), -0.5, -1.0])
+            translation = translation + sign * rng.uniform(*config.squat_step_mm) * direction / np.linalg.norm(direction)
+        motions.append(SimilarityTransform(rotation, translation))
+        flexions.append(max(2.0 * tilt, 0.0))
+    return motions, np.array(flexions)
 
 
 def _about(motion: SimilarityTransform, centre) -> SimilarityTransform:

@@ -2,12 +2,23 @@
 
 Pure: it reads run records (the dicts
 :func:`femtrack_ros.benchmarks.driver.run_sequence` returns, with ``patient``,
-``variant``, ``setup``, ``shape`` and ``mode`` added) and writes
-``README.md`` (tables in the paper's Table 1 layout with the paper's numbers
-beside them, per-axis medians, precision, Kruskal--Wallis p-values, the
-issue's targets), boxplots like the paper's Fig. 8--9 and the raw numbers as
-JSON. ``python -m femtrack_ros.benchmarks.validation`` (``make benchmark``)
-runs the benchmark and calls it.
+``variant``, ``condition``, ``negative``, ``setup``, ``shape``, ``mode`` and
+``revision`` added) of one code revision and writes ``README.md``: first the
+squat variant (a femur moving relative to the rig) with the status columns
+(false OK, true OK), then one row per condition
+(:mod:`femtrack_core.validation.conditions`) and the negative set, then the
+paper's static protocol (tables in the paper's Table 1 layout with the
+paper's numbers beside them, per-axis medians, precision, Kruskal--Wallis
+p-values, the issue's targets), boxplots like the paper's Fig. 8--9 and the
+raw numbers as JSON. ``python -m femtrack_ros.benchmarks.validation``
+(``make benchmark``) runs the benchmark and calls it.
+
+A frame's pose is *published* when its status is OK or INITIALISING (the
+node publishes it on ``/femtrack/pose``); it is a **false OK** when it is
+published and its error exceeds :data:`WRONG_DEG` about an axis or
+:data:`WRONG_MM` along one; a **true OK** when published and within both.
+Frames that were not tracked (clicks refused) have no pose and count as
+neither.
 """
 
 from __future__ import annotations
@@ -30,12 +41,75 @@ PAPER_TABLE_1 = {"L0-L10": [(0.516, 2.438), (-0.607, 5.104), (2.188, 2.933)],
 PAPER_SUMMARY = {"CT": "all median translation errors < 1 mm; rotations not quantified in the text",
                  "SSM": "rotation errors about 2 deg (up to 4 deg), median translation errors < 1.5 mm"}
 
+#: A published pose is wrong (a false OK) beyond these errors about / along any anatomical axis (issue 13).
+WRONG_DEG, WRONG_MM = 3.0, 3.0
+
+#: Statuses whose pose is published.
+PUBLISHED = ("OK", "INITIALISING")
+
 #: The issue's targets for the default mode: median |error| per axis (deg, mm) and SSM mean |d| (mm).
 TARGETS = {"CT": (0.5, 0.5), "SSM": (1.5, 1.0), "surface_mean_abs_mm": 1.5}
 
+def status_summary(runs: list) -> dict:
+    """Frames, published poses, false and true OK, and the median |error| of the published poses of ``runs``.
+
+    Returns
+    -------
+    summary : dict
+        ``frames``, ``tracked`` (frames with a pose), ``published``,
+        ``false_ok`` (count), ``false_ok_rate`` and ``true_ok_rate`` (over all
+        frames), ``not_published`` (LOST, BAD_INPUT, WAITING...),
+        ``median_abs`` {axis: value} over the published poses (NaN if none),
+        ``worst_false_ok`` (the largest false OK: patient, setup, shape,
+        frame, errors) or ``None``; ``support`` {"true_ok", "false_ok"}:
+        the weaker view's support of those frames (min, median, max; the
+        loss test's evidence, where the runs recorded it).
+    """
+    frames = tracked = published = false_ok = true_ok = 0
+    published_errors, worst = [], None
+    supports = {"true_ok": [], "false_ok": []}
+    for run in runs:
+        run_support = run.get("support") or [None] * len(run["status"])
+        for index, (status, errors) in enumerate(zip(run["status"], run["errors"])):
+            frames += 1
+            if errors is None:
+                continue
+            tracked += 1
+            if status not in PUBLISHED:
+                continue
+            published += 1
+            errors = np.asarray(errors, dtype=float)
+            published_errors.append(np.abs(errors))
+            size = max(np.abs(errors[:3]).max() / WRONG_DEG, np.abs(errors[3:]).max() / WRONG_MM)
+            weaker = run_support[index]
+            if weaker is not None and all(v is not None for v in weaker):
+                supports["false_ok" if size > 1.0 else "true_ok"].append(min(weaker))
+            if size > 1.0:
+                false_ok += 1
+                if worst is None or size > worst["size"]:
+                    worst = {"size": float(size), "patient": run["patient"], "setup": run["setup"],
+                             "shape": run["shape"], "frame": index, "status": status, "errors": errors.tolist()}
+            else:
+                true_ok += 1
+    medians = np.median(published_errors, axis=0) if published_errors else np.full(6, np.nan)
+    return {"frames": frames, "tracked": tracked, "published": published, "false_ok": false_ok,
+            "false_ok_rate": false_ok / frames if frames else float("nan"),
+            "true_ok_rate": true_ok / frames if frames else float("nan"), "not_published": frames - published,
+            "median_abs": {axis: float(value) for axis, value in zip(AXES, medians)}, "worst_false_ok": worst,
+            "support": {kind: [float(np.min(v)), float(np.median(v)), float(np.max(v))] if v else None
+                        for kind, v in supports.items()}}
+
+
+def _tracked(run: dict) -> tuple:
+    """(errors (N, 6), indices) of the frames of ``run`` that have a pose."""
+    indices = [i for i, errors in enumerate(run["errors"]) if errors is not None]
+    return np.array([run["errors"][i] for i in indices], dtype=float).reshape(-1, 6), indices
+
+
 def aggregate(runs: list) -> dict:
-    """Statistics of finished runs, grouped by variant, mode, shape and set-up (the report's numbers)."""
+    """Statistics of finished nominal runs, grouped by variant, mode, shape and set-up (the paper's tables)."""
     summary = {}
+    runs = [r for r in runs if r.get("condition", "nominal") == "nominal"]
     keys = sorted({(r["variant"], r["mode"]) for r in runs})
     for variant, mode in keys:
         selected = [r for r in runs if r["variant"] == variant and r["mode"] == mode]
@@ -45,15 +119,17 @@ def aggregate(runs: list) -> dict:
                 group = [r for r in selected if r["shape"] == shape and r["setup"] == setup]
                 if not group:
                     continue
-                errors = np.concatenate([r["errors"] for r in group])
-                ids = np.concatenate([[r["patient"]] * len(r["errors"]) for r in group])
+                errors = np.concatenate([_tracked(r)[0] for r in group])
+                ids = np.concatenate([[r["patient"]] * len(_tracked(r)[1]) for r in group])
                 name = f"{shape}({setup})"
                 groups[name] = {
                     "patients": [r["patient"] for r in group], "errors": summarise_errors(errors, ids),
                     "surface": {r["patient"]: r["surface"] for r in group},
-                    "elapsed_s_per_frame": float(np.mean(np.concatenate([r["elapsed_s"] for r in group]))),
-                    "lost_frames": int(sum(sum(r["lost"]) for r in group)),
-                    "initial_error_median_abs": np.median(np.abs([r["initial_error"] for r in group]), axis=0).tolist()}
+                    "elapsed_s_per_frame": float(np.mean([t for r in group for t in r["elapsed_s"] if t is not None])),
+                    "lost_frames": int(sum(sum(bool(lost) for lost in r["lost"]) for r in group)),
+                    "status": status_summary(group),
+                    "initial_error_median_abs": np.median(np.abs([r["initial_error"] for r in group
+                                                                  if r["initial_error"] is not None]), axis=0).tolist()}
                 absolute_remeaned[name] = np.abs(remeaned(errors, ids))
         # Kruskal--Wallis on |re-meaned error| (the spread the paper's precision
         # boxplots compare), between the pairs the paper's brackets compare.
@@ -98,6 +174,7 @@ def boxplots(runs: list, output_dir: Path) -> list:
     import matplotlib.pyplot as plt
 
     paths = []
+    runs = [r for r in runs if r.get("condition", "nominal") == "nominal"]
     for variant, mode in sorted({(r["variant"], r["mode"]) for r in runs}):
         figure, axes = plt.subplots(2, 3, figsize=(13, 7.5), constrained_layout=True)
         for column, (axis_name, unit) in enumerate(zip(AXES, UNITS)):
@@ -109,8 +186,8 @@ def boxplots(runs: list, output_dir: Path) -> list:
                              == (variant, mode, shape, setup)]
                     if not group:
                         continue
-                    errors = np.concatenate([r["errors"] for r in group])
-                    ids = np.concatenate([[r["patient"]] * len(r["errors"]) for r in group])
+                    errors = np.concatenate([_tracked(r)[0] for r in group])
+                    ids = np.concatenate([[r["patient"]] * len(_tracked(r)[1]) for r in group])
                     data.append(remeaned(errors, ids)[:, column])
                     labels.append(f"{shape}\n{setup}")
             plot.boxplot(data, whis=(5, 95), showfliers=True)
@@ -127,29 +204,130 @@ def boxplots(runs: list, output_dir: Path) -> list:
     return paths
 
 
-def write_report(runs: list, output_dir: Path, command: str, settings: dict) -> Path:
-    """README.md, results.json and the boxplots in ``output_dir``; the README path."""
+def _status_header() -> list:
+    return ["| " + " | ".join(["frames"] + [f"median {a} ({u})" for a, u in zip(AXES, UNITS)]
+                              + ["not published", "false OK", "true OK"]) + " |"]
+
+
+def _status_cells(status: dict) -> str:
+    medians = " | ".join(f"{status['median_abs'][a]:.2f}" for a in AXES)
+    return (f"{status['frames']} | {medians} | {status['not_published']} | "
+            f"**{status['false_ok']}** ({100 * status['false_ok_rate']:.1f} %) | {100 * status['true_ok_rate']:.1f} %")
+
+
+def condition_rows(runs: list) -> list:
+    """One row per condition (default mode; all set-ups and shapes pooled), in run order; ``[]`` for nominal runs only.
+
+    The conditions' variant is the one whose runs have conditions other than nominal.
+    """
+    variants = {r["variant"] for r in runs if r.get("condition", "nominal") != "nominal"}
+    if len(variants) != 1:
+        return []
+    variant = variants.pop()
+    selected = [r for r in runs if r["variant"] == variant and r["mode"] == "default"]
+    names = list(dict.fromkeys(r.get("condition", "nominal") for r in selected))
+    rows = []
+    for name in names:
+        group = [r for r in selected if r.get("condition", "nominal") == name]
+        rows.append({"condition": name, "variant": variant, "negative": bool(group[0].get("negative", False)),
+                     "status": status_summary(group),
+                     "per_group": {f"{r['patient']} {r['shape']}({r['setup']})": status_summary([r]) for r in group}})
+    return rows
+
+
+def write_report(runs: list, output_dir: Path, command: str, settings: dict, descriptions: dict | None = None) -> Path:
+    """README.md, results.json and the boxplots in ``output_dir``; the README path.
+
+    Raises
+    ------
+    ValueError
+        If the runs are not all of one code revision (``revision``).
+    """
+    revisions = sorted({str(r.get("revision")) for r in runs})
+    if len(revisions) != 1:
+        raise ValueError(f"runs: expected runs of one code revision, got {revisions}")
+    descriptions = descriptions or {}
     output_dir.mkdir(parents=True, exist_ok=True)
     summary = aggregate(runs)
     targets = check_targets(summary)
+    conditions = condition_rows(runs)
     boxplots(runs, output_dir)
     (output_dir / "results.json").write_text(json.dumps(
-        {"command": command, "settings": settings, "summary": summary, "targets": targets, "runs": runs},
-        indent=1) + "\n")
-    lines = ["# DRR benchmark of the femur tracker (paper protocol, issue 3)", "",
-             "Generated by `femtrack_core.validation.report`; do not edit by hand. Command:", "",
-             f"    {command}", "",
-             f"Settings: {json.dumps(settings)}", "",
-             "Protocol (see `femtrack_core/protocol.py`): knee phantoms of llp26 subjects held out of the SSM, "
-             "views L0, L10, F; *static* = the published protocol (phantom fixed, views turning 8 deg per step "
-             "about the femur's medio-lateral axis); *flexion* = static rig, tibia flexing 8 deg per step, "
-             "small random whole-knee motion. Errors in the true femur's anatomical frame (Grood & Suntay: "
-             "X medio-lateral, Y antero-posterior, Z long axis), deg and mm; precision = SD after removing "
-             "each sequence's mean (paper ref. [29]).", ""]
-    complete = {(r["patient"], r["variant"], r["setup"], r["shape"], r["mode"]) for r in runs}
+        {"command": command, "revision": revisions[0], "settings": settings, "summary": summary,
+         "conditions": conditions, "targets": targets, "runs": runs}, indent=1) + "\n")
+    lines = ["# DRR benchmark of the femur tracker (issues 3, 12, 13)", "",
+             "Generated by `femtrack_core.validation.report`; do not edit by hand. "
+             f"Every run is of code revision **`{revisions[0]}`** (`git describe --always --dirty`). The runs were "
+             "made by:", ""]
+    commands = list(dict.fromkeys(r.get("command", command) for r in runs))
+    lines += [f"    {line}" for line in commands] + ["", f"and the report by `{command}`.", "",
+              "Sequences: " + "; ".join(
+                  f"{variant} {size} px x {frames} frames" for variant, size, frames in sorted(
+                      {(r["variant"], r.get("image_size", "?"), r.get("n_frames", len(r["errors"]))) for r in runs},
+                      key=str)) + f"; patients {', '.join(sorted({r['patient'] for r in runs}))}.", "",
+              f"Settings: {json.dumps(settings)}", "",
+              "Protocol (see `femtrack_core/validation/protocol.py`): knee phantoms of llp26 subjects held out of the "
+             "SSM, views L0, L10, F, tracked through the node's processing path with its default parameters. "
+             "*squat* = static rig, the whole leg moving (femur 3-5 deg and 2-5 mm per frame relative to the rig, "
+             "the tibia flexing with it); *static* = the published protocol (phantom fixed, views turning 8 deg per "
+             "step about the femur's medio-lateral axis: **the femur does not move relative to the rig, so every "
+             "frame's warm start is the truth**); *flexion* = static rig, tibia flexing 8 deg per step, small random "
+             "whole-knee jitter. Errors in the true femur's anatomical frame (Grood & Suntay: X medio-lateral, "
+             "Y antero-posterior, Z long axis), deg and mm; precision = SD after removing each sequence's mean "
+             "(paper ref. [29]).", "",
+             f"A pose is *published* when its status is OK or INITIALISING; a **false OK** is a published pose off "
+             f"by more than {WRONG_DEG:g} deg about or {WRONG_MM:g} mm along an axis (target: 0 everywhere); "
+             f"**true OK** = published and within both, as a share of all frames (target >= 99 % on good "
+             f"sequences). Medians are of the published poses' |error|.", ""]
+    headline = [r for r in runs if r["variant"] == "squat" and r.get("condition", "nominal") == "nominal"]
+    if headline:
+        lines += ["## Headline: the squat variant (a femur moving relative to the rig)", ""]
+        for mode in sorted({r["mode"] for r in headline}):
+            lines += [f"{mode} mode, patients {', '.join(sorted({r['patient'] for r in headline}))}:", "",
+                      "| set-up " + _status_header()[0], "|---" * 11 + "|"]
+            for shape in SHAPES:
+                for setup in SETUPS:
+                    group = [r for r in headline if (r["mode"], r["shape"], r["setup"]) == (mode, shape, setup)]
+                    if group:
+                        lines.append(f"| {shape}({setup}) | " + _status_cells(status_summary(group)) + " |")
+            lines.append("")
+    if conditions:
+        for negative, title in ((False, "Conditions (good sequences)"), (True, "Negative set")):
+            rows = [row for row in conditions if row["negative"] == negative]
+            if not rows:
+                continue
+            lines += [f"## {title}: {rows[0]['variant']} variant, default mode, set-ups and shapes pooled", "",
+                      "| condition " + _status_header()[0] + " what changes |", "|---" * 12 + "|"]
+            for row in rows:
+                lines.append(f"| {row['condition']} | " + _status_cells(row["status"])
+                             + f" | {descriptions.get(row['condition'], '')} |")
+            evidence = [row for row in rows if row["status"]["support"]["false_ok"]]
+            if evidence:
+                lines += ["", "The loss test's support (the weaker view's share of the outline with a polarity-consistent "
+                          "edge; `min_support` 0.4) of the true and the false OKs, min / median / max:", "",
+                          "| condition | true OK | false OK |", "|---|---|---|"]
+                for row in evidence:
+                    cells = [" / ".join(f"{v:.2f}" for v in row["status"]["support"][kind])
+                             if row["status"]["support"][kind] else "-" for kind in ("true_ok", "false_ok")]
+                    lines.append(f"| {row['condition']} | {cells[0]} | {cells[1]} |")
+            worst = [row for row in rows if row["status"]["worst_false_ok"]]
+            for row in worst:
+                case = row["status"]["worst_false_ok"]
+                lines.append("")
+                lines.append(f"Worst false OK of {row['condition']}: {case['patient']} {case['shape']}({case['setup']}) "
+                             f"frame {case['frame']} ({case['status']}), errors "
+                             + ", ".join(f"{e:.2f}" for e in case["errors"]) + ".")
+            lines.append("")
+    lines += ["## The paper's protocol and the other nominal sequences", ""]
+    complete = {(r["patient"], r["variant"], r.get("condition", "nominal"), r["setup"], r["shape"], r["mode"])
+                for r in runs}
     lines += [f"Finished sequences: {len(complete)}; frames: {sum(len(r['errors']) for r in runs)}.", ""]
     for key, entry in summary.items():
-        lines += [f"## {entry['variant']} variant, {entry['mode']} mode", ""]
+        lines += [f"### {entry['variant']} variant, {entry['mode']} mode", ""]
+        if entry["variant"] == "static":
+            lines += ["The published protocol: its femur does not move relative to the rig (the views turn about "
+                      "it), so each frame's warm start is the truth; kept for the comparison with the paper's "
+                      "Table 1.", ""]
         patients = sorted({p for g in entry["groups"].values() for p in g["patients"]})
         ssm_groups = {name: g for name, g in entry["groups"].items() if name.startswith("SSM")}
         if ssm_groups:
@@ -179,9 +357,12 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict) -> 
             for statistic in ("median_abs", "iqr_abs", "p95_abs", "precision", "bias"):
                 values = group["errors"][statistic]
                 lines.append(f"| {name} | {statistic} | " + " | ".join(f"{values[a]:.3f}" for a in AXES) + " |")
-        lines += ["", "| set-up | frames | lost frames | mean time per frame (s) | paper (text) |", "|---|---|---|---|---|"]
+        lines += ["", "| set-up | frames | lost frames | false OK | true OK | mean time per frame (s) | paper (text) |",
+                  "|---|---|---|---|---|---|---|"]
         for name, group in entry["groups"].items():
-            lines.append(f"| {name} | {group['errors']['n']} | {group['lost_frames']} | "
+            status = group["status"]
+            lines.append(f"| {name} | {group['errors']['n']} | {group['lost_frames']} | {status['false_ok']} | "
+                         f"{100 * status['true_ok_rate']:.1f} % | "
                          f"{group['elapsed_s_per_frame']:.2f} | {PAPER_SUMMARY[name.split('(')[0]]} |")
         if entry["kruskal_wallis"]:
             lines += ["", "Kruskal-Wallis p-values on |re-meaned error| (p < 0.05: the precisions differ):", "",
@@ -191,7 +372,7 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict) -> 
         figure = output_dir / f"precision_{entry['variant']}_{entry['mode']}.png"
         lines += ["", f"![precision boxplots]({figure.name})", ""]
     if targets:
-        lines += ["## Targets of the default mode (issue 3)", "", "| variant | set-up | quantity | measured | target | met |",
+        lines += ["### Targets of the default mode (issue 3)", "", "| variant | set-up | quantity | measured | target | met |",
                   "|---|---|---|---|---|---|"]
         for row in targets:
             lines.append(f"| {row['variant']} | {row['group']} | {row['quantity']} | {row['measured']:.3f} "

@@ -46,7 +46,8 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
     ----------
     sequence : femtrack_core.validation.protocol.Sequence
     model : ShapeModel
-        The tracked model (the patient's CT shape or an SSM).
+        The tracked model (the patient's CT shape or an SSM; a left one is
+        mirrored by the tracker for a right knee, as the node does).
     config : NodeConfig
         The node's parameters (``model_path`` is ignored: ``model`` is tracked).
     progress : callable, optional
@@ -60,12 +61,16 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         machine runs), ``elapsed_s`` (the tracker's own time),
         ``stages`` {stage: s}, ``errors`` (deg, deg, deg, mm, mm, mm; the pose
         error in the true anatomical frame), ``lost``, ``status`` (the
-        state's status name), ``mean_distance_mm``, ``scale``,
+        state's status name), ``reasons`` (the lost reason or the state's
+        message), ``mean_distance_mm``, ``scale``,
         ``predicted_sd`` (mm, mm, mm, deg, deg, deg; 0 where not estimated),
-        ``pose`` (the tracked ``[s R | t]``, (3, 4) row by row, mm);
-        and ``initial_error`` (6,) of the landmark initialisation and
-        ``surface`` (:func:`~femtrack_core.validation.evaluation.summarise_distances`
-        of the shape fitted at t = 0 against the true femur).
+        ``pose`` (the tracked ``[s R | t]``, (3, 4) row by row, mm), each
+        ``None`` on a frame that was not tracked (``BAD_INPUT``,
+        ``WAITING_FOR_LANDMARKS``: refused clicks); and ``initial_error``
+        (6,) of the landmark initialisation and ``surface``
+        (:func:`~femtrack_core.validation.evaluation.summarise_distances` of
+        the shape fitted at initialisation against the true femur), ``None``
+        if it never initialised.
     """
     processor = FrameProcessor.from_config(config, model)
     assembler = InputAssembler.from_config(config)
@@ -73,8 +78,9 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
                                                 Header(stamp=ns_to_stamp(_FIRST_STAMP_NS), frame_id="world")))
     patient = sequence.patient
     run = {"end_to_end_s": [], "cpu_s": [], "elapsed_s": [], "stages": {stage: [] for stage in STAGES}, "errors": [],
-           "lost": [], "status": [], "mean_distance_mm": [], "scale": [], "predicted_sd": [], "pose": [],
-           "initial_error": None, "surface": None}
+           "lost": [], "status": [], "reasons": [], "support": [], "region_agreement": [], "mean_distance_mm": [],
+           "scale": [], "predicted_sd": [],
+           "pose": [], "initial_error": None, "surface": None}
     calibrated = [None, None]  # projection matrix of each view's last calibration message
     for frame in sequence.frames:
         stamp = ns_to_stamp(_FIRST_STAMP_NS + int(round(frame.stamp * 1e9)))
@@ -102,21 +108,35 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
                 serialize_message(message)
         finished, cpu_finished = time.perf_counter(), time.process_time()
         result = processor.last_result
+        status = STATUS_NAMES.get(outputs.state.status, str(outputs.state.status))
+        run["end_to_end_s"].append(finished - started)
+        run["cpu_s"].append(cpu_finished - cpu_started)
+        run["status"].append(status)
         if result is None:
-            raise RuntimeError(f"frame {frame.index}: not tracked: {outputs.state.message}")
-        frame_of = model_anatomical_frame(model, result.shape_weights)
-        if frame.index == 0:
+            # Not tracked (the clicks refused, BAD_INPUT, or still waiting for valid ones): no pose to judge.
+            run["reasons"].append(outputs.state.message)
+            for key in ("elapsed_s", "errors", "lost", "support", "region_agreement", "mean_distance_mm", "scale",
+                        "pose", "predicted_sd"):
+                run[key].append(None)
+            for stage in STAGES:
+                run["stages"][stage].append(None)
+            if progress is not None:
+                progress()
+            continue
+        run["reasons"].append(result.lost_reason if result.lost else outputs.state.message)
+        # The model tracked: the given one or, for the other knee, its mirror image.
+        tracked = processor.tracker.model
+        frame_of = model_anatomical_frame(tracked, result.shape_weights)
+        if run["initial_error"] is None and processor.last_initialisation is not None:
             initial = processor.last_initialisation
             run["initial_error"] = pose_error(initial.pose, frame.true_pose, estimate_frame=frame_of,
                                               truth_frame=patient.anatomical_frame).tolist()
-            # The shape is fitted at t = 0 and then fixed (paper Sect. 2.3).
-            fitted = result.pose.apply(model.instance(result.shape_weights))
+            # The shape is fitted at initialisation and then fixed (paper Sect. 2.3).
+            fitted = result.pose.apply(tracked.instance(result.shape_weights))
             truth = patient.whole_femur.copy()
             truth.apply_transform((frame.true_pose * patient.rest_pose.inverse()).as_matrix())
             run["surface"] = summarise_distances(signed_surface_distances(fitted, truth))
         timings = result.timings
-        run["end_to_end_s"].append(finished - started)
-        run["cpu_s"].append(cpu_finished - cpu_started)
         run["elapsed_s"].append(result.elapsed)
         run["stages"]["contours"].append(timings["contours"])
         run["stages"]["matching"].append(timings["matching"])
@@ -126,7 +146,9 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         run["errors"].append(pose_error(result.pose, frame.true_pose, estimate_frame=frame_of,
                                         truth_frame=patient.anatomical_frame).tolist())
         run["lost"].append(bool(result.lost))
-        run["status"].append(STATUS_NAMES.get(outputs.state.status, str(outputs.state.status)))
+        # The loss tests' evidence per view (NaN where not measured -> None in JSON).
+        run["support"].append([None if not np.isfinite(v) else float(v) for v in result.support])
+        run["region_agreement"].append([None if not np.isfinite(v) else float(v) for v in result.region_agreement])
         run["mean_distance_mm"].append(float(result.mean_distance))
         run["scale"].append(float(result.pose.scale))
         run["pose"].append(result.pose.as_matrix()[:3].ravel().tolist())

@@ -1,24 +1,39 @@
-"""The paper's DRR benchmark (issue 3): protocol sequences through the product path, errors and report.
+"""The DRR benchmark (issues 3, 12, 13): protocol sequences through the product path, errors and report.
 
 ``python -m femtrack_ros.benchmarks.validation [--patients S05 S13 S21] [--frames 11]
-[--modes paper default] [--variants static flexion] [--resume] [--output DIR] [--work DIR]``
-(``make benchmark`` runs it all and writes the report to ``docs/benchmark``).
+[--squat-frames 20] [--modes paper default] [--variants squat static flexion]
+[--conditions nominal bone_dark ...] [--image-size 1024] [--resume] [--report-only]
+[--output DIR] [--work DIR]`` (``make benchmark`` runs it all and writes the report to
+``docs/benchmark``).
 
-Runs 3 patients (subjects held out of the SSM) x {CT shape, SSM shape} x
-{L0--L10, L0--F} x {paper, default mode} x {static (as published), flexion
-variant}: sequences of :mod:`femtrack_core.validation.protocol`, each fed
-through the node's processing path with the node's default parameters
-(:func:`femtrack_ros.benchmarks.driver.run_sequence`), and writes the report
-(:mod:`femtrack_core.validation.report`) to ``--output``. The benchmark SSM is
-built without the patients into ``--work``; each tracked sequence is saved
-there as it ends (``runs/``) so that ``--resume`` continues an interrupted
-run and ``--report-only`` rebuilds the report from what finished.
-Everything is seeded: the same command gives the same numbers.
+Runs patients (subjects held out of the SSM) x {CT shape, SSM shape} x
+{L0--L10, L0--F} x variants (:mod:`femtrack_core.validation.protocol`: the
+squat, a femur moving relative to the rig, is the headline; the static one
+is the published protocol, whose femur does not move) x modes; on the squat
+variant (``--condition-variant``) also every condition of
+:mod:`femtrack_core.validation.conditions` (images, the other knee,
+calibration and click errors, the negative set), in the node's default mode. Each sequence is fed through the node's
+processing path with the node's default parameters plus the condition's
+(:func:`femtrack_ros.benchmarks.driver.run_sequence`), and the report
+(:mod:`femtrack_core.validation.report`) goes to ``--output``.
+
+Provenance: every run records the code revision and a hash of the node's
+configuration (:mod:`femtrack_ros.benchmarks.provenance`) and is saved as it
+ends under ``--work/runs/<revision>/`` with a name carrying the configuration
+hash and the image settings' digest; ``--resume`` skips what finished there and
+``--report-only`` rebuilds the report. The report is of every run of the
+current revision in ``--work`` (several commands may add to it; it lists
+them); runs of another revision are never read, so a report is of one
+revision, which it prints. The rendered
+projections are cached under ``--work/images`` (keyed by the image settings and
+the renderer's source). Everything is seeded: the same command gives the same
+numbers.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import platform
 import sys
@@ -27,11 +42,16 @@ from pathlib import Path
 
 from femtrack_core.datasets.shared_data import lower_limb_dir
 from femtrack_core.tracker import MODES
+from femtrack_core.validation.conditions import BY_NAME as CONDITIONS, apply_condition, needs_mirror
 from femtrack_core.validation.protocol import (DEFAULT_PATIENTS, SETUPS, VARIANTS, ProtocolConfig, benchmark_ssm,
                                                load_patient, record)
 from femtrack_core.validation.report import SHAPES, write_report
 from femtrack_ros.benchmarks.driver import run_sequence
+from femtrack_ros.benchmarks.provenance import config_digest, revision
 from femtrack_ros.parameters import default_config
+
+#: The variant the conditions are measured on (the headline).
+CONDITION_VARIANT = "squat"
 
 #: Default folders, under the current directory.
 DEFAULT_OUTPUT = Path("out") / "benchmark" / "report"
@@ -41,15 +61,20 @@ DEFAULT_WORK = Path("out") / "benchmark"
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m femtrack_ros.benchmarks.validation", description=__doc__.split("\n")[0])
     parser.add_argument("--patients", nargs="+", default=list(DEFAULT_PATIENTS), metavar="SUBJECT")
-    parser.add_argument("--frames", type=int, default=11, help="time steps per sequence (paper: 11)")
-    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES)
+    parser.add_argument("--frames", type=int, default=11, help="time steps of the static and flexion variants "
+                        "(paper: 11)")
+    parser.add_argument("--squat-frames", type=int, default=20, help="time steps of the squat variant")
+    parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES,
+                        help="modes of the nominal sequences (the conditions run in the default mode)")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
+    parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS),
+                        help="conditions measured on --condition-variant (default: all)")
+    parser.add_argument("--condition-variant", default=CONDITION_VARIANT, choices=VARIANTS,
+                        help=f"the variant the conditions are measured on (default {CONDITION_VARIANT})")
     parser.add_argument("--setups", nargs="+", default=list(SETUPS), choices=list(SETUPS))
     parser.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=SHAPES)
     parser.add_argument("--image-size", type=int, default=1024, help="detector side, px")
     parser.add_argument("--voxel-mm", type=float, nargs=3, default=(0.35, 0.35, 0.5))
-    parser.add_argument("--photons", type=float, default=None, help="Poisson noise: photons per pixel (default none)")
-    parser.add_argument("--blur-px", type=float, default=0.0, help="detector blur sigma, px")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT, help="report folder")
     parser.add_argument("--work", type=Path, default=DEFAULT_WORK, help="SSM, image cache and finished runs")
@@ -60,46 +85,75 @@ def main(argv=None) -> int:
         parser.error("the llp26 data (../shared/data/llp26-lower-limb) was not found")
     from tqdm import tqdm
 
-    config = ProtocolConfig(n_frames=arguments.frames, image_size=arguments.image_size,
-                            field_mm=ProtocolConfig().field_mm, voxel_mm=tuple(arguments.voxel_mm),
-                            photons_per_pixel=arguments.photons, blur_sigma_px=arguments.blur_px,
-                            seed=arguments.seed)
-    settings = {"patients": sorted(arguments.patients), "frames": arguments.frames,
-                "image_size": arguments.image_size, "voxel_mm": list(arguments.voxel_mm),
-                "photons_per_pixel": arguments.photons, "blur_sigma_px": arguments.blur_px,
-                "seed": arguments.seed, "python": platform.python_version()}
-    runs_dir = arguments.work / "runs" / config.digest()
+    code = revision()
+    base = ProtocolConfig(n_frames=arguments.frames, image_size=arguments.image_size,
+                          voxel_mm=tuple(arguments.voxel_mm), seed=arguments.seed)
+    configs = {variant: dataclasses.replace(base, n_frames=arguments.squat_frames) if variant == "squat" else base
+               for variant in arguments.variants}
+    settings = {"revision": code, "patients": sorted(arguments.patients), "frames": arguments.frames,
+                "squat_frames": arguments.squat_frames, "image_size": arguments.image_size,
+                "voxel_mm": list(arguments.voxel_mm), "seed": arguments.seed, "python": platform.python_version()}
+    runs_dir = arguments.work / "runs" / code
     runs_dir.mkdir(parents=True, exist_ok=True)
     ssm = benchmark_ssm(arguments.patients, arguments.work)
-    jobs = [(patient, variant, setup, shape, mode) for patient in arguments.patients for variant in arguments.variants
-            for setup in arguments.setups for shape in arguments.shapes for mode in arguments.modes]
+    jobs = []
+    for patient in arguments.patients:
+        for variant in arguments.variants:
+            conditions = arguments.conditions if variant == arguments.condition_variant else ["nominal"]
+            for condition in conditions:
+                modes = arguments.modes if condition == "nominal" else ["default"]
+                jobs += [(patient, variant, condition, setup, shape, mode) for setup in arguments.setups
+                         for shape in arguments.shapes for mode in modes]
+
+    def node_config(job):
+        condition, mode = CONDITIONS[job[2]], job[5]
+        return default_config(mode=mode, seed=arguments.seed, **condition.parameters)
+
+    def run_path(job):
+        return runs_dir / ("_".join(job) + f"_{config_digest(node_config(job))}_{configs[job[1]].digest()}.json")
+
     command = "python -m femtrack_ros.benchmarks.validation " + " ".join(argv if argv is not None else sys.argv[1:])
     if not arguments.report_only:
-        todo = [job for job in jobs if not (arguments.resume and (runs_dir / ("_".join(job) + ".json")).is_file())]
-        bar = tqdm(total=len(todo) * arguments.frames, unit="frame", desc="benchmark")
+        todo = [job for job in jobs if not (arguments.resume and run_path(job).is_file())]
+        bar = tqdm(total=sum(configs[job[1]].n_frames for job in todo), unit="frame", desc="benchmark")
         recordings = {}
         for job in todo:
-            patient_id, variant, setup, shape, mode = job
-            if (patient_id, variant) not in recordings:
-                recordings.clear()  # one patient variant's images in memory at a time
+            patient_id, variant, condition_name, setup, shape, mode = job
+            condition = CONDITIONS[condition_name]
+            key = (patient_id, variant, needs_mirror(condition))
+            if key not in recordings:
+                if (patient_id, variant) not in {k[:2] for k in recordings}:
+                    recordings.clear()  # one patient variant's images in memory at a time
                 bar.set_postfix_str(f"{patient_id} {variant}: images")
-                recordings[(patient_id, variant)] = record(load_patient(patient_id, ssm), variant, config,
-                                                           cache_dir=arguments.work / "images")
+                left = recordings.get((patient_id, variant, False))
+                if left is None:
+                    left = recordings[(patient_id, variant, False)] = record(
+                        load_patient(patient_id, ssm), variant, configs[variant], cache_dir=arguments.work / "images")
+                recordings[key] = left.mirrored() if key[2] else left
             bar.set_postfix_str(" ".join(job))
             started = time.perf_counter()
-            sequence = recordings[(patient_id, variant)].sequence(setup)
-            model = sequence.patient.ct_model if shape == "CT" else ssm
-            run = run_sequence(sequence, model, default_config(mode=mode, seed=arguments.seed),
-                               progress=lambda: bar.update(1))
-            run.update(patient=patient_id, variant=variant, setup=setup, shape=shape, mode=mode)
+            recording = recordings[key]
+            sequence = apply_condition(recording.sequence(setup), condition, recording.patient.ct_model.landmark_names,
+                                       click_noise_px=configs[variant].click_noise_px, seed=arguments.seed)
+            # The left knee's model in every case: a right knee is the tracker's to detect (side auto) or not.
+            model = recordings[(patient_id, variant, False)].patient.ct_model if shape == "CT" else ssm
+            config = node_config(job)
+            run = run_sequence(sequence, model, config, progress=lambda: bar.update(1))
+            run.update(patient=patient_id, variant=variant, condition=condition_name,
+                       negative=condition.negative, setup=setup, shape=shape, mode=mode, revision=code,
+                       config_digest=config_digest(config), protocol_digest=configs[variant].digest(),
+                       parameters=condition.parameters, command=command, image_size=arguments.image_size,
+                       n_frames=configs[variant].n_frames)
             run["wall_s"] = time.perf_counter() - started
-            (runs_dir / ("_".join(job) + ".json")).write_text(json.dumps(run) + "\n")
+            run_path(job).write_text(json.dumps(run) + "\n")
         bar.close()
-    runs = [json.loads(path.read_text()) for job in jobs if (path := runs_dir / ("_".join(job) + ".json")).is_file()]
+    # The report is of every run of this revision in --work (several commands may have added to it).
+    runs = [json.loads(path.read_text()) for path in sorted(runs_dir.glob("*.json"))]
     if not runs:
-        parser.error("no finished runs to report")
-    readme = write_report(runs, arguments.output, command, settings)
-    print(f"wrote {readme} ({len(runs)} of {len(jobs)} sequences)")
+        parser.error(f"no finished runs of revision {code} to report")
+    readme = write_report(runs, arguments.output, command, settings,
+                          descriptions={name: condition.description for name, condition in CONDITIONS.items()})
+    print(f"wrote {readme} ({len(runs)} sequences of revision {code}; {len(jobs)} asked by this command)")
     return 0
 
 
