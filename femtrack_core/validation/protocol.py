@@ -245,14 +245,10 @@ class Patient:
         with ``M`` the world reflection, a true pose ``T`` of this patient is
         ``M T M`` of the mirrored one (:func:`mirror_pose`).
         """
-        whole = self.whole_femur.copy()
-        whole.apply_transform(np.diag([-1.0, 1.0, 1.0, 1.0]))
-        whole.invert()  # the reflection turned the faces inside out
-        meshes = {}
-        for name, mesh in self.meshes.items():
-            meshes[name] = mesh.copy()
-            meshes[name].apply_transform(np.diag([-1.0, 1.0, 1.0, 1.0]))
-            meshes[name].invert()
+        # trimesh re-orients the faces of a reflected mesh itself (outward normals stay outward).
+        whole = self.whole_femur.copy().apply_transform(np.diag([-1.0, 1.0, 1.0, 1.0]))
+        meshes = {name: mesh.copy().apply_transform(np.diag([-1.0, 1.0, 1.0, 1.0]))
+                  for name, mesh in self.meshes.items()}
         ct_model = self.ct_model.mirrored()
         return Patient(self.subject, ct_model, self.ct_centroid * _REFLECT, whole, meshes,
                        self.knee_centre * _REFLECT, model_anatomical_frame(ct_model))
