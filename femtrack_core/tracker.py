@@ -39,6 +39,7 @@ trusted (:mod:`femtrack_core.loss_detection`).
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -50,14 +51,18 @@ from femtrack_core._checks import as_array
 from femtrack_core.contours import band_edges
 from femtrack_core.cost import ContourObservation, match_views
 from femtrack_core.geometry import XRayView, triangulate
+from femtrack_core.global_search import search_poses
 from femtrack_core.imaging import ImagePreparation
 from femtrack_core.local_optimiser import Refinement, refine_pose
-from femtrack_core.loss_detection import ViewEvidence, check_pose, polarity_hint
+from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_pose, polarity_hint
 from femtrack_core.pose_search import search_pose_ga
 from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import MeshTopology, contour_outline, outer_contour_edges
 from femtrack_core.tracker_config import MODES, PAPER_HALF_RANGE, TrackerConfig
 from femtrack_core.transform import SimilarityTransform, refine_similarity_l1, register_similarity
+
+#: ``initialisation="auto"``: two candidate closer than this (RMS over the model's vertices, mm) are the same pose.
+AUTO_DISTINCT_RMS_MM = 3.0
 
 __all__ = ["MODES", "PAPER_HALF_RANGE", "FemurTracker", "FrameResult", "InitialPose", "Refinement",
            "TrackerConfig"]
@@ -136,6 +141,10 @@ class FrameResult:
     image_notes : tuple of str
         Per view, how its image was read (from :meth:`FemurTracker.track_images`):
         polarity, field of view and intensity window.
+    initialisation : str
+        ``initialisation="auto"``: how this frame's pose was found when the tracker found the femur
+        itself (:meth:`FemurTracker.track_images`; ``""`` on every other frame), e.g.
+        ``"global search: 2000 orientations, 3 candidates fitted, 6.1 s; left knee"``.
     """
 
     frame_index: int
@@ -155,6 +164,7 @@ class FrameResult:
     support: tuple = (float("nan"), float("nan"))
     region_agreement: tuple = (float("nan"), float("nan"))
     image_notes: tuple = ()
+    initialisation: str = ""
 
     @property
     def lost(self) -> bool:
@@ -185,6 +195,7 @@ class FemurTracker:
             raise ValueError(f"config: expected TrackerConfig, got {type(config).__name__}")
         self._config = config
         self._candidates = _side_candidates(model, config.side)
+        self._topologies: dict = {}
         n_modes = len(model.variances)
         if shape_weights is None:
             self._weights = np.zeros(n_modes)
@@ -193,7 +204,7 @@ class FemurTracker:
             self._weights = as_array("shape_weights", shape_weights, (n_modes,))
             self._shape_fixed = True
         self._shape_known = self._shape_fixed
-        self._use_model(next(iter(self._candidates.values())))
+        self._use_model(next(iter(self._candidates)))
         self._imaging = ImagePreparation(config.image_polarity, config.field_of_view)
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
@@ -201,6 +212,11 @@ class FemurTracker:
         self._executor: ThreadPoolExecutor | None = None
         # Per view, the interior edges the local optimiser fits this frame (None: all).
         self._edge_masks: list = [None, None]
+        # initialisation "auto": lost frames in a row, and whether a track was started (then re-acquisition
+        # keeps its knee and shape).
+        self._lost_in_row = 0
+        self._started = False
+        self._scale = 1.0
 
     @property
     def config(self) -> TrackerConfig:
@@ -245,9 +261,14 @@ class FemurTracker:
         return self._topology
 
     def reset(self) -> None:
-        """Forget the pose, a fitted shape, the polarity and field-of-view decisions: the next frame needs :meth:`initialise`."""
+        """Forget the pose, a fitted shape, the polarity and field-of-view decisions: the next frame needs :meth:`initialise`.
+
+        (With ``initialisation="auto"`` the next frame of :meth:`track_images` finds the femur itself.)
+        """
         self._pose = None
         self._frame_index = 0
+        self._lost_in_row = 0
+        self._started = False
         self._rng = np.random.default_rng(self._config.seed)
         self._imaging.reset()
         if not self._shape_fixed:
@@ -300,9 +321,10 @@ class FemurTracker:
         side = min(fits, key=lambda s: float(np.sqrt(np.mean(fits[s][1] ** 2))))
         pose, residuals = fits[side]
         self._check_clicks(gaps / _footprints(points, (view_a, view_b)), residuals, side)
-        self._use_model(self._candidates[side])
+        self._use_model(side)
         self.reset()
         self._pose = pose
+        self._started = True
         return InitialPose(pose, points, gaps, residuals, side, _side_note(side, fits, self._config.side))
 
     def initialise_from_pose(self, pose: SimilarityTransform) -> None:
@@ -322,6 +344,7 @@ class FemurTracker:
             raise ValueError(f"pose: expected SimilarityTransform, got {type(pose).__name__}")
         self.reset()
         self._pose = pose
+        self._started = True
 
     def track_images(self, views, images, masks=(None, None)) -> FrameResult:
         """Track one frame from its two radiographs.
@@ -348,6 +371,15 @@ class FemurTracker:
         Returns
         -------
         FrameResult
+
+        With ``initialisation="auto"`` a tracker without a pose (before the
+        first frame, after :meth:`reset`, or after ``reacquire_after_lost``
+        lost frames in a row) finds the femur itself (:meth:`_acquire`): the
+        candidates of :func:`~femtrack_core.global_search.search_poses` are
+        each fitted as a frame 0 (GA, shape fit, refinement, loss tests), and
+        the best is kept only if it passes the loss tests and no distinct
+        candidate fits nearly as well; otherwise the frame is lost with the
+        reason and the next frame searches again.
         """
         views = _check_views(views)
         images, masks = tuple(images), tuple(masks)
@@ -358,7 +390,20 @@ class FemurTracker:
                 raise ValueError(f"images: expected shape {(view.image_size[1], view.image_size[0])} "
                                  f"(the calibration's height x width), got {np.shape(image)}")
         if self._pose is None:
-            raise RuntimeError("track_images: the tracker is not initialised; call initialise() first")
+            if self._config.initialisation != "auto":
+                raise RuntimeError("track_images: the tracker is not initialised; call initialise() first")
+            return self._acquire(views, images, masks)
+        result = self._track_frame(views, images, masks)
+        if self._config.initialisation == "auto" and self._frame_index > 1:
+            self._lost_in_row = self._lost_in_row + 1 if result.lost else 0
+            if self._lost_in_row >= self._config.reacquire_after_lost:
+                # Re-acquire at the next frame: the knee, the shape, its scale and the polarity stay.
+                self._scale = float(self._pose.scale)
+                self._pose, self._frame_index, self._lost_in_row = None, 0, 0
+        return result
+
+    def _track_frame(self, views, images, masks) -> FrameResult:
+        """:meth:`track_images` from the current pose (the frame's pose is committed)."""
         started = time.perf_counter()
         if self._frame_index == 0:
             world = self._pose.apply(self._vertices)
@@ -423,10 +468,135 @@ class FemurTracker:
         return result
 
     # ------------------------------------------------------------- internals
-    def _use_model(self, model) -> None:
-        self._model = model
-        self._topology = MeshTopology.from_faces(model.faces, len(model.mean))
-        self._vertices = model.instance(self._weights)
+    def _acquire(self, views, images, masks) -> FrameResult:
+        """``initialisation="auto"``: find the femur in this frame (see :meth:`track_images`).
+
+        Each candidate of the global search is screened by a local refinement on the edges around it
+        (with the polarity its outline reads, as frame 0 decides it) and the loss tests of a frame 0;
+        the best screened pose is then fitted as every frame 0 (GA, shape fit, refinement, tests).
+        """
+        config = self._config
+        started = time.perf_counter()
+        fields = [self._imaging.field_of_view(index, image, mask)
+                  for index, (image, mask) in enumerate(zip(images, masks))]
+        polarities = [self._imaging.polarity(index) for index in range(2)]
+        # A track already started keeps its knee and shape; the first one tries every knee.
+        sides = [self._side] if self._started else list(self._candidates)
+        models = {side: (self._candidates[side].instance(self._weights), self._topology_of(side)) for side in sides}
+        # The SSM's mean size to start with, adjusted by the search (a known shape keeps 1, a re-acquisition its scale).
+        search = search_poses(models, views, images, [f.mask for f in fields], polarities,
+                              scale=self._scale if self._started else 1.0,
+                              fit_scale=not (self._shape_known or self._started),
+                              n_orientations=config.auto_orientations, seed=config.seed)
+        before = self._snapshot()
+        screened = []
+        for candidate in search.candidates:
+            self._restore(before)
+            self._use_model(candidate.side)
+            pose = SimilarityTransform(candidate.rotation, candidate.translation, candidate.scale)
+            screened.append((candidate.side, *self._screen(views, images, masks, pose)))
+        screened.sort(key=lambda item: _support_rank(item[2]), reverse=True)
+        note = (f"global search: {search.orientations} orientations, {len(screened)} candidates screened in "
+                f"{time.perf_counter() - started:.1f} s")
+        self._restore(before)
+        if not screened:
+            return FrameResult(0, SimilarityTransform.identity(), self._weights.copy(), np.inf, np.inf, np.inf,
+                               f"automatic initialisation: no candidate pose seen in both views ({note})", 0, 0,
+                               (), (), np.zeros((6, 6)), time.perf_counter() - started,
+                               {"matching": 0.0, "optimiser": time.perf_counter() - started})
+        side, pose, check = screened[0]
+        if not min(check.support) >= config.min_support:
+            # Not even the best candidate is near the bone: lost now (a frame-0 fit would take long in clutter).
+            return FrameResult(0, pose, self._weights.copy(), np.inf, np.inf, np.inf,
+                               f"automatic initialisation: no candidate pose is supported by the images (best: "
+                               f"{check.reason}; {note})", 0, 0, (), (), np.zeros((6, 6)),
+                               time.perf_counter() - started, {"matching": 0.0, "optimiser": time.perf_counter()
+                                                               - started}, check.support, check.region_agreement)
+        rival = next((item for item in screened[1:] if not item[2].lost
+                      and self._pose_distance(side, pose, item[0], item[1]) > AUTO_DISTINCT_RMS_MM), None)
+        ambiguous = (not check.lost and rival is not None
+                     and min(rival[2].support) >= config.auto_max_ambiguity * min(check.support))
+        self._use_model(side)
+        self._pose, self._frame_index = pose, 0
+        result = self._track_frame(views, images, masks)
+        elapsed = time.perf_counter() - started
+        work = {"elapsed": elapsed, "timings": {**result.timings,
+                                                "optimiser": result.timings["optimiser"] + elapsed - result.elapsed}}
+        note = f"{note}, {elapsed:.1f} s in all" + ("" if side is None else f"; {side} knee")
+        reason = ""
+        if result.lost:
+            reason = f"automatic initialisation: {result.lost_reason} ({note})"
+        elif ambiguous:
+            reason = (f"automatic initialisation is ambiguous: another pose fits nearly as well ({side} knee "
+                      f"support {min(check.support):.2f}, {rival[0]} knee support {min(rival[2].support):.2f} at "
+                      f"{self._pose_distance(side, pose, rival[0], rival[1]):.0f} mm RMS; auto_max_ambiguity "
+                      f"{config.auto_max_ambiguity:g}); give landmarks, an initial pose or the side")
+        if reason:
+            self._restore(before)
+            return dataclasses.replace(result, lost_reason=reason, **work)
+        self._started = True
+        return dataclasses.replace(result, initialisation=note, **work)
+
+    def _screen(self, views, images, masks, pose: SimilarityTransform):
+        """A candidate's pose refined locally on the edges around it, and its frame-0 loss tests: ``(pose, check)``.
+
+        Changes the tracker's polarity decisions (the caller restores them).
+        """
+        world = pose.apply(self._vertices)
+        for index, (view, image) in enumerate(zip(views, images)):
+            pixels, normals = contour_outline(world, self._topology, view,
+                                              outer_contour_edges(world, self._topology, view))
+            self._imaging.decide_polarity(index, image, pixels, normals,
+                                          self._imaging.field_of_view(index, image, masks[index]))
+        prepared = tuple(self._imaging.prepare(index, image, mask)
+                         for index, (image, mask) in enumerate(zip(images, masks)))
+        edges = self._edges(views, images, prepared, pose=pose)
+        if any(len(contour) < self._config.min_contour_pixels for contour, _ in edges):
+            return pose, _NO_SUPPORT
+        observations = [ContourObservation(view, contour) for view, (contour, _) in zip(views, edges)]
+        self._frame_index = 0
+        refinement = self._refine(observations, pose, _Counter(), fit_scale=not self._shape_known)
+        evidence = tuple(ViewEvidence(image, p.field_of_view.mask, p.window.polarity, directions)
+                         for image, p, (_, directions) in zip(images, prepared, edges))
+        return refinement.pose, self._assess(views, observations, refinement.pose, refinement, evidence)[3]
+
+    def _candidate_geometry(self, side):
+        """Model-frame vertices and topology of one knee's model at the current shape."""
+        return self._candidates[side].instance(self._weights), self._topology_of(side)
+
+    def _pose_distance(self, first_side, first: SimilarityTransform, second_side, second: SimilarityTransform) -> float:
+        """RMS distance (mm) of the model's vertices at two poses (the knees' models share their vertex order)."""
+        posed = [pose.apply(self._candidates[side].instance(self._weights))
+                 for side, pose in ((first_side, first), (second_side, second))]
+        return float(np.sqrt(np.mean(np.sum((posed[0] - posed[1]) ** 2, axis=1))))
+
+    def _snapshot(self) -> dict:
+        """What a fit changes: pose, frame index, shape, model, random state, the images' polarity decisions."""
+        return {"pose": self._pose,
+                "frame_index": self._frame_index, "weights": self._weights.copy(), "vertices": self._vertices,
+                "shape_fixed": self._shape_fixed, "side": self._side, "model": self._model,
+                "topology": self._topology, "rng": copy.deepcopy(self._rng.bit_generator.state),
+                "imaging": copy.deepcopy(self._imaging)}
+
+    def _restore(self, state: dict) -> None:
+        self._pose, self._frame_index = state["pose"], state["frame_index"]
+        self._weights, self._vertices, self._shape_fixed = state["weights"].copy(), state["vertices"], \
+            state["shape_fixed"]
+        self._side, self._model, self._topology = state["side"], state["model"], state["topology"]
+        self._rng.bit_generator.state = copy.deepcopy(state["rng"])
+        self._imaging = copy.deepcopy(state["imaging"])
+
+    def _use_model(self, side) -> None:
+        self._side = side
+        self._model = self._candidates[side]
+        self._topology = self._topology_of(side)
+        self._vertices = self._model.instance(self._weights)
+
+    def _topology_of(self, side) -> MeshTopology:
+        if side not in self._topologies:
+            model = self._candidates[side]
+            self._topologies[side] = MeshTopology.from_faces(model.faces, len(model.mean))
+        return self._topologies[side]
 
     def _check_clicks(self, gaps_px, residuals, side) -> None:
         """Refuse implausible clicks (see :meth:`initialise`); ray gaps in pixel footprints."""
@@ -719,6 +889,10 @@ def _side_note(side, fits, rule: str) -> str:
         return f"{side} (side parameter; landmark RMS {rms[side]:.1f} mm)"
     others = "; ".join(f"{s} model {value:.1f} mm" for s, value in rms.items() if s != side)
     return f"{side} (side auto: landmark RMS {rms[side]:.1f} mm; {others})"
+
+
+#: The check of a candidate without edges to fit.
+_NO_SUPPORT = PoseCheck("no edges near the candidate's outline", (0.0, 0.0), (float("nan"), float("nan")))
 
 
 def _support_rank(check) -> tuple:

@@ -16,6 +16,8 @@ MODES = ("paper", "default")
 SIDE_RULES = ("auto",) + SIDES
 #: ``silhouette`` values.
 SILHOUETTE_RULES = ("all", "outer")
+#: ``initialisation`` values: the femur found from the images until clicks or a pose arrive, or only those.
+INITIALISATION_RULES = ("auto", "landmarks", "pose")
 
 #: The paper's initial GA spread: +-10 deg, +-10 mm, +-0.1 scale.
 PAPER_HALF_RANGE = (10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.1)
@@ -134,6 +136,23 @@ class TrackerConfig:
         outside, bright inside (bones-bright images); drops the inner cortical edge and
         crossing edges of other bones. ``None``: no test (paper mode never
         tests: the published pipeline takes every Canny edge in the band).
+    initialisation : {"auto", "landmarks", "pose"}
+        How a track starts. ``"auto"``: :meth:`FemurTracker.track_images` finds the femur from the two
+        images itself (:mod:`femtrack_core.global_search`) before the first frame and after
+        ``reacquire_after_lost`` lost frames in a row; clicks or a pose given to
+        :meth:`FemurTracker.initialise` / :meth:`FemurTracker.initialise_from_pose` are used whenever
+        they come. ``"landmarks"``: only clicks (or a known pose) start a track, as the paper's method;
+        ``"pose"``: only a known pose (the ROS layer refuses clicks). Without them a frame cannot be
+        tracked.
+    auto_orientations : int
+        ``"auto"``: orientations of the coarse search per model (both knees for a model of known side).
+    auto_max_ambiguity : float
+        ``"auto"``: a found pose is refused (lost, "ambiguous") if a distinct candidate (another
+        orientation or knee, more than 3 mm RMS away over the model's vertices) fits its frame with
+        support at least this fraction of the best one's (both passing the loss tests).
+    reacquire_after_lost : int
+        ``"auto"``: this many lost frames in a row (after the default mode's own recovery) and the next
+        frame is searched globally again (shape, knee and polarity kept).
     seed : int
         Seed of the GA's random generator: a given seed gives identical tracks.
     """
@@ -168,6 +187,10 @@ class TrackerConfig:
     recovery_band_px: float = 100.0
     fine_band_px: float = 8.0
     edge_polarity_min_cosine: float | None = 0.5
+    initialisation: str = "auto"
+    auto_orientations: int = 1000
+    auto_max_ambiguity: float = 0.9
+    reacquire_after_lost: int = 2
     seed: int = 0
 
     def __post_init__(self):
@@ -197,11 +220,16 @@ class TrackerConfig:
         if not 0.0 <= self.min_region_agreement <= 1.0:
             raise ValueError(f"min_region_agreement: expected a number in [0, 1], got {self.min_region_agreement!r}")
         for name, allowed in (("image_polarity", POLARITIES), ("field_of_view", FIELD_OF_VIEW_RULES),
-                              ("side", SIDE_RULES), ("silhouette", SILHOUETTE_RULES)):
+                              ("side", SIDE_RULES), ("silhouette", SILHOUETTE_RULES),
+                              ("initialisation", INITIALISATION_RULES)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name}: expected one of {allowed}, got {getattr(self, name)!r}")
         for name in ("max_landmark_rms_mm", "max_landmark_residual_mm", "max_ray_gap_px"):
             positive(name, getattr(self, name))
+        positive_int("auto_orientations", self.auto_orientations)
+        positive_int("reacquire_after_lost", self.reacquire_after_lost)
+        if not 0.0 < self.auto_max_ambiguity <= 1.0:
+            raise ValueError(f"auto_max_ambiguity: expected a number in (0, 1], got {self.auto_max_ambiguity!r}")
         positive("edge_sigma_px", self.edge_sigma_px)
         positive("band_px", self.band_px)
         positive("recovery_band_px", self.recovery_band_px)

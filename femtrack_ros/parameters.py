@@ -35,7 +35,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from femtrack_core.imaging import FIELD_OF_VIEW_RULES, POLARITIES
 from femtrack_core.ssm import MESH_SUFFIXES
 from femtrack_core.tracker import MODES, TrackerConfig
-from femtrack_core.tracker_config import SIDE_RULES, SILHOUETTE_RULES
+from femtrack_core.tracker_config import INITIALISATION_RULES, SIDE_RULES, SILHOUETTE_RULES
 from femtrack_ros.topics import DEFAULT_NAMESPACE, IMAGE_QOS_CHOICES, NODE_NAME
 
 
@@ -191,6 +191,9 @@ SPECS = (
          expects="an existing shape model (.npz) or mesh (.stl, .ply, .obj) file, or '' for the embedded default"),
     Spec("model_landmarks", "", "For a mesh model_path: YAML of its landmarks, name: [x, y, z] mm in the mesh's "
          "coordinates", check=_landmarks_file, expects="an existing YAML file, or '' (an .npz model has its own)"),
+    Spec("initialisation", "auto", "How a track starts: 'auto' (landmarks or an initial pose when they arrive; "
+         "until then, and after a loss, the femur is found from the images), 'landmarks' (only landmarks or an "
+         "initial pose, as the paper) or 'pose' (only an initial pose; landmarks are refused)", choices=INITIALISATION_RULES, tracker=True),
     Spec("seed", 0, "Seed of the GA's random generator (same seed, same input: same poses)", low=0, high=2 ** 31 - 1,
          tracker=True),
     Spec("sync_slop", 0.01, "Largest stamp difference of the two views' images in a pair; stamps going back by "

@@ -246,10 +246,13 @@ class FrameProcessor:
         try:
             arrays = self._check_inputs(images, views)
             initialising = self._maybe_initialise(stamp_ns, views, arrays)
-            if self._tracker.pose is None:
+            rule = self._tracker.config.initialisation
+            if self._tracker.pose is None and rule != "auto":
                 self.counters.waiting += 1
-                return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS,
-                                                "waiting for landmarks on the landmarks topic", received))
+                text = ("waiting for landmarks on the landmarks topic (or an initial pose)" if rule == "landmarks"
+                        else "waiting for an initial pose on the initial_pose topic")
+                return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS, text,
+                                                received))
             result = self.last_result = self._tracker.track_images(views, arrays, self._masks)
         except (ConversionError, ValueError) as error:
             self.counters.bad_input += 1
@@ -259,12 +262,15 @@ class FrameProcessor:
             status, text = TrackerState.STATUS_LOST, f"track lost: {result.lost_reason}"
             self.counters.lost += 1
             self.counters.last_lost_reason = result.lost_reason
-        elif initialising:
-            source = "a pose" if isinstance(self._initialisation, PoseWithCovarianceStamped) else "landmarks"
-            side = "" if self.last_initialisation is None or source == "a pose" \
-                else f"; side {self.last_initialisation.side_note}"
+        elif initialising or result.initialisation:
             views_text = "; ".join(f"{name}: {note}" for name, note in zip(VIEW_NAMES, result.image_notes))
-            status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}{side}; {views_text}"
+            if result.initialisation:
+                source = f"the images ({result.initialisation})"
+            else:
+                source = "a pose" if isinstance(self._initialisation, PoseWithCovarianceStamped) else "landmarks"
+                if self.last_initialisation is not None and source == "landmarks":
+                    source += f"; side {self.last_initialisation.side_note}"
+            status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}; {views_text}"
             self.counters.initialising += 1
         else:
             status, text = TrackerState.STATUS_OK, ""
@@ -309,6 +315,9 @@ class FrameProcessor:
         # Mark the input as used before it is checked or the tracker can fail
         # on it, so that a bad one is reported once and not on every frame.
         self._initialisation_used_ns = stamp
+        if isinstance(message, Landmarks) and self._tracker.config.initialisation == "pose":
+            raise ConversionError("landmarks: not used: parameter initialisation is 'pose' (expected 'auto' or "
+                                  "'landmarks' to start from clicks)")
         if isinstance(message, PoseWithCovarianceStamped):
             # The pose is of the model's source coordinates (as published): to the model frame.
             self._tracker.initialise_from_pose(msg_to_pose(message.pose.pose) * self._tracker.model.source_frame)

@@ -49,8 +49,10 @@ def sequence(model):
 
 
 def fast_config():
-    # A small GA and no shape fit: initialisation in about a second (the defaults are tested elsewhere).
-    return TrackerConfig(mode="default", ga=GAConfig(population_size=8, generations=3), optimise_shape=False)
+    # A small GA and no shape fit: initialisation in about a second (the defaults are tested elsewhere);
+    # waiting for the clicks (initialisation "auto" would find the femur itself: tests/test_global_search.py).
+    return TrackerConfig(mode="default", ga=GAConfig(population_size=8, generations=3), optimise_shape=False,
+                         initialisation="landmarks")
 
 
 class Rig:
@@ -321,6 +323,7 @@ def test_wrong_message_type_on_an_image_topic_does_not_stop_the_node(model, sequ
             node = FemtrackNode(context=contexts[0], parameter_overrides=[
                 rclpy.parameter.Parameter("autostart", value=False),
                 rclpy.parameter.Parameter("image_qos", value="reliable"),
+                rclpy.parameter.Parameter("initialisation", value="landmarks"),
                 rclpy.parameter.Parameter("publish_overlays", value=False)])
             nodes.append(node)
             node.trigger_configure()

@@ -43,7 +43,7 @@ def _stamp(index: int) -> int:
 
 
 def _new_processor(model, sequence):
-    processor = FrameProcessor(model, TrackerConfig(seed=1), publish_overlays=False)
+    processor = FrameProcessor(model, TrackerConfig(seed=1, initialisation="landmarks"), publish_overlays=False)
     assembler = InputAssembler(slop_ns=1_000_000, queue_size=4)
     for view_index, view in enumerate(sequence.frames[0].views):
         assembler.add_calibration(view_index, view_to_calibration(view, Header(stamp=ns_to_stamp(0))))

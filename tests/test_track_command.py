@@ -31,11 +31,22 @@ def track(*args, **kwargs) -> subprocess.CompletedProcess:
 def test_no_frame_with_a_pose_is_a_failure_that_says_why(bags, tmp_path):
     # Before: exit 0 although nothing was tracked.
     _, without_landmarks = bags
-    result = track(without_landmarks, "-o", tmp_path / "out")
+    result = track(without_landmarks, "-o", tmp_path / "out", "-p", "initialisation:=landmarks")
     assert result.returncode == 1, result.stderr
     assert "no frame got a pose: waiting for landmarks" in result.stderr and "Traceback" not in result.stderr
     states = list(BagReader(tmp_path / "out").messages([topics.resolve(topics.STATE)]))
     assert len(states) == 2  # the output is kept: its states show what happened
+
+
+def test_a_bag_without_landmarks_is_tracked_from_the_images(bags, tmp_path):
+    # initialisation "auto" (the default): the femur is found in frame 0's images, then tracked.
+    _, without_landmarks = bags
+    result = track(without_landmarks, "-o", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    assert "initialising 1" in result.stdout and "ok 1" in result.stdout, result.stdout
+    reader = BagReader(tmp_path / "out")
+    first = reader.deserialize(next(iter(reader.messages([topics.resolve(topics.STATE)]))))
+    assert "initialised from the images (global search" in first.message, first.message
 
 
 def test_a_tracked_bag_exits_0(bags, tmp_path):

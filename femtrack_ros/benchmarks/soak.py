@@ -122,6 +122,9 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
     period_ns = int(round(1e9 / rate_hz))
 
     arguments = [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", "publish_overlays:=false"]
+    if not landmarks:
+        # Without clicks the node waits for them (initialisation "auto" would search every frame).
+        arguments += ["-p", "initialisation:=landmarks"]
     for parameter in node_parameters:
         arguments += ["-p", parameter]
     node_process = subprocess.Popen(arguments, env=environment, stdout=subprocess.DEVNULL)

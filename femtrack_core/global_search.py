@@ -1,0 +1,486 @@
+"""Automatic initialisation: candidate poses of the model from the two images alone (no clicks, no prior pose).
+
+What :class:`~femtrack_core.tracker.FemurTracker` runs with ``initialisation="auto"`` before its first
+frame and after a loss; the candidates it returns are then fitted and checked as every frame 0 is
+(GA, shape fit, local refinement, :mod:`~femtrack_core.loss_detection`).
+
+1. **Edge field** per view (:func:`edge_field`): the image inside its field of view, read through a
+   robust window and downsampled so that its long side has about :data:`COARSE_CELLS` cells; Canny
+   edges (the strongest gradients, by quantile, so no threshold depends on the image's units) but for
+   the skin (air against soft tissue), each carrying its unit gradient as a complex number
+   ``g_u + i g_v``, blurred by a cell.
+2. **Score** of a pose in a view: the mean over the model's projected contour-edge midpoints (outward
+   normal ``n``) of ``-Re(conj(n) G)``: +1 where a bone-bright edge runs along the outline with the
+   bone inside, -1 for a bone-dark one, about 0 beside the bone (edges of either sign and direction).
+   An unknown polarity (``image_polarity: auto``) takes the magnitude per view: each view may be
+   either.
+3. **Coarse search** (:func:`search_poses`): orientations of a deterministic, uniform grid of SO(3)
+   (:func:`orientation_grid`, a super-Fibonacci spiral), each model (both knees for a model of known
+   side), at the SSM mean's size and +-10 % together. For each orientation the outline is projected
+   once, at a reference point seen by both views (the midpoint of the central rays); its score for
+   *every* image position of the model origin is one FFT cross-correlation per view (the outline moves
+   rigidly in the image for small moves of the bone). The best positions in each view are paired by
+   triangulation (their rays must meet), which gives the 3D position.
+4. **Local search**: the best distinct candidates are refined by a shrinking random search of the
+   pose and scale with the exact projected outline of each pose, on full-resolution fields whose edges
+   reach 12, then 6, then 3 px (each pixel carries its nearest edge's gradient, weighted by distance).
+
+The search only proposes: it says nothing about whether a pose is right. The tracker fits each
+proposal and trusts it only if it passes the loss tests and no other proposal fits nearly as well.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import scipy.fft
+from scipy import ndimage
+from scipy.spatial.transform import Rotation
+from skimage import feature
+
+from femtrack_core._checks import as_array, as_image
+from femtrack_core.geometry import XRayView, triangulate
+from femtrack_core.imaging import IntensityWindow, _block_mean
+from femtrack_core.silhouette import MeshTopology, face_normals
+
+#: Long side of the coarse search's grid, cells (the fine search uses cells half as large).
+COARSE_CELLS = 64
+#: Orientations of the coarse search (per model): a grid with about 20 deg between neighbours.
+N_ORIENTATIONS = 1000
+#: Best image positions per view and orientation that are paired into 3D positions.
+PEAKS_PER_VIEW = 4
+#: Relative size difference of the patient's bone to the model's that the coarse search tolerates.
+SCALE_SPREAD = 0.1
+#: Candidates refined by the local search, and how many of them are returned.
+N_LOCAL, N_REFINED = 24, 8
+#: Local search: how far from an edge a projected outline point still scores (Gaussian), px, per round.
+FINE_REACH_PX = (12.0, 6.0, 3.0)
+#: Candidates closer than this (same model) count as one: deg, mm.
+DISTINCT_DEG, DISTINCT_MM = 20.0, 15.0
+#: Grey level (window-scaled) within which of 0 or 1 a region touching the border is air, not anatomy.
+_BACKGROUND_LEVEL = 0.03
+#: Canny hysteresis quantiles of the gradient magnitude: edges are the strongest gradients.
+_EDGE_QUANTILES = (0.80, 0.92)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One proposed pose.
+
+    Attributes
+    ----------
+    side : str or None
+        Key of the model it is a pose of (the knee; ``None`` for a model of unknown side).
+    rotation : scipy.spatial.transform.Rotation
+        Model frame to world.
+    translation : (3,) float, mm
+    scale : float
+    score : float
+        Sum over the two views of the outline score (:func:`outline_scores`), in [-2, 2].
+    """
+
+    side: str | None
+    rotation: Rotation
+    translation: np.ndarray
+    scale: float
+    score: float
+
+
+@dataclass(frozen=True)
+class SearchResult:
+    """Outcome of :func:`search_poses`.
+
+    Attributes
+    ----------
+    candidates : tuple of Candidate
+        Distinct candidates, best first.
+    orientations : int
+        Orientations scored by the coarse search (all models).
+    elapsed : float, s
+    """
+
+    candidates: tuple
+    orientations: int
+    elapsed: float
+
+
+@dataclass(frozen=True)
+class _Outline:
+    """What the outline of a mesh needs, in the model frame: faces' normals and centres, edges' midpoints."""
+
+    face_normals: np.ndarray       # (F, 3) unit
+    face_offsets: np.ndarray       # (F,) n_f . c_f
+    edge_faces: np.ndarray         # (E, 2)
+    edge_middles: np.ndarray       # (E, 3)
+    edge_normals: np.ndarray       # (E, 3) sum of the two faces' unit normals
+
+    @classmethod
+    def of(cls, vertices, topology: MeshTopology) -> "_Outline":
+        vertices = as_array("vertices", vertices, (topology.n_vertices, 3))
+        corners = vertices[topology.faces]
+        normals = face_normals(corners)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-300)
+        offsets = np.einsum("fi,fi->f", normals, corners.mean(axis=1))
+        middles = 0.5 * (vertices[topology.edges[:, 0]] + vertices[topology.edges[:, 1]])
+        return cls(normals, offsets, topology.edge_faces, middles, normals[topology.edge_faces].sum(axis=1))
+
+    def project(self, rotations, translations, view: XRayView, scales=None):
+        """Projected contour-edge midpoints of many poses ``x -> scale R x + t``.
+
+        Returns ``(pose index (K,), pixels (K, 2), unit outward normals (K, 2))``.
+        """
+        scales = np.ones(len(rotations)) if scales is None else np.asarray(scales, dtype=float)
+        # Face f faces the source s if n.(x - s) < 0; in the model frame scale n_f.c_f + n_f.R^T (t - s).
+        towards = np.einsum("bji,bj->bi", rotations, translations - view.source)           # (B, 3)
+        facing = (scales[:, None] * self.face_offsets[None, :] + towards @ self.face_normals.T) < 0.0   # (B, F)
+        contour = facing[:, self.edge_faces[:, 0]] != facing[:, self.edge_faces[:, 1]]     # (B, E)
+        pose, edge = np.nonzero(contour)
+        world = (scales[pose, None] * np.einsum("kij,kj->ki", rotations[pose], self.edge_middles[edge])
+                 + translations[pose])
+        tip = world + np.einsum("kij,kj->ki", rotations[pose], self.edge_normals[edge])
+        projection = view.as_projection_matrix()
+        homogeneous = world @ projection[:, :3].T + projection[:, 3]
+        tips = tip @ projection[:, :3].T + projection[:, 3]
+        front = (homogeneous[:, 2] > 0) & (tips[:, 2] > 0)
+        pixels = homogeneous[front, :2] / homogeneous[front, 2:]
+        step = tips[front, :2] / tips[front, 2:] - pixels
+        normals = step / np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-300)
+        return pose[front], pixels, normals
+
+
+def orientation_grid(n: int) -> Rotation:
+    """``n`` rotations spread uniformly over SO(3): the super-Fibonacci spiral (Alexa, CVPR 2022), deterministic."""
+    if n < 1:
+        raise ValueError(f"n: expected a positive number of rotations, got {n!r}")
+    phi, psi = np.sqrt(2.0), 1.533751168755204288118041
+    s = np.arange(n) + 0.5
+    r, big_r = np.sqrt(s / n), np.sqrt(1.0 - s / n)
+    alpha, beta = 2.0 * np.pi * s / phi, 2.0 * np.pi * s / psi
+    return Rotation.from_quat(np.column_stack([r * np.sin(alpha), r * np.cos(alpha),
+                                               big_r * np.sin(beta), big_r * np.cos(beta)]))
+
+
+def edge_field(image, mask, factor: int, window: IntensityWindow | None = None, *, reach_px=None):
+    """One view's edge field on cells of ``factor`` x ``factor`` pixels (module docstring, step 1).
+
+    Parameters
+    ----------
+    image : (H, W) array
+    mask : (H, W) bool
+        Field of view (edges only inside it).
+    factor : int, px
+        Cell size.
+    window : IntensityWindow, optional
+        The bone-bright window to read the image through (default: from the image inside ``mask``).
+    reach_px : sequence of float, optional
+        Instead of blurring the edges by a cell, give every pixel the gradient of its nearest edge
+        weighted by ``exp(-d^2 / (2 reach^2))`` of its distance ``d``, one field per reach (px): for the
+        local search at full resolution, coarse to fine.
+
+    Returns
+    -------
+    field : (ceil(H / factor), ceil(W / factor)) complex, or a list of them (one per ``reach_px``)
+        Blurred unit gradients ``g_u + i g_v`` of the bone-bright reading at its edges (0 elsewhere).
+    """
+    image = as_image("image", image)
+    mask = np.asarray(mask, dtype=bool)
+    window = IntensityWindow.from_image(image, mask) if window is None else window.with_polarity("bright")
+    small = _block_mean(window.apply(image).astype(np.float64), factor)
+    inside = _block_mean(mask.astype(np.float64), factor) > 0.999
+    # Not across the field of view's border: it would be the strongest edge.
+    inside = ndimage.binary_erosion(inside, iterations=2)
+    edges = feature.canny(small, sigma=1.0 if reach_px is None else 2.0, low_threshold=_EDGE_QUANTILES[0], high_threshold=_EDGE_QUANTILES[1],
+                          use_quantiles=True, mask=inside)
+    smooth = ndimage.gaussian_filter(small, 1.0)
+    gradient = ndimage.sobel(smooth, axis=1) + 1j * ndimage.sobel(smooth, axis=0)
+    unit = np.where(edges, gradient / np.maximum(np.abs(gradient), 1e-12), 0.0)
+    unit[_skin_edges(small, unit, 2.0 if reach_px is None else 8.0)] = 0.0
+    if reach_px is None:
+        return ndimage.gaussian_filter(unit.real, 1.0) + 1j * ndimage.gaussian_filter(unit.imag, 1.0)
+    if not np.any(unit):
+        return [unit for _ in reach_px]
+    distance, (rows, cols) = ndimage.distance_transform_edt(unit == 0, return_indices=True)
+    nearest = unit[rows, cols]
+    return [nearest * np.exp(-0.5 * (distance / reach) ** 2) for reach in reach_px]
+
+
+def _skin_edges(small, unit, reach_cells: float = 2.0) -> np.ndarray:
+    """Edges between the air around the limb and soft tissue: the strongest of a radiograph, never a bone's.
+
+    The air is the larger of the regions at either end of the window that touch the border (dark on a
+    bone-bright image, bright on a bone-dark one). An edge with air on one side and anything but the
+    other end of the window on the other is skin; one with the other end there (a bone against air, as
+    on a silhouette image) is kept.
+    """
+    ends = (small <= _BACKGROUND_LEVEL, small >= 1.0 - _BACKGROUND_LEVEL)
+    regions = []
+    for extreme in ends:
+        labels, _ = ndimage.label(extreme)
+        border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+        regions.append(np.isin(labels, border[border > 0]))
+    air_end = int(np.argmax([np.count_nonzero(region) for region in regions]))
+    air, other = regions[air_end], ends[1 - air_end]
+    rows, cols = np.nonzero(unit)
+    # The gradient points to the brighter side: air is behind it (dark air) or ahead of it (bright air).
+    step = reach_cells * unit[rows, cols] * (1.0 if air_end == 0 else -1.0)
+
+    def sample(mask, sign):
+        r = np.clip(np.rint(rows + sign * step.imag).astype(np.int64), 0, small.shape[0] - 1)
+        c = np.clip(np.rint(cols + sign * step.real).astype(np.int64), 0, small.shape[1] - 1)
+        return mask[r, c]
+
+    skin = np.zeros(small.shape, dtype=bool)
+    skin[rows, cols] = sample(air, -1.0) & ~sample(other, 1.0)
+    return skin
+
+
+def outline_scores(outline: _Outline, rotations, translations, view: XRayView, field, factor: int,
+                   polarity: str | None, scales=None) -> np.ndarray:
+    """Each pose's score in one view (module docstring, step 2), (B,) in [-1, 1].
+
+    ``polarity`` ``"bright"`` or ``"dark"`` signs it; ``None`` (unknown) takes its magnitude.
+    """
+    pose, pixels, normals = outline.project(rotations, translations, view, scales)
+    cells = np.floor((pixels + 0.5) / factor).astype(np.int64)
+    rows, cols = field.shape
+    inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
+    values = np.zeros(len(pose))
+    sampled = field[cells[inside, 1], cells[inside, 0]]
+    values[inside] = -(normals[inside, 0] * sampled.real + normals[inside, 1] * sampled.imag)
+    count = np.bincount(pose, minlength=len(rotations))
+    total = np.bincount(pose, weights=values, minlength=len(rotations))
+    scores = total / np.maximum(count, 1)
+    return _signed(scores, polarity)
+
+
+def search_poses(models: dict, views, images, masks, polarities=(None, None), *, scale: float = 1.0,
+                 fit_scale: bool = True, n_orientations: int = N_ORIENTATIONS, seed: int = 0) -> SearchResult:
+    """Candidate poses of the models from the two images (module docstring, steps 1-4).
+
+    Parameters
+    ----------
+    models : dict of (str or None) to ((V, 3) float mm, MeshTopology)
+        Per model (e.g. each knee), its model-frame vertices and topology.
+    views : (XRayView, XRayView)
+    images : ((H, W) array, (H, W) array)
+    masks : ((H, W) bool, (H, W) bool)
+        Fields of view.
+    polarities : (str or None, str or None)
+        Per view ``"bright"``, ``"dark"`` or ``None`` (unknown).
+    scale : float
+        The models' scale in the coarse search.
+    fit_scale : bool
+        The local search adjusts the scale too (a shape model's mean is not the patient's size; a known
+        shape keeps ``scale``).
+    n_orientations : int
+        Orientations of the coarse grid per model.
+    seed : int
+        Seeds the local search.
+
+    Returns
+    -------
+    SearchResult
+    """
+    started = time.perf_counter()
+    views, images, masks = tuple(views), tuple(images), tuple(masks)
+    rng = np.random.default_rng(seed)
+    factor = max(1, int(np.ceil(max(images[0].shape + images[1].shape) / COARSE_CELLS)))
+    windows = [IntensityWindow.from_image(image, mask) for image, mask in zip(images, masks)]
+    coarse = [edge_field(image, mask, factor, w) for image, mask, w in zip(images, masks, windows)]
+    # Per view, the full-resolution fields of each reach; then per reach, the two views' fields.
+    fine = [edge_field(image, mask, 1, w, reach_px=FINE_REACH_PX) for image, mask, w in zip(images, masks, windows)]
+    fine = [tuple(view_fields[i] for view_fields in fine) for i in range(len(FINE_REACH_PX))]
+    centre = _reference_point(views)
+    outlines = {side: _Outline.of(vertices, topology) for side, (vertices, topology) in models.items()}
+    grid = orientation_grid(n_orientations)
+    found = []
+    for side, outline in outlines.items():
+        radius = float(np.max(np.linalg.norm(outline.edge_middles, axis=1)))
+        found += _coarse(side, outline, grid, views, coarse, factor, polarities, centre, scale * radius, scale)
+    found.sort(key=lambda c: -c.score)
+    # Two rounds: a short search of many candidates, then a longer one of the best of them.
+    refined = [_local(c, outlines[c.side], views, fine[0], polarities, rng, fit_scale, (8.0, 6.0, 4.0), 32)
+               for c in _distinct(found, N_LOCAL)]
+    refined.sort(key=lambda c: -c.score)
+    refined = _distinct(refined, N_REFINED)
+    for fields, steps in zip(fine[1:], ((4.0, 3.0, 2.0, 2.0), (2.0, 1.0, 1.0, 0.5))):
+        refined = [_local(c, outlines[c.side], views, fields, polarities, rng, fit_scale, steps, 64) for c in refined]
+    refined.sort(key=lambda c: -c.score)
+    return SearchResult(tuple(_distinct(refined, N_REFINED)), len(grid) * len(outlines), time.perf_counter() - started)
+
+
+# ----------------------------------------------------------------- internals
+def _signed(scores, polarity):
+    if polarity is None:
+        return np.abs(scores)
+    return scores if polarity == "bright" else -scores
+
+
+def _reference_point(views) -> np.ndarray:
+    """Where the two views' central rays pass closest: a point both views see."""
+    rays = [view.back_project(np.array([[(view.image_size[0] - 1) / 2.0, (view.image_size[1] - 1) / 2.0]]))
+            for view in views]
+    return triangulate(*rays)[0][0]
+
+
+def _coarse(side, outline: _Outline, grid: Rotation, views, fields, factor, polarities, centre, radius_mm, scale,
+            batch: int = 100) -> list:
+    """Best (pose, score) of each orientation of ``grid``: FFT correlation per view, peaks paired in 3D."""
+    candidates = []
+    shapes, spectra, extents = [], [], []
+    for view, field in zip(views, fields):
+        magnification = view.source_to_detector_distance / np.linalg.norm(centre - view.source)
+        reach = int(np.ceil(radius_mm * magnification / np.mean(view.pixel_spacing) / factor)) + 2
+        shape = tuple(scipy.fft.next_fast_len(n + reach) for n in field.shape)
+        padded = np.zeros(shape, dtype=np.complex64)
+        padded[:field.shape[0], :field.shape[1]] = field
+        shapes.append(shape)
+        spectra.append(scipy.fft.fft2(padded))
+        extents.append(field.shape)
+    origins = [view.project(centre[None])[0] for view in views]
+    matrices = grid.as_matrix()
+    for start in range(0, len(matrices), batch):
+        rotations = matrices[start:start + batch]
+        maps = []
+        for view, shape, spectrum, extent, origin, polarity in zip(views, shapes, spectra, extents, origins,
+                                                                    polarities):
+            # The outline at the scale and +-SCALE_SPREAD together: a patient's femur is not the SSM's mean size.
+            # Weights -n (complex): +1 where a bone-bright edge's gradient points into the outline.
+            weights = np.zeros((len(rotations), *shape), dtype=np.complex64)
+            count = np.zeros(len(rotations))
+            _splat_outlines(np.ascontiguousarray(rotations), centre, scale, outline.face_normals,
+                            outline.face_offsets, outline.edge_faces, outline.edge_middles, outline.edge_normals,
+                            view.as_projection_matrix(), origin, float(factor),
+                            np.array([1.0 - SCALE_SPREAD, 1.0, 1.0 + SCALE_SPREAD]), view.source, weights, count)
+            count = np.maximum(count, 1.0)
+            # Cross-correlation: C(s) = sum_x Re(conj(w(x)) G(x + s)), the outline's origin at cell s.
+            correlation = scipy.fft.ifft2(np.conj(scipy.fft.fft2(weights, workers=2)) * spectrum, workers=2).real
+            maps.append(_signed(correlation[:, :extent[0], :extent[1]] / count[:, None, None], polarity))
+        candidates += _paired(side, rotations, maps, views, factor, scale)
+    return candidates
+
+
+@numba.njit(nogil=True, cache=True)
+def _splat_outlines(rotations, translation, scale, face_normals, face_offsets, edge_faces, edge_middles,
+                    edge_normals, projection, origin, factor, factors, source, weights, count):
+    """:meth:`_Outline.project` of each rotation at ``translation``, splatted as ``-n`` into ``weights``' cells.
+
+    The cell of a point is its pixel offset from ``origin`` divided by ``factor`` (wrapped into the grid);
+    ``count`` gets the points per rotation.
+    """
+    rows, cols = weights.shape[1], weights.shape[2]
+    n_faces, n_edges = face_normals.shape[0], edge_faces.shape[0]
+    facing = np.empty(n_faces, dtype=np.bool_)
+    for b in range(rotations.shape[0]):
+        r = rotations[b]
+        towards = np.empty(3)
+        for i in range(3):
+            towards[i] = (r[0, i] * (translation[0] - source[0]) + r[1, i] * (translation[1] - source[1])
+                          + r[2, i] * (translation[2] - source[2]))
+        for f in range(n_faces):
+            facing[f] = scale * face_offsets[f] + (face_normals[f, 0] * towards[0] + face_normals[f, 1] * towards[1]
+                                                   + face_normals[f, 2] * towards[2]) < 0.0
+        for e in range(n_edges):
+            if facing[edge_faces[e, 0]] == facing[edge_faces[e, 1]]:
+                continue
+            rotated = np.empty(3)
+            direction = np.empty(3)
+            for i in range(3):
+                rotated[i] = r[i, 0] * edge_middles[e, 0] + r[i, 1] * edge_middles[e, 1] + r[i, 2] * edge_middles[e, 2]
+                direction[i] = r[i, 0] * edge_normals[e, 0] + r[i, 1] * edge_normals[e, 1] + r[i, 2] * edge_normals[e, 2]
+            for k in range(factors.shape[0]):
+                point = np.empty(3)
+                tip = np.empty(3)
+                for i in range(3):
+                    point[i] = factors[k] * scale * rotated[i] + translation[i]
+                    tip[i] = point[i] + direction[i]
+                hp = np.empty(3)
+                ht = np.empty(3)
+                for j in range(3):
+                    hp[j] = (projection[j, 0] * point[0] + projection[j, 1] * point[1] + projection[j, 2] * point[2]
+                             + projection[j, 3])
+                    ht[j] = projection[j, 0] * tip[0] + projection[j, 1] * tip[1] + projection[j, 2] * tip[2] + projection[j, 3]
+                if hp[2] <= 0.0 or ht[2] <= 0.0:
+                    continue
+                u, v = hp[0] / hp[2], hp[1] / hp[2]
+                du, dv = ht[0] / ht[2] - u, ht[1] / ht[2] - v
+                norm = np.sqrt(du * du + dv * dv)
+                if norm < 1e-300:
+                    continue
+                col = int(np.floor((u - origin[0]) / factor + 0.5)) % cols
+                row = int(np.floor((v - origin[1]) / factor + 0.5)) % rows
+                weights[b, row, col] += complex(-du / norm, -dv / norm)
+                count[b] += 1.0
+
+
+def _peaks(maps, k: int):
+    """Top-k local maxima of each map: ``(cells (B, k, 2) as (u, v), values (B, k))``."""
+    peak = maps == ndimage.maximum_filter(maps, size=(1, 3, 3), mode="constant", cval=-np.inf)
+    values = np.where(peak, maps, -np.inf).reshape(len(maps), -1)
+    top = np.argpartition(-values, k - 1, axis=1)[:, :k]
+    rows, cols = np.divmod(top, maps.shape[2])
+    return np.stack([cols, rows], axis=2), np.take_along_axis(values, top, axis=1)
+
+
+def _paired(side, rotations, maps, views, factor, scale) -> list:
+    """Per orientation, the best pair of a peak in each view whose rays meet: a Candidate."""
+    k = PEAKS_PER_VIEW
+    (cells_a, values_a), (cells_b, values_b) = (_peaks(m, k) for m in maps)
+    pixels_a = np.repeat(cells_a, k, axis=1).reshape(-1, 2) * factor + (factor - 1) / 2.0
+    pixels_b = np.tile(cells_b, (1, k, 1)).reshape(-1, 2) * factor + (factor - 1) / 2.0
+    points, gaps = triangulate(views[0].back_project(pixels_a), views[1].back_project(pixels_b))
+    # The rays of one point meet within a few cells' footprint (the cells quantise the position).
+    footprint = factor * np.mean([np.mean(v.pixel_spacing) * np.linalg.norm(points - v.source, axis=1)
+                                  / v.source_to_detector_distance for v in views], axis=0)
+    scores = (np.repeat(values_a, k, axis=1) + np.tile(values_b, (1, k))).reshape(-1)
+    scores = np.where(np.isfinite(scores) & (gaps <= 2.0 * footprint), scores, -np.inf).reshape(len(rotations), -1)
+    best = np.argmax(scores, axis=1)
+    points = points.reshape(len(rotations), -1, 3)
+    return [Candidate(side, rotations[b], points[b, best[b]], scale, float(scores[b, best[b]]))
+            for b in range(len(rotations)) if np.isfinite(scores[b, best[b]])]
+
+
+def _distinct(candidates, n: int) -> list:
+    """The first ``n`` candidates none of which is within DISTINCT_DEG and DISTINCT_MM of an earlier one."""
+    kept = []
+    for candidate in candidates:
+        if not isinstance(candidate.rotation, Rotation):
+            candidate = dataclasses.replace(candidate, rotation=Rotation.from_matrix(candidate.rotation))
+        if all(other.side != candidate.side
+               or np.degrees((other.rotation.inv() * candidate.rotation).magnitude()) > DISTINCT_DEG
+               or np.linalg.norm(other.translation - candidate.translation) > DISTINCT_MM for other in kept):
+            kept.append(candidate)
+        if len(kept) == n:
+            break
+    return kept
+
+
+def _local(candidate: Candidate, outline: _Outline, views, fields, polarities, rng, fit_scale: bool, steps_deg,
+           batch: int) -> Candidate:
+    """A shrinking random search of the pose (and scale) around ``candidate`` on full-resolution fields.
+
+    Each step draws ``batch`` poses around the best so far: rotations of ``step`` deg, translations of
+    ``step / 2`` mm and scales of ``step / 2`` % (standard deviations).
+    """
+    factor = 1
+    rotation, translation, scale = candidate.rotation, np.asarray(candidate.translation, dtype=float), candidate.scale
+
+    def score(rotations, translations, scales):
+        matrices = rotations.as_matrix()
+        return sum(outline_scores(outline, matrices, translations, view, field, factor, polarity, scales)
+                   for view, field, polarity in zip(views, fields, polarities))
+
+    best = float(score(Rotation.concatenate([rotation]), translation[None], [scale])[0])
+    for step_deg in steps_deg:
+        trials = Rotation.from_rotvec(rng.normal(0.0, np.radians(step_deg), (batch, 3))) * rotation
+        moved = translation + rng.normal(0.0, step_deg / 2.0, (batch, 3))
+        scales = scale * np.exp(rng.normal(0.0, step_deg / 200.0, batch)) if fit_scale else np.full(batch, scale)
+        values = score(trials, moved, scales)
+        if values.max() > best:
+            index = int(np.argmax(values))
+            best, rotation, translation, scale = float(values[index]), trials[index], moved[index], float(scales[index])
+    return Candidate(candidate.side, rotation, translation, scale, best)

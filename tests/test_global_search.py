@@ -1,0 +1,95 @@
+"""Automatic initialisation (``initialisation="auto"``) on silhouette scenes with a known pose.
+
+The search (:mod:`femtrack_core.global_search`) proposes poses from the images alone; the tracker fits
+them as a frame 0 and trusts one only if it passes the loss tests. Known answers: the click-initialised
+frame 0 of the same images, and a frame without the bone, which must be LOST, never OK.
+"""
+
+import numpy as np
+import pytest
+
+from femtrack_core.global_search import _Outline, edge_field, orientation_grid, outline_scores
+from femtrack_core.silhouette import MeshTopology
+from femtrack_core.ssm import default_model
+from femtrack_core.tracker import FemurTracker, TrackerConfig
+from femtrack_core.validation.simulate import simulate_sequence
+
+
+@pytest.fixture(scope="module")
+def model():
+    return default_model()
+
+
+@pytest.fixture(scope="module")
+def sequence(model):
+    return simulate_sequence(model, n_frames=3, image_size=(256, 256), pixel_spacing_mm=1.2, seed=3)
+
+
+def _images(frame):
+    return tuple((image * 255).astype(np.uint8) for image in frame.images)
+
+
+def test_the_orientation_grid_covers_so3_evenly():
+    grid = orientation_grid(1000)
+    assert len(grid) == 1000 and np.allclose(np.linalg.norm(grid.as_quat(), axis=1), 1.0)
+    # Every rotation has a grid rotation within 20 deg (1000 random probes), and none is duplicated.
+    probes = orientation_grid(1).random(1000, random_state=1)
+    nearest = [np.degrees((grid.inv() * probe).magnitude()).min() for probe in probes]
+    assert max(nearest) < 20.0
+    assert len(np.unique(np.round(grid.as_quat(), 6), axis=0)) == 1000
+    with pytest.raises(ValueError, match="n: expected a positive number"):
+        orientation_grid(0)
+
+
+def test_the_outline_score_is_highest_at_the_true_pose(model, sequence):
+    frame = sequence.frames[0]
+    topology = MeshTopology.from_faces(model.faces, len(model.mean))
+    outline = _Outline.of(model.instance(sequence.true_weights), topology)
+    pose = frame.true_pose
+    shifts = np.array([[0, 0, 0], [8, 0, 0], [0, 8, 0], [0, 0, 8]], dtype=float)
+    rotations = np.repeat(pose.rotation.as_matrix()[None], len(shifts), axis=0)
+    for view, image, polarity in zip(frame.views, _images(frame), ("bright", None)):
+        field = edge_field(image, np.ones(image.shape, dtype=bool), 2)
+        scores = outline_scores(outline, rotations, pose.translation + shifts, view, field, 2, polarity,
+                                np.full(len(shifts), pose.scale))
+        # (Only the outer outline of a silhouette image has edges: the folds inside score 0.)
+        assert scores[0] > 0.15 and scores[0] > scores[1:].max(), scores
+        # A bone-dark reading of a bone-bright image scores negative.
+        assert outline_scores(outline, rotations[:1], pose.translation[None], view, field, 2, "dark",
+                              [pose.scale])[0] < -0.15
+
+
+def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, sequence):
+    frames = sequence.frames
+    clicked = FemurTracker(model, TrackerConfig(initialisation="landmarks"))
+    clicked.initialise(frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
+    reference = clicked.track_images(frames[0].views, _images(frames[0]))
+    auto = FemurTracker(model, TrackerConfig())
+    result = auto.track_images(frames[0].views, _images(frames[0]))
+    assert not result.lost, result.lost_reason
+    assert result.initialisation.startswith("global search: 2000 orientations") and "left knee" in \
+        result.initialisation, result.initialisation
+    difference = reference.pose.inverse() * result.pose
+    assert np.degrees(difference.rotation.magnitude()) < 2.0
+    assert np.linalg.norm(result.pose.translation - reference.pose.translation) < 2.0
+    # Then tracked frame by frame as after clicks.
+    following = auto.track_images(frames[1].views, _images(frames[1]))
+    assert not following.lost and following.initialisation == ""
+
+
+def test_a_frame_without_the_bone_is_lost_and_searched_again(model, sequence):
+    frame = sequence.frames[0]
+    blank = np.full((2, 256, 256), 30, dtype=np.uint8)  # no edges at all (a noisy frame is slow to refuse)
+    tracker = FemurTracker(model, TrackerConfig(auto_orientations=200))
+    for _ in range(2):
+        result = tracker.track_images(frame.views, tuple(blank))
+        assert result.lost and result.lost_reason.startswith("automatic initialisation"), result.lost_reason
+        assert tracker.pose is None  # nothing trusted: the next frame searches again
+
+
+def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):
+    frame = sequence.frames[0]
+    with pytest.raises(RuntimeError, match="not initialised"):
+        FemurTracker(model, TrackerConfig(initialisation="landmarks")).track_images(frame.views, _images(frame))
+    with pytest.raises(ValueError, match="initialisation: expected one of"):
+        TrackerConfig(initialisation="clicks")
