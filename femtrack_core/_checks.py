@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 
 
-def as_array(name: str, value, shape: tuple, *, dtype=float) -> np.ndarray:
-    """Return ``value`` as a finite array of the given shape.
+def as_array(name: str, value, shape: tuple, *, dtype=float, finite: bool = True) -> np.ndarray:
+    """Return ``value`` as a finite array of the given shape (``finite=False``: NaN and infinities allowed).
 
     Parameters
     ----------
@@ -42,7 +42,7 @@ def as_array(name: str, value, shape: tuple, *, dtype=float) -> np.ndarray:
     if array.ndim != len(shape) or any(
             want is not None and want != got for want, got in zip(shape, array.shape)):
         raise ValueError(f"{name}: expected shape {_shape_text(shape)}, got {array.shape}")
-    if array.dtype.kind == "f" and not np.all(np.isfinite(array)):
+    if finite and array.dtype.kind == "f" and not np.all(np.isfinite(array)):
         bad = int(np.count_nonzero(~np.isfinite(array)))
         raise ValueError(f"{name}: expected finite values, got {bad} NaN or infinite entries")
     return array

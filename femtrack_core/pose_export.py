@@ -56,17 +56,19 @@ def read_landmarks(path, names) -> tuple[np.ndarray, np.ndarray]:
         ``.csv``, ``.yaml`` or ``.yml``.
     names : sequence of str
         The landmarks wanted, in the order of the returned rows (e.g. the
-        model's ``landmark_names``); each must be clicked once in each view.
+        model's ``landmark_names``); each at most once per view. A landmark
+        hidden in a view (or not clicked) has no row there: NaN.
 
     Returns
     -------
     pixels_a, pixels_b : (L, 2) float
-        ``(u, v)`` of each landmark in view a and view b.
+        ``(u, v)`` of each landmark in view a and view b (NaN where not clicked).
 
     Raises
     ------
     ValueError
-        If the file does not parse, or a landmark is missing or repeated in a view.
+        If the file does not parse, names a landmark not in ``names``, repeats one in a view, or
+        has no click at all.
     """
     path = Path(path)
     rows = _landmark_rows(path)
@@ -84,22 +86,27 @@ def read_landmarks(path, names) -> tuple[np.ndarray, np.ndarray]:
         if name in clicks[view]:
             raise ValueError(f"{path}: row {number}: landmark {name!r} given twice in view {view}")
         clicks[view][name] = (u, v)
-    arrays = []
-    for view in VIEWS:
-        missing = [name for name in names if name not in clicks[view]]
-        if missing:
-            raise ValueError(f"{path}: view {view}: missing landmark(s) {', '.join(missing)}")
-        arrays.append(np.array([clicks[view][name] for name in names], dtype=float).reshape(-1, 2))
+    unknown = sorted({name for view in VIEWS for name in clicks[view]} - set(names))
+    if unknown:
+        raise ValueError(f"{path}: unknown landmark(s) {', '.join(unknown)}; expected names from {', '.join(names)}")
+    if not any(clicks[view] for view in VIEWS):
+        raise ValueError(f"{path}: no landmark clicked; expected rows name, view, u, v of {', '.join(names)}")
+    arrays = [np.array([clicks[view].get(name, (np.nan, np.nan)) for name in names], dtype=float).reshape(-1, 2)
+              for view in VIEWS]
     return arrays[0], arrays[1]
 
 
 def write_landmarks(path, names, pixels_a, pixels_b) -> Path:
-    """Write clicks as a landmark CSV or YAML (by the suffix); the inverse of :func:`read_landmarks`."""
+    """Write clicks as a landmark CSV or YAML (by the suffix); the inverse of :func:`read_landmarks`.
+
+    A NaN row (a landmark not clicked in that view) writes no row.
+    """
     names = list(names)
-    pixels_a = as_array("pixels_a", pixels_a, (len(names), 2))
-    pixels_b = as_array("pixels_b", pixels_b, (len(names), 2))
+    pixels_a = as_array("pixels_a", pixels_a, (len(names), 2), finite=False)
+    pixels_b = as_array("pixels_b", pixels_b, (len(names), 2), finite=False)
     rows = [{"name": name, "view": view, "u": float(p[0]), "v": float(p[1])}
-            for view, pixels in zip(VIEWS, (pixels_a, pixels_b)) for name, p in zip(names, pixels)]
+            for view, pixels in zip(VIEWS, (pixels_a, pixels_b)) for name, p in zip(names, pixels)
+            if np.all(np.isfinite(p))]
     path = Path(path)
     if path.suffix.lower() == ".csv":
         with path.open("w", newline="") as handle:

@@ -61,6 +61,10 @@ from femtrack_core.silhouette import MeshTopology, contour_outline, outer_contou
 from femtrack_core.tracker_config import MODES, PAPER_HALF_RANGE, TrackerConfig
 from femtrack_core.transform import SimilarityTransform, refine_similarity_l1, register_similarity
 
+#: Landmarks needed to initialise from clicks, and how many of them in both views (a similarity needs 3).
+MIN_LANDMARKS, MIN_TRIANGULATED = 4, 3
+#: ``side="auto"`` from clicks: the other knee's model must fit them this many times worse.
+SIDE_MARGIN = 2.0
 #: ``initialisation="auto"``: two candidate closer than this (RMS over the model's vertices, mm) are the same pose.
 AUTO_DISTINCT_RMS_MM = 3.0
 
@@ -86,6 +90,14 @@ class InitialPose:
         The knee of the model now tracked (``None``: a model of unknown side).
     side_note : str
         How the side was chosen, e.g. ``"right (side auto: landmark RMS 1.2 mm; left model 9.8 mm)"``.
+    names : tuple of str
+        The model's landmark names (the order of the arrays).
+    rms : float, mm
+        RMS of the clicked landmarks' residuals: the similarity's residual.
+
+    ``landmarks_3d`` and ``ray_gaps`` are NaN for a landmark not clicked in
+    both views; ``residuals`` is its distance to its ray for one clicked in
+    one view, NaN for one not clicked.
     """
 
     pose: SimilarityTransform
@@ -94,6 +106,8 @@ class InitialPose:
     residuals: np.ndarray
     side: str | None = None
     side_note: str = ""
+    names: tuple = ()
+    rms: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -276,19 +290,27 @@ class FemurTracker:
             self._vertices = self._model.instance(self._weights)
 
     def initialise(self, views, landmarks_a, landmarks_b) -> InitialPose:
-        """Landmark initialisation (paper Sect. 2.2, Eq. 3--4).
+        """Landmark initialisation (paper Sect. 2.2, Eq. 3--4), from any 4 or more of the model's landmarks.
 
-        With ``side="auto"`` and a model of known side, both the model and
-        its mirror image are registered to the landmarks and the one with
-        the smaller residual is tracked from then on.
+        A landmark clicked in both views is triangulated (the midpoint of its
+        rays' common perpendicular); one clicked in one view only (hidden in
+        the other, e.g. a condyle behind the other in a lateral view) cannot
+        be, and adds its ray: the registration (Umeyama on the triangulated
+        landmarks, then the paper's sum of distances, Eq. 3) also minimises the
+        distance of that model landmark to its ray. At least
+        :data:`MIN_LANDMARKS` landmarks, :data:`MIN_TRIANGULATED` of them in
+        both views. With ``side="auto"`` and a model of known side, both the
+        model and its mirror image are registered and the one with the smaller
+        residual is tracked from then on.
 
         Parameters
         ----------
         views : (XRayView, XRayView)
-            The two calibrated views of frame 0.
+            The two calibrated views of the frame.
         landmarks_a, landmarks_b : (L, 2) float
             Clicked pixels ``(u, v)`` of the model's landmarks, in the order
-            of ``model.landmark_names``, in view a and view b.
+            of ``model.landmark_names``, in view a and view b; a row of NaN
+            where the landmark was not clicked in that view.
 
         Returns
         -------
@@ -297,35 +319,81 @@ class FemurTracker:
         Raises
         ------
         ValueError
-            If the clicks are implausible (``max_ray_gap_mm``,
-            ``max_landmark_rms_mm``, ``max_landmark_residual_mm``): the
-            message names the landmarks and, where the mirrored model would
-            fit them, says so (the other knee, or medial/lateral swapped).
-            The tracker's state is left as it was.
+            If too few landmarks are clicked, or the clicks are implausible
+            (``max_ray_gap_px``, ``max_landmark_rms_mm``,
+            ``max_landmark_residual_mm``): the message names the landmarks
+            and says when swapping a medial/lateral pair or the mirrored model
+            would fit them. The tracker's state is left as it was.
         """
         view_a, view_b = _check_views(views)
-        n_landmarks = len(self._model.landmark_vertices)
-        pixels_a = as_array("landmarks_a", landmarks_a, (n_landmarks, 2))
-        pixels_b = as_array("landmarks_b", landmarks_b, (n_landmarks, 2))
-        points, gaps = triangulate(view_a.back_project(pixels_a), view_b.back_project(pixels_b))
-        # Closed form (Umeyama) first, then the paper's sum-of-distances Eq. 3.
+        names = tuple(self._model.landmark_names)
+        pixels = []
+        for name, value in (("landmarks_a", landmarks_a), ("landmarks_b", landmarks_b)):
+            array = as_array(name, value, (len(names), 2), finite=False)
+            if np.any(np.isnan(array).any(axis=1) & ~np.isnan(array).all(axis=1)) or np.any(np.isinf(array)):
+                raise ValueError(f"{name}: expected finite (u, v) or a NaN row (not clicked in that view) per "
+                                 f"landmark, got {array.tolist()}")
+            pixels.append(array)
+        seen = ~np.isnan(np.stack(pixels)[..., 0])                    # (2, L)
+        both, clicked = seen.all(axis=0), seen.any(axis=0)
+        if clicked.sum() < MIN_LANDMARKS or both.sum() < MIN_TRIANGULATED:
+            raise ValueError(f"landmarks: expected at least {MIN_LANDMARKS} landmarks, {MIN_TRIANGULATED} of them "
+                             f"in both views, got {int(clicked.sum())} ({int(both.sum())} in both views: "
+                             f"{', '.join(n for n, b in zip(names, both) if b) or 'none'})")
+        fit, fits = self._register(views, pixels, seen)
+        side, pose, points, gaps, residuals = fit
+        footprints = _footprints(points[both], (view_a, view_b))
+        gaps_px = np.full(len(names), np.nan)
+        gaps_px[both] = gaps[both] / footprints
+        self._check_clicks(views, pixels, seen, gaps_px, residuals, side)
+        rms = {s: float(np.sqrt(np.nanmean(r ** 2))) for s, (_, r) in fits.items()}
+        if len(rms) > 1 and min(v for s, v in rms.items() if s != side) < SIDE_MARGIN * rms[side]:
+            raise ValueError(f"landmarks: these {int(clicked.sum())} landmarks do not tell the knee ("
+                             + ", ".join(f"{s} model RMS {v:.1f} mm" for s, v in rms.items())
+                             + "): click more of them (e.g. trochlear_groove), or set the side parameter")
+        self._use_model(side)
+        self.reset()
+        self._pose = pose
+        self._started = True
+        return InitialPose(pose, points, gaps, residuals, side, _side_note(side, fits, self._config.side),
+                           names, float(np.sqrt(np.nanmean(residuals ** 2))))
+
+    def _register(self, views, pixels, seen):
+        """Each knee's similarity to the clicks; ``((side, pose, points, gaps, residuals) of the best, fits)``.
+
+        ``points`` (L, 3) mm are the triangulated landmarks (NaN where not in
+        both views), ``gaps`` (L,) their rays' distance (NaN likewise),
+        ``residuals`` (L,) the registered model landmark's distance to its
+        point, or to its ray for a landmark seen in one view (NaN: not clicked).
+        """
+        both = seen.all(axis=0)
+        points, gaps = np.full((len(both), 3), np.nan), np.full(len(both), np.nan)
+        points[both], gaps[both] = triangulate(views[0].back_project(pixels[0][both]),
+                                               views[1].back_project(pixels[1][both]))
+        single = seen.any(axis=0) & ~both
+        ray_view = np.where(seen[0], 0, 1)[single]
+        rays = [views[v].back_project(pixels[v][i][None]) for v, i in zip(ray_view, np.flatnonzero(single))]
+        origins = np.array([r.origins[0] for r in rays]).reshape(-1, 3)
+        directions = np.array([r.directions[0] for r in rays]).reshape(-1, 3)
         # Default mode keeps a known shape's scale at 1 (the paper always fits it).
         with_scale = self._config.mode == "paper" or not self._shape_known
         fits = {}
         for side, candidate in self._candidates.items():
             model_landmarks = candidate.instance(self._weights)[candidate.landmark_vertices]
-            pose = refine_similarity_l1(model_landmarks, points,
-                                        register_similarity(model_landmarks, points, with_scale=with_scale),
-                                        with_scale=with_scale)
-            fits[side] = (pose, np.linalg.norm(pose.apply(model_landmarks) - points, axis=1))
-        side = min(fits, key=lambda s: float(np.sqrt(np.mean(fits[s][1] ** 2))))
-        pose, residuals = fits[side]
-        self._check_clicks(gaps / _footprints(points, (view_a, view_b)), residuals, side)
-        self._use_model(side)
-        self.reset()
-        self._pose = pose
-        self._started = True
-        return InitialPose(pose, points, gaps, residuals, side, _side_note(side, fits, self._config.side))
+            pose = refine_similarity_l1(model_landmarks[both], points[both],
+                                        register_similarity(model_landmarks[both], points[both], with_scale=with_scale),
+                                        with_scale=with_scale, ray_source=model_landmarks[single],
+                                        ray_origins=origins, ray_directions=directions)
+            residuals = np.full(len(both), np.nan)
+            moved = pose.apply(model_landmarks)
+            residuals[both] = np.linalg.norm(moved[both] - points[both], axis=1)
+            if single.any():
+                offset = moved[single] - origins
+                along = np.einsum("ij,ij->i", offset, directions)
+                residuals[single] = np.linalg.norm(offset - along[:, None] * directions, axis=1)
+            fits[side] = (pose, residuals)
+        side = min(fits, key=lambda s: float(np.sqrt(np.nanmean(fits[s][1] ** 2))))
+        return (side, fits[side][0], points, gaps, fits[side][1]), fits
 
     def initialise_from_pose(self, pose: SimilarityTransform) -> None:
         """Initialise from a known pose instead of landmarks.
@@ -598,26 +666,51 @@ class FemurTracker:
             self._topologies[side] = MeshTopology.from_faces(model.faces, len(model.mean))
         return self._topologies[side]
 
-    def _check_clicks(self, gaps_px, residuals, side) -> None:
-        """Refuse implausible clicks (see :meth:`initialise`); ray gaps in pixel footprints."""
+    def _check_clicks(self, views, pixels, seen, gaps_px, residuals, side) -> None:
+        """Refuse implausible clicks (see :meth:`initialise`); ray gaps in pixel footprints, NaN where not measured."""
         config, names = self._config, self._candidates[side].landmark_names
-        worst = [names[i] for i in np.argsort(gaps_px)[::-1] if gaps_px[i] > config.max_ray_gap_px]
-        if worst:
-            raise ValueError(f"landmarks: the two views' clicks of {', '.join(worst)} do not meet in 3D (ray gap "
-                             f"{gaps_px.max():.0f} px > max_ray_gap_px {config.max_ray_gap_px:g}): a mis-click in "
-                             "one view?")
-        rms = float(np.sqrt(np.mean(residuals ** 2)))
-        if rms <= config.max_landmark_rms_mm and residuals.max() <= config.max_landmark_residual_mm:
+        wide = np.nan_to_num(gaps_px, nan=0.0) > config.max_ray_gap_px
+        if wide.any():
+            worst = [f"{names[i]} {gaps_px[i]:.0f} px" for i in np.argsort(-np.nan_to_num(gaps_px)) if wide[i]]
+            raise ValueError(f"landmarks: the two views' clicks of {', '.join(worst)} do not meet in 3D (ray gap > "
+                             f"max_ray_gap_px {config.max_ray_gap_px:g}): a mis-click in one view?")
+        rms = float(np.sqrt(np.nanmean(residuals ** 2)))
+        finite = np.nan_to_num(residuals, nan=0.0)
+        if rms <= config.max_landmark_rms_mm and finite.max() <= config.max_landmark_residual_mm:
             return
-        worst = [names[i] for i in np.argsort(residuals)[::-1][:2]]
-        text = (f"landmarks: the clicks do not fit the model (RMS {rms:.1f} mm, "
-                f"{', '.join(f'{n} {residuals[names.index(n)]:.1f} mm' for n in worst)}; limits "
+        far = [names[i] for i in np.argsort(-finite) if finite[i] > config.max_landmark_residual_mm] \
+            or [names[i] for i in np.argsort(-finite)[:2]]
+        text = (f"landmarks: the clicks do not fit the model (RMS {rms:.1f} mm; "
+                f"{', '.join(f'{n} {residuals[names.index(n)]:.1f} mm' for n in far)}; limits "
                 f"{config.max_landmark_rms_mm:g} / {config.max_landmark_residual_mm:g} mm)")
-        if side is not None and self._config.side != "auto":
+        swapped = self._swapped_pair(views, pixels, seen)
+        if swapped:
+            text += f"; {swapped[0]} and {swapped[1]} look swapped (they fit with their clicks exchanged)"
+        elif side is not None and self._config.side != "auto":
             text += f"; a {side} knee's model on the other knee? (side {self._config.side})"
         elif side is not None:
             text += "; a medial/lateral pair swapped?"
         raise ValueError(text)
+
+    def _swapped_pair(self, views, pixels, seen):
+        """The medial/lateral pair of landmarks whose clicks, exchanged, fit the model (``None``: none does)."""
+        config, names = self._config, list(self._model.landmark_names)
+        for name in names:
+            other = name.replace("medial_", "lateral_")
+            if not name.startswith("medial_") or other not in names:
+                continue
+            i, j = names.index(name), names.index(other)
+            order = np.arange(len(names))
+            order[[i, j]] = [j, i]
+            try:
+                fit, _ = self._register(views, [p[order] for p in pixels], seen[:, order])
+            except ValueError:
+                continue
+            residuals = fit[4]
+            if (np.sqrt(np.nanmean(residuals ** 2)) <= config.max_landmark_rms_mm
+                    and np.nanmax(residuals) <= config.max_landmark_residual_mm):
+                return name, other
+        return None
 
     def _views_executor(self) -> ThreadPoolExecutor:
         """Two threads for per-view work and halves of GA populations (kernels release the GIL; made on first use)."""
@@ -884,7 +977,7 @@ def _side_note(side, fits, rule: str) -> str:
     """How the side was chosen, for the initialising state."""
     if side is None:
         return "the model's (unknown side)"
-    rms = {s: float(np.sqrt(np.mean(residuals ** 2))) for s, (_, residuals) in fits.items()}
+    rms = {s: float(np.sqrt(np.nanmean(residuals ** 2))) for s, (_, residuals) in fits.items()}
     if rule != "auto":
         return f"{side} (side parameter; landmark RMS {rms[side]:.1f} mm)"
     others = "; ".join(f"{s} model {value:.1f} mm" for s, value in rms.items() if s != side)

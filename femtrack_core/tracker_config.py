@@ -136,14 +136,16 @@ class TrackerConfig:
         outside, bright inside (bones-bright images); drops the inner cortical edge and
         crossing edges of other bones. ``None``: no test (paper mode never
         tests: the published pipeline takes every Canny edge in the band).
-    initialisation : {"auto", "landmarks", "pose"}
-        How a track starts. ``"auto"``: :meth:`FemurTracker.track_images` finds the femur from the two
+    initialisation : {"landmarks", "auto", "pose"}
+        How a track starts. ``"landmarks"`` (the default): clicks (or a known pose), as the paper;
+        ``"auto"``: :meth:`FemurTracker.track_images` finds the femur from the two
         images itself (:mod:`femtrack_core.global_search`) before the first frame and after
         ``reacquire_after_lost`` lost frames in a row; clicks or a pose given to
         :meth:`FemurTracker.initialise` / :meth:`FemurTracker.initialise_from_pose` are used whenever
-        they come. ``"landmarks"``: only clicks (or a known pose) start a track, as the paper's method;
-        ``"pose"``: only a known pose (the ROS layer refuses clicks). Without them a frame cannot be
-        tracked.
+        they come (it finds the femur on clean silhouette scenes, not yet on the validation DRRs or the
+        JTML radiographs: it reports those frames lost, and each search takes 10-100 s there, so it is
+        not the default). ``"pose"``: only a known pose (the ROS layer refuses clicks). Without them a
+        frame cannot be tracked.
     auto_orientations : int
         ``"auto"``: orientations of the coarse search per model (both knees for a model of known side).
     auto_max_ambiguity : float
@@ -187,7 +189,7 @@ class TrackerConfig:
     recovery_band_px: float = 100.0
     fine_band_px: float = 8.0
     edge_polarity_min_cosine: float | None = 0.5
-    initialisation: str = "auto"
+    initialisation: str = "landmarks"
     auto_orientations: int = 1000
     auto_max_ambiguity: float = 0.9
     reacquire_after_lost: int = 2

@@ -197,8 +197,8 @@ def register_similarity(source, target, *, with_scale: bool = True) -> Similarit
     return SimilarityTransform(Rotation.from_matrix(rotation_matrix), translation, scale)
 
 
-def refine_similarity_l1(source, target, initial: SimilarityTransform, *,
-                         with_scale: bool = True) -> SimilarityTransform:
+def refine_similarity_l1(source, target, initial: SimilarityTransform, *, with_scale: bool = True,
+                         ray_source=None, ray_origins=None, ray_directions=None) -> SimilarityTransform:
     """Refine a similarity on the paper's Eq. 3: the *sum of distances* (not squared).
 
     Starting from ``initial`` (usually :func:`register_similarity`), minimises
@@ -206,11 +206,20 @@ def refine_similarity_l1(source, target, initial: SimilarityTransform, *,
     increment of :meth:`SimilarityTransform.perturbed`. The sum of distances is
     less sensitive than least squares to one badly clicked landmark.
     ``with_scale=False`` keeps ``initial``'s scale.
+
+    ``ray_source`` (M, 3) points with ``ray_origins`` and unit ``ray_directions``
+    (M, 3) add the distance of each moved point to its ray (a landmark seen in
+    one view only: its 3D position is only known to lie on that ray).
     """
     from scipy.optimize import minimize
 
     source = as_array("source", source, (None, 3))
     target = as_array("target", target, (len(source), 3))
+    ray_source = np.zeros((0, 3)) if ray_source is None else as_array("ray_source", ray_source, (None, 3))
+    ray_origins = np.zeros((0, 3)) if ray_origins is None else as_array("ray_origins", ray_origins,
+                                                                         (len(ray_source), 3))
+    ray_directions = np.zeros((0, 3)) if ray_directions is None else as_array("ray_directions", ray_directions,
+                                                                               (len(ray_source), 3))
 
     n_parameters = 7 if with_scale else 6
 
@@ -220,8 +229,13 @@ def refine_similarity_l1(source, target, initial: SimilarityTransform, *,
     def cost(delta):
         if initial.scale + increment(delta)[6] <= 0:
             return np.inf
-        moved = initial.perturbed(increment(delta)).apply(source)
-        return float(np.sum(np.linalg.norm(moved - target, axis=1)))
+        moved = initial.perturbed(increment(delta))
+        total = float(np.sum(np.linalg.norm(moved.apply(source) - target, axis=1)))
+        if len(ray_source):
+            offset = moved.apply(ray_source) - ray_origins
+            along = np.einsum("ij,ij->i", offset, ray_directions)
+            total += float(np.sum(np.linalg.norm(offset - along[:, None] * ray_directions, axis=1)))
+        return total
 
     simplex = np.vstack([np.zeros(n_parameters), np.diag([1, 1, 1, 1, 1, 1, 0.01][:n_parameters])])
     result = minimize(cost, np.zeros(n_parameters), method="Nelder-Mead",

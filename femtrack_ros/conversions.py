@@ -167,33 +167,45 @@ def camera_info_to_view(message: CameraInfo, pixel_spacing_m: float) -> XRayView
 def landmarks_to_arrays(message: Landmarks, names) -> tuple[np.ndarray, np.ndarray]:
     """``femtrack/Landmarks`` to pixel arrays in the order of ``names``.
 
+    A landmark may be clicked in one view only (NaN ``u, v`` in the other:
+    hidden there) and any may be left out; how many are needed is the
+    tracker's rule (:meth:`~femtrack_core.tracker.FemurTracker.initialise`).
+
     Returns
     -------
     pixels_a, pixels_b : (L, 2) float
-        ``(u, v)`` in view a and view b.
+        ``(u, v)`` in view a and view b; NaN rows where not clicked.
 
     Raises
     ------
     ConversionError
-        For a duplicated, unknown or missing landmark name, or NaN coordinates.
+        For a duplicated or unknown landmark name, a view with one coordinate NaN or infinite, or a
+        landmark clicked in no view.
     """
     by_name = {}
     for index, landmark in enumerate(message.landmarks):
         if landmark.name in by_name:
             raise ConversionError(f"landmarks[{index}].name: duplicated landmark {landmark.name!r}")
         values = (landmark.u_a, landmark.v_a, landmark.u_b, landmark.v_b)
-        if not all(math.isfinite(v) for v in values):
-            raise ConversionError(f"landmarks[{index}] ({landmark.name!r}): expected finite u_a, v_a, u_b, v_b, "
-                                  f"got {values}")
+        views = [values[:2], values[2:]]
+        if (any(math.isinf(v) for v in values) or any(math.isnan(p[0]) != math.isnan(p[1]) for p in views)
+                or all(math.isnan(p[0]) for p in views)):
+            raise ConversionError(f"landmarks[{index}] ({landmark.name!r}): expected finite u, v in each view "
+                                  f"where it is clicked (NaN u and v where hidden, not in both views), got {values}")
         by_name[landmark.name] = values
     unknown = sorted(set(by_name) - set(names))
     if unknown:
         raise ConversionError(f"landmarks: unknown landmark names {unknown}; expected names from {list(names)}")
-    missing = [name for name in names if name not in by_name]
-    if missing:
-        raise ConversionError(f"landmarks: expected all {len(names)} model landmarks, missing {missing}")
-    values = np.array([by_name[name] for name in names], dtype=float)
+    values = np.array([by_name.get(name, (math.nan,) * 4) for name in names], dtype=float)
     return values[:, :2], values[:, 2:]
+
+
+def landmark_fit_to_state(state, names, ray_gaps_mm, residuals_mm, rms_mm: float) -> None:
+    """Fill ``state``'s landmark fields (``femtrack/TrackerState``) from an initialisation's mm values (to m)."""
+    state.landmark_names = list(names)
+    state.landmark_ray_gaps = (np.asarray(ray_gaps_mm, dtype=float) / MM_PER_M).tolist()
+    state.landmark_residuals = (np.asarray(residuals_mm, dtype=float) / MM_PER_M).tolist()
+    state.landmark_rms = float(rms_mm) / MM_PER_M
 
 
 def arrays_to_landmarks(names, pixels_a, pixels_b, header: Header) -> Landmarks:

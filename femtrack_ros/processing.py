@@ -28,7 +28,8 @@ from femtrack_core.ssm import ShapeModel, default_model, load_model
 from femtrack_core.tracker import FemurTracker, FrameResult, InitialPose, TrackerConfig
 from femtrack_core.transform import SimilarityTransform
 from femtrack_ros.conversions import (MM_PER_M, ConversionError, array_to_image, calibration_to_view,
-                                      camera_info_to_view, covariance_to_msg, image_to_array, landmarks_to_arrays,
+                                      camera_info_to_view, covariance_to_msg, image_to_array, landmark_fit_to_state,
+                                      landmarks_to_arrays,
                                       mesh_points, mesh_to_marker, msg_to_pose, ns_to_stamp, overlay_image,
                                       pose_to_msg, silhouette_to_msg, stamp_to_ns, transform_to_msg)
 from femtrack_ros.parameters import NodeConfig, field_of_view_masks
@@ -268,14 +269,28 @@ class FrameProcessor:
                 source = f"the images ({result.initialisation})"
             else:
                 source = "a pose" if isinstance(self._initialisation, PoseWithCovarianceStamped) else "landmarks"
-                if self.last_initialisation is not None and source == "landmarks":
-                    source += f"; side {self.last_initialisation.side_note}"
+                clicked_ns = stamp_to_ns(self._initialisation.header.stamp)
+                if clicked_ns != stamp_ns:
+                    # Applied to the first frame at or after their stamp: the bone may have moved since.
+                    source += (f" of stamp {clicked_ns / 1e9:.3f} s, applied to this frame "
+                               f"({(stamp_ns - clicked_ns) / 1e6:.0f} ms later)")
+                if self.last_initialisation is not None and source.startswith("landmarks"):
+                    fit = self.last_initialisation
+                    source += f" ({np.count_nonzero(np.isfinite(fit.residuals))} landmarks, RMS {fit.rms:.1f} mm)"
+                    source += f"; side {fit.side_note}"
             status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}; {views_text}"
             self.counters.initialising += 1
         else:
             status, text = TrackerState.STATUS_OK, ""
             self.counters.ok += 1
         outputs = FrameOutputs(self._state(header, index, status, text, received, result))
+        if status == TrackerState.STATUS_INITIALISING and initialising:
+            outputs.state.initialisation_stamp = self._initialisation.header.stamp
+            if isinstance(self._initialisation, Landmarks) and self.last_initialisation is not None:
+                fit = self.last_initialisation
+                landmark_fit_to_state(outputs.state, fit.names, fit.ray_gaps, fit.residuals, fit.rms)
+        elif status == TrackerState.STATUS_INITIALISING:
+            outputs.state.initialisation_stamp = header.stamp
         if status != TrackerState.STATUS_LOST:
             outputs.pose = PoseStamped(header=header, pose=outputs.state.pose)
             if outputs.state.covariance[0] >= 0.0:
@@ -325,7 +340,9 @@ class FrameProcessor:
         landmarks = message
         pixels_a, pixels_b = landmarks_to_arrays(landmarks, self._model.landmark_names)
         for name, pixels, view in zip(VIEW_NAMES, (pixels_a, pixels_b), views):
-            inside = view.contains(pixels)
+            clicked = ~np.isnan(pixels[:, 0])  # NaN: not clicked in this view
+            inside = ~clicked
+            inside[clicked] = view.contains(pixels[clicked])
             if not np.all(inside):
                 outside = [self._model.landmark_names[i] for i in np.flatnonzero(~inside)]
                 raise ConversionError(f"landmarks: {outside} lie outside the {name} image "

@@ -222,13 +222,13 @@ def _landmark_cases(model, sequence, image_size):
     cases["duplicated"] = (make(lambda m: m.landmarks.append(Landmark(name=names[0], u_a=1.0, v_a=1.0,
                                                                       u_b=1.0, v_b=1.0))),
                            ("duplicated", repr(names[0])))
-    cases["too few"] = (make(lambda m: m.landmarks.pop()), ("missing", repr(names[-1])))
+    cases["too few"] = (make(lambda m: m.landmarks.__delitem__(slice(3, None))), ("at least 4 landmarks",))
     cases["unknown name"] = (make(lambda m: setattr(m.landmarks[0], "name", "kneecap")), ("unknown", "kneecap"))
 
     def one_view(message):  # clicked in view a only: view b's coordinates NaN
         for landmark in message.landmarks:
             landmark.u_b = landmark.v_b = float("nan")
-    cases["one view only"] = (make(one_view), ("landmarks[0]", "u_b", "nan"))
+    cases["one view only"] = (make(one_view), ("3 of them in both views", "0 in both views"))
     return cases
 
 

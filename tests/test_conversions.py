@@ -107,8 +107,15 @@ def test_landmarks_in_model_order_and_errors():
     duplicated = Landmarks(landmarks=[Landmark(name="a"), Landmark(name="a")])
     with pytest.raises(ConversionError, match="landmarks\\[1\\].name: duplicated landmark 'a'"):
         landmarks_to_arrays(duplicated, names)
-    with pytest.raises(ConversionError, match="missing \\['b', 'c'\\]"):
-        landmarks_to_arrays(Landmarks(landmarks=[Landmark(name="a")]), names)
+    # Landmarks not clicked are NaN rows; one hidden in a view has NaN u, v there.
+    partial = landmarks_to_arrays(Landmarks(landmarks=[Landmark(name="a", u_b=float("nan"), v_b=float("nan"))]),
+                                  names)
+    np.testing.assert_array_equal(partial[0][0], [0, 0])
+    assert np.isnan(partial[1]).all() and np.isnan(partial[0][1:]).all()
+    hidden = Landmarks(landmarks=[Landmark(name="a", u_a=float("nan"), v_a=float("nan"), u_b=float("nan"),
+                                           v_b=float("nan"))])
+    with pytest.raises(ConversionError, match="not in both views"):
+        landmarks_to_arrays(hidden, names)
     with pytest.raises(ConversionError, match="unknown landmark names \\['z'\\]"):
         landmarks_to_arrays(Landmarks(landmarks=[Landmark(name="z")]), names)
     nan = Landmarks(landmarks=[Landmark(name="a", u_a=float("nan"))])

@@ -64,7 +64,7 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
     clicked = FemurTracker(model, TrackerConfig(initialisation="landmarks"))
     clicked.initialise(frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
     reference = clicked.track_images(frames[0].views, _images(frames[0]))
-    auto = FemurTracker(model, TrackerConfig())
+    auto = FemurTracker(model, TrackerConfig(initialisation="auto"))
     result = auto.track_images(frames[0].views, _images(frames[0]))
     assert not result.lost, result.lost_reason
     assert result.initialisation.startswith("global search: 2000 orientations") and "left knee" in \
@@ -80,7 +80,7 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
 def test_a_frame_without_the_bone_is_lost_and_searched_again(model, sequence):
     frame = sequence.frames[0]
     blank = np.full((2, 256, 256), 30, dtype=np.uint8)  # no edges at all (a noisy frame is slow to refuse)
-    tracker = FemurTracker(model, TrackerConfig(auto_orientations=200))
+    tracker = FemurTracker(model, TrackerConfig(initialisation="auto", auto_orientations=200))
     for _ in range(2):
         result = tracker.track_images(frame.views, tuple(blank))
         assert result.lost and result.lost_reason.startswith("automatic initialisation"), result.lost_reason
@@ -90,6 +90,6 @@ def test_a_frame_without_the_bone_is_lost_and_searched_again(model, sequence):
 def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):
     frame = sequence.frames[0]
     with pytest.raises(RuntimeError, match="not initialised"):
-        FemurTracker(model, TrackerConfig(initialisation="landmarks")).track_images(frame.views, _images(frame))
+        FemurTracker(model, TrackerConfig()).track_images(frame.views, _images(frame))
     with pytest.raises(ValueError, match="initialisation: expected one of"):
         TrackerConfig(initialisation="clicks")

@@ -161,7 +161,7 @@ def test_import_without_clicks_writes_no_landmarks(tmp_path):
 @pytest.mark.parametrize("break_it, message", [
     ("count", "as many frames"),
     ("calibration", "cal_a.txt"),
-    ("landmarks", "missing landmark"),
+    ("landmarks", "no landmark clicked"),
     ("size", "image size"),
 ])
 def test_import_errors_are_one_line(tmp_path, capsys, break_it, message):

@@ -54,6 +54,11 @@ FIELDS = {
         "cost_evaluations": "uint32",
         "latency": "double",
         "covariance": "double[36]",
+        "landmark_names": "sequence<string>",
+        "landmark_ray_gaps": "sequence<double>",
+        "landmark_residuals": "sequence<double>",
+        "landmark_rms": "double",
+        "initialisation_stamp": "builtin_interfaces/Time",
     },
 }
 

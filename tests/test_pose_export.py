@@ -23,8 +23,15 @@ def test_landmarks_round_trip(tmp_path, suffix):
 def test_landmark_errors(tmp_path):
     path = tmp_path / "c.csv"
     path.write_text("name,view,u,v\np,a,1,2\np,b,1,2\nq,a,1,2\n")
-    with pytest.raises(ValueError, match="missing landmark"):
-        pe.read_landmarks(path, ["p", "q"])
+    # q is hidden in view b: NaN there.
+    a, b = pe.read_landmarks(path, ["p", "q"])
+    np.testing.assert_array_equal(a, [[1, 2], [1, 2]]) and np.testing.assert_array_equal(b[0], [1, 2])
+    assert np.isnan(b[1]).all()
+    with pytest.raises(ValueError, match="unknown landmark\\(s\\) q"):
+        pe.read_landmarks(path, ["p"])
+    path.write_text("name,view,u,v\n")
+    with pytest.raises(ValueError, match="no landmark clicked"):
+        pe.read_landmarks(path, ["p"])
     path.write_text("name,view,u,v\np,c,1,2\n")
     with pytest.raises(ValueError, match="view"):
         pe.read_landmarks(path, ["p"])
