@@ -16,6 +16,7 @@ COMMANDS = {
     "bag": ("femtrack_ros.tools.bag_commands", "record, play, inspect or repair MCAP bags (rosbag2 layout)"),
     "topic": ("femtrack_ros.tools.topic_commands", "list, inspect, echo and time live topics"),
     "import": ("femtrack_ros.tools.import_command", "image folders + calibrations + landmarks to an input bag"),
+    "landmarks": ("femtrack_ros.tools.landmarks_command", "click the model's landmarks on a bag's first frame"),
     "demo": ("femtrack_ros.benchmarks.demo", "replay the demo bag through the live node and print the pose errors"),
 }
 
