@@ -280,12 +280,13 @@ def test_schema_text_contains_dependencies_as_rosbag2_concatenates_them():
     assert text.startswith(own)
     # Depth first, dependencies of each definition sorted by name, each type once.
     sections = [part.split("\n", 1)[0] for part in text.split(DELIMITER)[1:]]
+    # (builtin_interfaces/Time first: TrackerState uses it itself, initialisation_stamp; then not again for Header.)
     assert sections == [
+        "MSG: builtin_interfaces/Time",
         "MSG: geometry_msgs/Pose",
         "MSG: geometry_msgs/Point",
         "MSG: geometry_msgs/Quaternion",
         "MSG: std_msgs/Header",
-        "MSG: builtin_interfaces/Time",
     ]
     assert "MSG: femtrack/Landmark\n" in message_definition("femtrack/msg/Landmarks")
     assert DELIMITER not in message_definition("std_msgs/msg/String")
