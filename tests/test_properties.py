@@ -224,7 +224,12 @@ def test_landmark_decoder_raises_only_conversion_errors(entries):
     except ConversionError:
         return
     assert pixels_a.shape == pixels_b.shape == (3, 2)
-    assert np.all(np.isfinite(pixels_a)) and np.all(np.isfinite(pixels_b))
+    # Each row is a click (finite) or NaN (not clicked in that view); every named landmark is in a view.
+    for pixels in (pixels_a, pixels_b):
+        assert np.all(np.isfinite(pixels) | np.isnan(pixels).all(axis=1, keepdims=True))
+    named = {name for name, _ in entries}
+    for index, name in enumerate(["a", "b", "c"]):
+        assert (name in named) == bool(np.isfinite(pixels_a[index, 0]) or np.isfinite(pixels_b[index, 0]))
 
 
 @pytest.fixture(scope="module")
