@@ -29,7 +29,8 @@ from femtrack_core.ssm import ShapeModel, default_model, load_model
 from femtrack_core.tracker import FemurTracker, FrameResult, InitialPose, TrackerConfig
 from femtrack_core.transform import SimilarityTransform
 from femtrack_ros.conversions import (MM_PER_M, ConversionError, array_to_image, calibration_to_view,
-                                      camera_info_to_view, covariance_to_msg, image_to_array, landmarks_to_arrays,
+                                      camera_info_to_view, covariance_to_msg, image_to_array, landmark_fit_to_state,
+                                      landmarks_to_arrays,
                                       mesh_points, mesh_to_marker, msg_to_pose, ns_to_stamp, overlay_image,
                                       pose_to_msg, silhouette_to_msg, stamp_to_ns, transform_to_msg)
 from femtrack_ros.parameters import NodeConfig, field_of_view_masks
@@ -254,10 +255,13 @@ class FrameProcessor:
         try:
             arrays = self._check_inputs(images, views)
             initialising = self._maybe_initialise(stamp_ns, views, arrays)
-            if self._tracker.pose is None:
+            rule = self._tracker.config.initialisation
+            if self._tracker.pose is None and rule != "auto":
                 self.counters.waiting += 1
-                return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS,
-                                                "waiting for landmarks on the landmarks topic", received))
+                text = ("waiting for landmarks on the landmarks topic (or an initial pose)" if rule == "landmarks"
+                        else "waiting for an initial pose on the initial_pose topic")
+                return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS, text,
+                                                received))
             result = self.last_result = self._tracker.track_images(views, arrays, self._masks)
         except (ConversionError, ValueError) as error:
             self.counters.bad_input += 1
@@ -267,17 +271,34 @@ class FrameProcessor:
             status, text = TrackerState.STATUS_LOST, f"track lost: {result.lost_reason}"
             self.counters.lost += 1
             self.counters.last_lost_reason = result.lost_reason
-        elif initialising:
-            source = "a pose" if isinstance(self._initialisation, PoseWithCovarianceStamped) else "landmarks"
-            side = "" if self.last_initialisation is None or source == "a pose" \
-                else f"; side {self.last_initialisation.side_note}"
+        elif initialising or result.initialisation:
             views_text = "; ".join(f"{name}: {note}" for name, note in zip(VIEW_NAMES, result.image_notes))
-            status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}{side}; {views_text}"
+            if result.initialisation:
+                source = f"the images ({result.initialisation})"
+            else:
+                source = "a pose" if isinstance(self._initialisation, PoseWithCovarianceStamped) else "landmarks"
+                clicked_ns = stamp_to_ns(self._initialisation.header.stamp)
+                if clicked_ns != stamp_ns:
+                    # Applied to the first frame at or after their stamp: the bone may have moved since.
+                    source += (f" of stamp {clicked_ns / 1e9:.3f} s, applied to this frame "
+                               f"({(stamp_ns - clicked_ns) / 1e6:.0f} ms later)")
+                if self.last_initialisation is not None and source.startswith("landmarks"):
+                    fit = self.last_initialisation
+                    source += f" ({np.count_nonzero(np.isfinite(fit.residuals))} landmarks, RMS {fit.rms:.1f} mm)"
+                    source += f"; side {fit.side_note}"
+            status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}; {views_text}"
             self.counters.initialising += 1
         else:
             status, text = TrackerState.STATUS_OK, ""
             self.counters.ok += 1
         outputs = FrameOutputs(self._state(header, index, status, text, received, result))
+        if status == TrackerState.STATUS_INITIALISING and initialising:
+            outputs.state.initialisation_stamp = self._initialisation.header.stamp
+            if isinstance(self._initialisation, Landmarks) and self.last_initialisation is not None:
+                fit = self.last_initialisation
+                landmark_fit_to_state(outputs.state, fit.names, fit.ray_gaps, fit.residuals, fit.rms)
+        elif status == TrackerState.STATUS_INITIALISING:
+            outputs.state.initialisation_stamp = header.stamp
         if status != TrackerState.STATUS_LOST:
             outputs.pose = PoseStamped(header=header, pose=outputs.state.pose)
             if outputs.state.covariance[0] >= 0.0:
@@ -317,6 +338,9 @@ class FrameProcessor:
         # Mark the input as used before it is checked or the tracker can fail
         # on it, so that a bad one is reported once and not on every frame.
         self._initialisation_used_ns = stamp
+        if isinstance(message, Landmarks) and self._tracker.config.initialisation == "pose":
+            raise ConversionError("landmarks: not used: parameter initialisation is 'pose' (expected 'auto' or "
+                                  "'landmarks' to start from clicks)")
         if isinstance(message, PoseWithCovarianceStamped):
             # The pose is of the model's source coordinates (as published): to the model frame.
             self._tracker.initialise_from_pose(msg_to_pose(message.pose.pose) * self._tracker.model.source_frame)
@@ -324,7 +348,9 @@ class FrameProcessor:
         landmarks = message
         pixels_a, pixels_b = landmarks_to_arrays(landmarks, self._model.landmark_names)
         for name, pixels, view in zip(VIEW_NAMES, (pixels_a, pixels_b), views):
-            inside = view.contains(pixels)
+            clicked = ~np.isnan(pixels[:, 0])  # NaN: not clicked in this view
+            inside = ~clicked
+            inside[clicked] = view.contains(pixels[clicked])
             if not np.all(inside):
                 outside = [self._model.landmark_names[i] for i in np.flatnonzero(~inside)]
                 raise ConversionError(f"landmarks: {outside} lie outside the {name} image "

@@ -49,8 +49,10 @@ def sequence(model):
 
 
 def fast_config():
-    # A small GA and no shape fit: initialisation in about a second (the defaults are tested elsewhere).
-    return TrackerConfig(mode="default", ga=GAConfig(population_size=8, generations=3), optimise_shape=False)
+    # A small GA and no shape fit: initialisation in about a second (the defaults are tested elsewhere);
+    # waiting for the clicks (initialisation "auto" would find the femur itself: tests/test_global_search.py).
+    return TrackerConfig(mode="default", ga=GAConfig(population_size=8, generations=3), optimise_shape=False,
+                         initialisation="landmarks")
 
 
 class Rig:
@@ -220,13 +222,13 @@ def _landmark_cases(model, sequence, image_size):
     cases["duplicated"] = (make(lambda m: m.landmarks.append(Landmark(name=names[0], u_a=1.0, v_a=1.0,
                                                                       u_b=1.0, v_b=1.0))),
                            ("duplicated", repr(names[0])))
-    cases["too few"] = (make(lambda m: m.landmarks.pop()), ("missing", repr(names[-1])))
+    cases["too few"] = (make(lambda m: m.landmarks.__delitem__(slice(3, None))), ("at least 4 landmarks",))
     cases["unknown name"] = (make(lambda m: setattr(m.landmarks[0], "name", "kneecap")), ("unknown", "kneecap"))
 
     def one_view(message):  # clicked in view a only: view b's coordinates NaN
         for landmark in message.landmarks:
             landmark.u_b = landmark.v_b = float("nan")
-    cases["one view only"] = (make(one_view), ("landmarks[0]", "u_b", "nan"))
+    cases["one view only"] = (make(one_view), ("3 of them in both views", "0 in both views"))
     return cases
 
 
@@ -321,6 +323,7 @@ def test_wrong_message_type_on_an_image_topic_does_not_stop_the_node(model, sequ
             node = FemtrackNode(context=contexts[0], parameter_overrides=[
                 rclpy.parameter.Parameter("autostart", value=False),
                 rclpy.parameter.Parameter("image_qos", value="reliable"),
+                rclpy.parameter.Parameter("initialisation", value="landmarks"),
                 rclpy.parameter.Parameter("publish_overlays", value=False)])
             nodes.append(node)
             node.trigger_configure()
