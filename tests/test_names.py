@@ -67,8 +67,9 @@ def test_two_namespaced_nodes_track_two_bags_side_by_side(bags, tmp_path):
                           120), "the nodes did not come up"
         names = {name for name, _ in listener.get_topic_names_and_types()}
         assert not any(name.startswith(topics.DEFAULT_NAMESPACE + "/") for name in names), sorted(names)
-        assert {topics.resolve(topics.RESET_SERVICE, ns) for ns in KNEES} <= {
-            name for name, _ in listener.get_service_names_and_types()}
+        # Services are discovered separately from topics (later, on a loaded machine): wait for them too.
+        assert spin_until(lambda: {topics.resolve(topics.RESET_SERVICE, ns) for ns in KNEES} <= {
+            name for name, _ in listener.get_service_names_and_types()}, 60), listener.get_service_names_and_types()
         players = [subprocess.Popen([sys.executable, "-m", "femtrack_ros.cli", "bag", "play", str(bags[ns]),
                                      "--topics", *node_inputs(ns), "--wait-for-subscribers", "1",
                                      "--wait-timeout", "60"], cwd=REPO, env=environment) for ns in KNEES]
