@@ -474,12 +474,7 @@ class FemurTracker:
         """:meth:`track_images` from the current pose (the frame's pose is committed)."""
         started = time.perf_counter()
         if self._frame_index == 0:
-            world = self._pose.apply(self._vertices)
-            for index, (view, image) in enumerate(zip(views, images)):
-                pixels, normals = contour_outline(world, self._topology, view,
-                                                  outer_contour_edges(world, self._topology, view))
-                self._imaging.decide_polarity(index, image, pixels, normals,
-                                              self._imaging.field_of_view(index, image, masks[index]))
+            self._decide_polarities(views, images, masks, self._pose)
         prepared = tuple(self._imaging.prepare(index, image, mask)
                          for index, (image, mask) in enumerate(zip(images, masks)))
         edges = self._edges(views, images, prepared)
@@ -515,6 +510,15 @@ class FemurTracker:
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
         timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
         return dataclasses.replace(result, timings=timings, image_notes=notes)
+
+    def _decide_polarities(self, views, images, masks, pose: SimilarityTransform) -> None:
+        """Each view's polarity read from the image around the outer outline of the model at ``pose`` (frame 0)."""
+        world = pose.apply(self._vertices)
+        for index, (view, image) in enumerate(zip(views, images)):
+            pixels, normals = contour_outline(world, self._topology, view,
+                                              outer_contour_edges(world, self._topology, view))
+            self._imaging.decide_polarity(index, image, pixels, normals,
+                                          self._imaging.field_of_view(index, image, masks[index]))
 
     def track(self, views, contours) -> FrameResult:
         """Track one frame from its two views' contour pixels (no images: the loss tests use the contours only).
@@ -617,12 +621,7 @@ class FemurTracker:
 
         Changes the tracker's polarity decisions (the caller restores them).
         """
-        world = pose.apply(self._vertices)
-        for index, (view, image) in enumerate(zip(views, images)):
-            pixels, normals = contour_outline(world, self._topology, view,
-                                              outer_contour_edges(world, self._topology, view))
-            self._imaging.decide_polarity(index, image, pixels, normals,
-                                          self._imaging.field_of_view(index, image, masks[index]))
+        self._decide_polarities(views, images, masks, pose)
         prepared = tuple(self._imaging.prepare(index, image, mask)
                          for index, (image, mask) in enumerate(zip(images, masks)))
         edges = self._edges(views, images, prepared, pose=pose)
