@@ -41,3 +41,8 @@ def node_inputs(namespace: str = topics.DEFAULT_NAMESPACE) -> tuple:
     """The node's input topics in ``namespace`` (what a player sends it)."""
     return tuple(topics.resolve(name, namespace) for name in (topics.IMAGE_A, topics.IMAGE_B, topics.CALIBRATION_A,
                                                               topics.CALIBRATION_B, topics.LANDMARKS))
+
+
+def uint8_images(frame):
+    """A simulated frame's two images as 8-bit radiographs (bone bright)."""
+    return tuple((image * 255).astype(np.uint8) for image in frame.images)

@@ -6,6 +6,8 @@ clicks are the true landmarks' projections plus 2 px noise.
 
 import numpy as np
 import pytest
+from _sequences import uint8_images
+
 from femtrack_core.ssm import default_model
 from femtrack_core.tracker import FemurTracker, TrackerConfig
 from femtrack_core.validation.evaluation import pose_error
@@ -20,10 +22,6 @@ def model():
 @pytest.fixture(scope="module")
 def sequence(model):
     return simulate_sequence(model, n_frames=3, image_size=(256, 256), pixel_spacing_mm=1.2, seed=3)
-
-
-def _images(frame):
-    return tuple((image * 255).astype(np.uint8) for image in frame.images)
 
 
 def _only(pixels, keep):
@@ -92,7 +90,7 @@ def test_four_landmarks_track_as_well_as_seven(model, sequence):
                            _only(sequence.landmarks_b, keep))
         worst = []
         for frame in sequence.frames[:2]:
-            result = tracker.track_images(frame.views, _images(frame))
+            result = tracker.track_images(frame.views, uint8_images(frame))
             assert not result.lost, result.lost_reason
             worst.append(np.abs(pose_error(result.pose, frame.true_pose)).max())
         return np.mean(worst)
@@ -119,7 +117,7 @@ def test_the_initialising_state_publishes_the_landmark_fit_and_its_stamp(model, 
                                                 Header(stamp=ns_to_stamp(100_000_000))))
     header = Header(stamp=ns_to_stamp(200_000_000))
     paired = []
-    for index, image in enumerate(_images(sequence.frames[0])):
+    for index, image in enumerate(uint8_images(sequence.frames[0])):
         paired += assembler.add_image(index, array_to_image(image, "mono8", header), 0.0)
     state = processor.process(paired[0]).state
     assert state.status == TrackerState.STATUS_INITIALISING, state.message

@@ -8,6 +8,8 @@ frame 0 of the same images, and a frame without the bone, which must be LOST, ne
 import numpy as np
 import pytest
 
+from _sequences import uint8_images
+
 from femtrack_core.global_search import _Outline, edge_field, orientation_grid, outline_scores
 from femtrack_core.silhouette import MeshTopology
 from femtrack_core.ssm import default_model
@@ -23,10 +25,6 @@ def model():
 @pytest.fixture(scope="module")
 def sequence(model):
     return simulate_sequence(model, n_frames=3, image_size=(256, 256), pixel_spacing_mm=1.2, seed=3)
-
-
-def _images(frame):
-    return tuple((image * 255).astype(np.uint8) for image in frame.images)
 
 
 def test_the_orientation_grid_covers_so3_evenly():
@@ -48,7 +46,7 @@ def test_the_outline_score_is_highest_at_the_true_pose(model, sequence):
     pose = frame.true_pose
     shifts = np.array([[0, 0, 0], [8, 0, 0], [0, 8, 0], [0, 0, 8]], dtype=float)
     rotations = np.repeat(pose.rotation.as_matrix()[None], len(shifts), axis=0)
-    for view, image, polarity in zip(frame.views, _images(frame), ("bright", None)):
+    for view, image, polarity in zip(frame.views, uint8_images(frame), ("bright", None)):
         field = edge_field(image, np.ones(image.shape, dtype=bool), 2)
         scores = outline_scores(outline, rotations, pose.translation + shifts, view, field, 2, polarity,
                                 np.full(len(shifts), pose.scale))
@@ -63,9 +61,9 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
     frames = sequence.frames
     clicked = FemurTracker(model, TrackerConfig(initialisation="landmarks"))
     clicked.initialise(frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
-    reference = clicked.track_images(frames[0].views, _images(frames[0]))
+    reference = clicked.track_images(frames[0].views, uint8_images(frames[0]))
     auto = FemurTracker(model, TrackerConfig(initialisation="auto"))
-    result = auto.track_images(frames[0].views, _images(frames[0]))
+    result = auto.track_images(frames[0].views, uint8_images(frames[0]))
     assert not result.lost, result.lost_reason
     assert result.initialisation.startswith("global search: 2000 orientations") and "left knee" in \
         result.initialisation, result.initialisation
@@ -73,7 +71,7 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
     assert np.degrees(difference.rotation.magnitude()) < 2.0
     assert np.linalg.norm(result.pose.translation - reference.pose.translation) < 2.0
     # Then tracked frame by frame as after clicks.
-    following = auto.track_images(frames[1].views, _images(frames[1]))
+    following = auto.track_images(frames[1].views, uint8_images(frames[1]))
     assert not following.lost and following.initialisation == ""
 
 
@@ -90,6 +88,6 @@ def test_a_frame_without_the_bone_is_lost_and_searched_again(model, sequence):
 def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):
     frame = sequence.frames[0]
     with pytest.raises(RuntimeError, match="not initialised"):
-        FemurTracker(model, TrackerConfig()).track_images(frame.views, _images(frame))
+        FemurTracker(model, TrackerConfig()).track_images(frame.views, uint8_images(frame))
     with pytest.raises(ValueError, match="initialisation: expected one of"):
         TrackerConfig(initialisation="clicks")

@@ -11,7 +11,7 @@ from femtrack_core.tracker import FemurTracker
 from femtrack_core.validation.simulate import simulate_sequence
 from femtrack_ros.tools.landmarks_command import ClickSession, main
 
-from _sequences import write_small_bag
+from _sequences import write_small_bag, uint8_images
 
 
 @pytest.fixture(scope="module")
@@ -22,10 +22,6 @@ def model():
 @pytest.fixture(scope="module")
 def sequence(model):
     return simulate_sequence(model, n_frames=1, image_size=(256, 256), pixel_spacing_mm=1.2, seed=3)
-
-
-def _images(frame):
-    return tuple((image * 255).astype(np.uint8) for image in frame.images)
 
 
 def _press(session, view, u, v):
@@ -41,7 +37,7 @@ def _key(session, key):
 
 
 def test_the_clicking_tool_writes_what_import_reads(model, sequence, tmp_path):
-    images = _images(sequence.frames[0])
+    images = uint8_images(sequence.frames[0])
     session = ClickSession(images, model.landmark_names, figure=Figure())
     names = model.landmark_names
     assert session.prompt.startswith(f"click {names[0]} in view a")
