@@ -69,6 +69,18 @@ def as_mask(name: str, mask, shape) -> np.ndarray:
     return mask.astype(bool)
 
 
+def as_faces(name: str, faces, n_vertices: int) -> np.ndarray:
+    """``faces`` as (F, 3) int64 triangles indexing ``n_vertices`` vertices (F >= 1), else ValueError naming ``name``."""
+    faces = np.asarray(faces)
+    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
+        raise ValueError(f"{name}: expected shape (F, 3) with F >= 1, got {faces.shape}")
+    if faces.dtype.kind not in "iu":
+        raise ValueError(f"{name}: expected integer vertex indices, got dtype {faces.dtype}")
+    if faces.min() < 0 or faces.max() >= n_vertices:
+        raise ValueError(f"{name}: expected indices in [0, {n_vertices}), got range [{faces.min()}, {faces.max()}]")
+    return faces.astype(np.int64)
+
+
 def positive(name: str, value: float) -> float:
     """Return ``value`` as a float after checking that it is finite and > 0."""
     number = float(value)

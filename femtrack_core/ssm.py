@@ -27,21 +27,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse
-import scipy.sparse.csgraph
 import trimesh
 
-from femtrack_core._checks import as_array, positive, positive_int
+from femtrack_core._checks import as_array, as_faces, positive, positive_int
 from femtrack_core.transform import SimilarityTransform, register_similarity
-
-#: Length (mm) of the distal femur kept by :func:`crop_distal`, measured along
-#: the shaft axis from the most distal point. The condyles and the trochlea
-#: span the distal ~60 mm of an adult femur and the epicondyles lie 20--35 mm
-#: above the distal condyles; 100 mm adds ~40 mm of metaphysis and distal shaft,
-#: which is what a knee fluoroscopy field of view shows above the joint and
-#: what the paper's MRI knee volumes contain, and it gives the silhouette a
-#: shaft direction to lock the flexion angle on.
-DISTAL_LENGTH_MM = 100.0
 
 #: File of the embedded default model, built by :mod:`femtrack_core.datasets.build_ssm`.
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "distal_femur_ssm.npz"
@@ -109,7 +98,7 @@ class ShapeModel:
         flat_modes = modes.reshape(len(modes), 3 * n_vertices)
         if not np.allclose(flat_modes @ flat_modes.T, np.eye(len(modes)), atol=1e-6):
             raise ValueError("modes: expected orthonormal eigenvectors (unit norm, mutually orthogonal)")
-        faces = _as_faces("faces", self.faces, n_vertices)
+        faces = as_faces("faces", self.faces, n_vertices)
         landmark_names = tuple(self.landmark_names)
         if not all(isinstance(name, str) and name for name in landmark_names) \
                 or len(set(landmark_names)) != len(landmark_names):
@@ -579,70 +568,6 @@ def procrustes_align(shapes, *, tolerance_mm: float = GPA_TOLERANCE_MM, max_iter
     return aligned, poses, iterations
 
 
-def crop_distal(vertices, faces, *, axis, length_mm: float = DISTAL_LENGTH_MM):
-    """Distal-femur crop rule that keeps correspondence.
-
-    Decided once, on the mean of the whole femurs; the returned vertex ids are
-    then taken from every subject, so the cropped shapes stay in correspondence.
-    Rule: keep the vertices whose coordinate along ``axis`` lies within
-    ``length_mm`` of the most distal vertex; keep the faces whose three vertices
-    are all kept; keep the largest connected component of those faces; reindex.
-
-    Parameters
-    ----------
-    vertices : (V, 3) float, mm
-        Whole-femur mean shape.
-    faces : (F, 3) int
-    axis : (3,) float
-        Long (shaft) axis, pointing proximally; normalised here.
-    length_mm : float
-        Length kept above the most distal point (default :data:`DISTAL_LENGTH_MM`).
-
-    Returns
-    -------
-    kept_vertex_ids : (V',) int
-        Indices into ``vertices``, ascending.
-    new_faces : (F', 3) int
-        Triangles indexing the kept vertices (``vertices[kept_vertex_ids]``).
-    """
-    vertices = as_array("vertices", vertices, (None, 3))
-    faces = _as_faces("faces", faces, len(vertices))
-    axis = _unit("axis", axis)
-    length_mm = positive("length_mm", length_mm)
-
-    # Step 1: vertices within length_mm of the most distal point.
-    height = vertices @ axis
-    inside = height <= height.min() + length_mm
-    # Step 2: faces entirely inside the slab.
-    kept_faces = faces[np.all(inside[faces], axis=1)]
-    if len(kept_faces) == 0:
-        raise ValueError(f"length_mm: expected a length keeping at least one face, got {length_mm!r}")
-    # Step 3: largest connected component (vertex graph of the kept faces).
-    edges = np.concatenate([kept_faces[:, [0, 1]], kept_faces[:, [1, 2]], kept_faces[:, [2, 0]]])
-    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
-                                    shape=(len(vertices), len(vertices)))
-    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
-    face_labels = labels[kept_faces[:, 0]]
-    largest = np.bincount(face_labels).argmax()
-    kept_faces = kept_faces[face_labels == largest]
-    # Step 4: reindex.
-    kept_vertex_ids = np.unique(kept_faces)
-    new_index = np.full(len(vertices), -1, dtype=np.int64)
-    new_index[kept_vertex_ids] = np.arange(len(kept_vertex_ids))
-    return kept_vertex_ids, new_index[kept_faces]
-
-
-def _as_faces(name: str, faces, n_vertices: int) -> np.ndarray:
-    faces = np.asarray(faces)
-    if faces.ndim != 2 or faces.shape[1] != 3 or len(faces) == 0:
-        raise ValueError(f"{name}: expected shape (F, 3) with F >= 1, got {faces.shape}")
-    if faces.dtype.kind not in "iu":
-        raise ValueError(f"{name}: expected integer vertex indices, got dtype {faces.dtype}")
-    if faces.min() < 0 or faces.max() >= n_vertices:
-        raise ValueError(f"{name}: expected indices in [0, {n_vertices}), got range [{faces.min()}, {faces.max()}]")
-    return faces.astype(np.int64)
-
-
 def _as_vertex_ids(name: str, ids, n_vertices: int) -> np.ndarray:
     ids = np.asarray(ids)
     if ids.ndim != 1:
@@ -650,14 +575,6 @@ def _as_vertex_ids(name: str, ids, n_vertices: int) -> np.ndarray:
     if len(ids) and (ids.dtype.kind not in "iu" or ids.min() < 0 or ids.max() >= n_vertices):
         raise ValueError(f"{name}: expected integer indices in [0, {n_vertices}), got {ids.tolist()}")
     return ids.astype(np.int64)
-
-
-def _unit(name: str, vector) -> np.ndarray:
-    vector = as_array(name, vector, (3,))
-    norm = np.linalg.norm(vector)
-    if norm < 1e-12:
-        raise ValueError(f"{name}: expected a non-zero direction, got {vector.tolist()}")
-    return vector / norm
 
 
 def _rms(differences: np.ndarray) -> float:

@@ -4,7 +4,8 @@ The paper's pipeline (Sect. 2.2--2.3):
 
 1. **Initialisation** at t = 0: triangulate the landmarks clicked in both
    views (midpoints of the rays' common perpendiculars) and register the mean
-   model's landmarks to them with a similarity transform (Eq. 3).
+   model's landmarks to them with a similarity transform (Eq. 3;
+   :mod:`femtrack_core.initialisation`).
 2. **Pose** at t = 0 by minimising F_pose (Eq. 5), then **shape**: the SSM
    weights minimising F_shape (Eq. 6) at that pose, then the pose again. The
    shape is then fixed.
@@ -50,64 +51,22 @@ import numpy as np
 from femtrack_core._checks import as_array
 from femtrack_core.contours import band_edges
 from femtrack_core.cost import ContourObservation, match_views
-from femtrack_core.geometry import XRayView, triangulate
+from femtrack_core.geometry import XRayView
 from femtrack_core.global_search import search_poses
 from femtrack_core.imaging import ImagePreparation
+from femtrack_core.initialisation import InitialPose, initial_pose_from_clicks, side_candidates
 from femtrack_core.local_optimiser import Refinement, refine_pose
 from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_pose, polarity_hint
 from femtrack_core.pose_search import search_pose_ga
 from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import MeshTopology, contour_outline, outer_contour_edges
 from femtrack_core.tracker_config import MODES, PAPER_HALF_RANGE, TrackerConfig
-from femtrack_core.transform import SimilarityTransform, refine_similarity_l1, register_similarity
+from femtrack_core.transform import SimilarityTransform
 
-#: Landmarks needed to initialise from clicks, and how many of them in both views (a similarity needs 3).
-MIN_LANDMARKS, MIN_TRIANGULATED = 4, 3
-#: ``side="auto"`` from clicks: the other knee's model must fit them this many times worse.
-SIDE_MARGIN = 2.0
 #: ``initialisation="auto"``: two candidate closer than this (RMS over the model's vertices, mm) are the same pose.
 AUTO_DISTINCT_RMS_MM = 3.0
 
-__all__ = ["MODES", "PAPER_HALF_RANGE", "FemurTracker", "FrameResult", "InitialPose", "Refinement",
-           "TrackerConfig"]
-
-
-@dataclass(frozen=True)
-class InitialPose:
-    """Result of :meth:`FemurTracker.initialise`.
-
-    Attributes
-    ----------
-    pose : SimilarityTransform
-        Model frame to world.
-    landmarks_3d : (L, 3) float, mm
-        Triangulated landmarks.
-    ray_gaps : (L,) float, mm
-        Shortest distance between each landmark's two rays (click consistency).
-    residuals : (L,) float, mm
-        Distance of each registered model landmark to its triangulated point.
-    side : str or None
-        The knee of the model now tracked (``None``: a model of unknown side).
-    side_note : str
-        How the side was chosen, e.g. ``"right (side auto: landmark RMS 1.2 mm; left model 9.8 mm)"``.
-    names : tuple of str
-        The model's landmark names (the order of the arrays).
-    rms : float, mm
-        RMS of the clicked landmarks' residuals: the similarity's residual.
-
-    ``landmarks_3d`` and ``ray_gaps`` are NaN for a landmark not clicked in
-    both views; ``residuals`` is its distance to its ray for one clicked in
-    one view, NaN for one not clicked.
-    """
-
-    pose: SimilarityTransform
-    landmarks_3d: np.ndarray
-    ray_gaps: np.ndarray
-    residuals: np.ndarray
-    side: str | None = None
-    side_note: str = ""
-    names: tuple = ()
-    rms: float = float("nan")
+__all__ = ["MODES", "PAPER_HALF_RANGE", "FemurTracker", "FrameResult", "Refinement", "TrackerConfig"]
 
 
 @dataclass(frozen=True)
@@ -208,7 +167,7 @@ class FemurTracker:
         if not isinstance(config, TrackerConfig):
             raise ValueError(f"config: expected TrackerConfig, got {type(config).__name__}")
         self._config = config
-        self._candidates = _side_candidates(model, config.side)
+        self._candidates = side_candidates(model, config.side)
         self._topologies: dict = {}
         n_modes = len(model.variances)
         if shape_weights is None:
@@ -292,16 +251,13 @@ class FemurTracker:
     def initialise(self, views, landmarks_a, landmarks_b) -> InitialPose:
         """Landmark initialisation (paper Sect. 2.2, Eq. 3--4), from any 4 or more of the model's landmarks.
 
-        A landmark clicked in both views is triangulated (the midpoint of its
-        rays' common perpendicular); one clicked in one view only (hidden in
-        the other, e.g. a condyle behind the other in a lateral view) cannot
-        be, and adds its ray: the registration (Umeyama on the triangulated
-        landmarks, then the paper's sum of distances, Eq. 3) also minimises the
-        distance of that model landmark to its ray. At least
-        :data:`MIN_LANDMARKS` landmarks, :data:`MIN_TRIANGULATED` of them in
-        both views. With ``side="auto"`` and a model of known side, both the
-        model and its mirror image are registered and the one with the smaller
-        residual is tracked from then on.
+        :func:`~femtrack_core.initialisation.initial_pose_from_clicks`: a
+        landmark clicked in both views is triangulated, one clicked in one view
+        only adds its ray, the model's landmarks are registered to them with a
+        similarity transform, and implausible clicks are refused. With
+        ``side="auto"`` and a model of known side, both the model and its
+        mirror image are registered and the one with the smaller residual is
+        tracked from then on.
 
         Parameters
         ----------
@@ -326,74 +282,15 @@ class FemurTracker:
             would fit them. The tracker's state is left as it was.
         """
         view_a, view_b = _check_views(views)
-        names = tuple(self._model.landmark_names)
-        pixels = []
-        for name, value in (("landmarks_a", landmarks_a), ("landmarks_b", landmarks_b)):
-            array = as_array(name, value, (len(names), 2), finite=False)
-            if np.any(np.isnan(array).any(axis=1) & ~np.isnan(array).all(axis=1)) or np.any(np.isinf(array)):
-                raise ValueError(f"{name}: expected finite (u, v) or a NaN row (not clicked in that view) per "
-                                 f"landmark, got {array.tolist()}")
-            pixels.append(array)
-        seen = ~np.isnan(np.stack(pixels)[..., 0])                    # (2, L)
-        both, clicked = seen.all(axis=0), seen.any(axis=0)
-        if clicked.sum() < MIN_LANDMARKS or both.sum() < MIN_TRIANGULATED:
-            raise ValueError(f"landmarks: expected at least {MIN_LANDMARKS} landmarks, {MIN_TRIANGULATED} of them "
-                             f"in both views, got {int(clicked.sum())} ({int(both.sum())} in both views: "
-                             f"{', '.join(n for n, b in zip(names, both) if b) or 'none'})")
-        fit, fits = self._register(views, pixels, seen)
-        side, pose, points, gaps, residuals = fit
-        footprints = _footprints(points[both], (view_a, view_b))
-        gaps_px = np.full(len(names), np.nan)
-        gaps_px[both] = gaps[both] / footprints
-        self._check_clicks(views, pixels, seen, gaps_px, residuals, side)
-        rms = {s: float(np.sqrt(np.nanmean(r ** 2))) for s, (_, r) in fits.items()}
-        if len(rms) > 1 and min(v for s, v in rms.items() if s != side) < SIDE_MARGIN * rms[side]:
-            raise ValueError(f"landmarks: these {int(clicked.sum())} landmarks do not tell the knee ("
-                             + ", ".join(f"{s} model RMS {v:.1f} mm" for s, v in rms.items())
-                             + "): click more of them (e.g. trochlear_groove), or set the side parameter")
-        self._use_model(side)
-        self.reset()
-        self._pose = pose
-        self._started = True
-        return InitialPose(pose, points, gaps, residuals, side, _side_note(side, fits, self._config.side),
-                           names, float(np.sqrt(np.nanmean(residuals ** 2))))
-
-    def _register(self, views, pixels, seen):
-        """Each knee's similarity to the clicks; ``((side, pose, points, gaps, residuals) of the best, fits)``.
-
-        ``points`` (L, 3) mm are the triangulated landmarks (NaN where not in
-        both views), ``gaps`` (L,) their rays' distance (NaN likewise),
-        ``residuals`` (L,) the registered model landmark's distance to its
-        point, or to its ray for a landmark seen in one view (NaN: not clicked).
-        """
-        both = seen.all(axis=0)
-        points, gaps = np.full((len(both), 3), np.nan), np.full(len(both), np.nan)
-        points[both], gaps[both] = triangulate(views[0].back_project(pixels[0][both]),
-                                               views[1].back_project(pixels[1][both]))
-        single = seen.any(axis=0) & ~both
-        ray_view = np.where(seen[0], 0, 1)[single]
-        rays = [views[v].back_project(pixels[v][i][None]) for v, i in zip(ray_view, np.flatnonzero(single))]
-        origins = np.array([r.origins[0] for r in rays]).reshape(-1, 3)
-        directions = np.array([r.directions[0] for r in rays]).reshape(-1, 3)
         # Default mode keeps a known shape's scale at 1 (the paper always fits it).
-        with_scale = self._config.mode == "paper" or not self._shape_known
-        fits = {}
-        for side, candidate in self._candidates.items():
-            model_landmarks = candidate.instance(self._weights)[candidate.landmark_vertices]
-            pose = refine_similarity_l1(model_landmarks[both], points[both],
-                                        register_similarity(model_landmarks[both], points[both], with_scale=with_scale),
-                                        with_scale=with_scale, ray_source=model_landmarks[single],
-                                        ray_origins=origins, ray_directions=directions)
-            residuals = np.full(len(both), np.nan)
-            moved = pose.apply(model_landmarks)
-            residuals[both] = np.linalg.norm(moved[both] - points[both], axis=1)
-            if single.any():
-                offset = moved[single] - origins
-                along = np.einsum("ij,ij->i", offset, directions)
-                residuals[single] = np.linalg.norm(offset - along[:, None] * directions, axis=1)
-            fits[side] = (pose, residuals)
-        side = min(fits, key=lambda s: float(np.sqrt(np.nanmean(fits[s][1] ** 2))))
-        return (side, fits[side][0], points, gaps, fits[side][1]), fits
+        initial = initial_pose_from_clicks(self._candidates, self._weights, (view_a, view_b), landmarks_a,
+                                           landmarks_b, self._config,
+                                           with_scale=self._config.mode == "paper" or not self._shape_known)
+        self._use_model(initial.side)
+        self.reset()
+        self._pose = initial.pose
+        self._started = True
+        return initial
 
     def initialise_from_pose(self, pose: SimilarityTransform) -> None:
         """Initialise from a known pose instead of landmarks.
@@ -634,10 +531,6 @@ class FemurTracker:
                          for image, p, (_, directions) in zip(images, prepared, edges))
         return refinement.pose, self._assess(views, observations, refinement.pose, refinement, evidence)[3]
 
-    def _candidate_geometry(self, side):
-        """Model-frame vertices and topology of one knee's model at the current shape."""
-        return self._candidates[side].instance(self._weights), self._topology_of(side)
-
     def _pose_distance(self, first_side, first: SimilarityTransform, second_side, second: SimilarityTransform) -> float:
         """RMS distance (mm) of the model's vertices at two poses (the knees' models share their vertex order)."""
         posed = [pose.apply(self._candidates[side].instance(self._weights))
@@ -671,52 +564,6 @@ class FemurTracker:
             model = self._candidates[side]
             self._topologies[side] = MeshTopology.from_faces(model.faces, len(model.mean))
         return self._topologies[side]
-
-    def _check_clicks(self, views, pixels, seen, gaps_px, residuals, side) -> None:
-        """Refuse implausible clicks (see :meth:`initialise`); ray gaps in pixel footprints, NaN where not measured."""
-        config, names = self._config, self._candidates[side].landmark_names
-        wide = np.nan_to_num(gaps_px, nan=0.0) > config.max_ray_gap_px
-        if wide.any():
-            worst = [f"{names[i]} {gaps_px[i]:.0f} px" for i in np.argsort(-np.nan_to_num(gaps_px)) if wide[i]]
-            raise ValueError(f"landmarks: the two views' clicks of {', '.join(worst)} do not meet in 3D (ray gap > "
-                             f"max_ray_gap_px {config.max_ray_gap_px:g}): a mis-click in one view?")
-        rms = float(np.sqrt(np.nanmean(residuals ** 2)))
-        finite = np.nan_to_num(residuals, nan=0.0)
-        if rms <= config.max_landmark_rms_mm and finite.max() <= config.max_landmark_residual_mm:
-            return
-        far = [names[i] for i in np.argsort(-finite) if finite[i] > config.max_landmark_residual_mm] \
-            or [names[i] for i in np.argsort(-finite)[:2]]
-        text = (f"landmarks: the clicks do not fit the model (RMS {rms:.1f} mm; "
-                f"{', '.join(f'{n} {residuals[names.index(n)]:.1f} mm' for n in far)}; limits "
-                f"{config.max_landmark_rms_mm:g} / {config.max_landmark_residual_mm:g} mm)")
-        swapped = self._swapped_pair(views, pixels, seen)
-        if swapped:
-            text += f"; {swapped[0]} and {swapped[1]} look swapped (they fit with their clicks exchanged)"
-        elif side is not None and self._config.side != "auto":
-            text += f"; a {side} knee's model on the other knee? (side {self._config.side})"
-        elif side is not None:
-            text += "; a medial/lateral pair swapped?"
-        raise ValueError(text)
-
-    def _swapped_pair(self, views, pixels, seen):
-        """The medial/lateral pair of landmarks whose clicks, exchanged, fit the model (``None``: none does)."""
-        config, names = self._config, list(self._model.landmark_names)
-        for name in names:
-            other = name.replace("medial_", "lateral_")
-            if not name.startswith("medial_") or other not in names:
-                continue
-            i, j = names.index(name), names.index(other)
-            order = np.arange(len(names))
-            order[[i, j]] = [j, i]
-            try:
-                fit, _ = self._register(views, [p[order] for p in pixels], seen[:, order])
-            except ValueError:
-                continue
-            residuals = fit[4]
-            if (np.sqrt(np.nanmean(residuals ** 2)) <= config.max_landmark_rms_mm
-                    and np.nanmax(residuals) <= config.max_landmark_residual_mm):
-                return name, other
-        return None
 
     def _views_executor(self) -> ThreadPoolExecutor:
         """Two threads for per-view work and halves of GA populations (kernels release the GIL; made on first use)."""
@@ -978,30 +825,6 @@ def _combined(*attempts: FrameResult) -> FrameResult:
         timings={stage: sum(a.timings[stage] for a in attempts) for stage in attempts[-1].timings})
 
 
-def _side_candidates(model, side: str) -> dict:
-    """The models to choose the knee from: {side: model}, the model's own side first."""
-    if model.side is None:
-        if side != "auto":
-            raise ValueError(f"side: the model's knee is unknown (no metadata['anatomy']['side']), so it cannot be "
-                             f"tracked as a {side} knee; expected side 'auto' (the model as it is), got {side!r}")
-        return {None: model}
-    if side == "auto":
-        other = "right" if model.side == "left" else "left"
-        return {model.side: model, other: model.mirrored()}
-    return {side: model if side == model.side else model.mirrored()}
-
-
-def _side_note(side, fits, rule: str) -> str:
-    """How the side was chosen, for the initialising state."""
-    if side is None:
-        return "the model's (unknown side)"
-    rms = {s: float(np.sqrt(np.nanmean(residuals ** 2))) for s, (_, residuals) in fits.items()}
-    if rule != "auto":
-        return f"{side} (side parameter; landmark RMS {rms[side]:.1f} mm)"
-    others = "; ".join(f"{s} model {value:.1f} mm" for s, value in rms.items() if s != side)
-    return f"{side} (side auto: landmark RMS {rms[side]:.1f} mm; {others})"
-
-
 #: The check of a candidate without edges to fit.
 _NO_SUPPORT = PoseCheck("no edges near the candidate's outline", (0.0, 0.0), (float("nan"), float("nan")))
 
@@ -1009,13 +832,6 @@ _NO_SUPPORT = PoseCheck("no edges near the candidate's outline", (0.0, 0.0), (fl
 def _support_rank(check) -> tuple:
     """Which of two fits of a frame is better: a trusted one, then the one with the better-supported view."""
     return (not check.lost, float(np.nan_to_num(min(check.support), nan=0.0)))
-
-
-def _footprints(points, views) -> np.ndarray:
-    """Mean size of a pixel at each point, over the views (the detector pitch scaled by depth), (L,) mm."""
-    sizes = [np.mean(view.pixel_spacing) * np.linalg.norm(points - view.source, axis=1)
-             / view.source_to_detector_distance for view in views]
-    return np.mean(sizes, axis=0)
 
 
 def _check_views(views) -> tuple[XRayView, XRayView]:

@@ -25,8 +25,9 @@ from tf2_msgs.msg import TFMessage
 from femtrack.msg import Landmarks, TrackerState, XRayCalibration
 from femtrack_core.anatomy import model_anatomical_frame
 from femtrack_core.image_files import read_mask
+from femtrack_core.initialisation import InitialPose
 from femtrack_core.ssm import ShapeModel, default_model, load_model
-from femtrack_core.tracker import FemurTracker, FrameResult, InitialPose, TrackerConfig
+from femtrack_core.tracker import FemurTracker, FrameResult, TrackerConfig
 from femtrack_core.transform import SimilarityTransform
 from femtrack_ros.conversions import (MM_PER_M, ConversionError, array_to_image, calibration_to_view,
                                       camera_info_to_view, covariance_to_msg, image_to_array, landmark_fit_to_state,

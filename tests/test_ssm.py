@@ -9,7 +9,8 @@ from scipy.spatial.transform import Rotation
 from femtrack_core.anatomy import analyse_whole_femur
 from femtrack_core.datasets.build_ssm import load_femurs
 from femtrack_core.datasets.shared_data import lower_limb_dir
-from femtrack_core.ssm import ShapeModel, crop_distal, default_model, procrustes_align
+from femtrack_core.datasets.build_ssm import crop_distal
+from femtrack_core.ssm import ShapeModel, default_model, procrustes_align
 from femtrack_core.transform import SimilarityTransform, register_similarity
 
 N_VERTICES = 60

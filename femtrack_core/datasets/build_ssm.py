@@ -8,7 +8,7 @@ Steps: (1) load every ``Sxx_femur.ply`` (vertex order kept: vertex i
 corresponds across subjects); (2) rigid GPA of the whole femurs, and on their
 mean the femoral head, shaft axis and medial/anterior directions
 (:func:`~femtrack_core.anatomy.analyse_whole_femur`); (3) the distal crop
-decided once on that mean (:func:`~femtrack_core.ssm.crop_distal`) and applied
+decided once on that mean (:func:`crop_distal`) and applied
 to every subject; (4) GPA + PCA of the cropped shapes
 (:meth:`~femtrack_core.ssm.ShapeModel.build`); (5) the whole-femur axes carried
 into the model frame, the seven landmarks and the long axis
@@ -25,14 +25,82 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse
+import scipy.sparse.csgraph
 import trimesh
 
+from femtrack_core._checks import as_array, as_faces, positive
 from femtrack_core.anatomy import LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, locate_landmarks
 from femtrack_core.datasets.shared_data import lower_limb_dir
-from femtrack_core.ssm import DEFAULT_MODEL_PATH, DISTAL_LENGTH_MM, ShapeModel, crop_distal, procrustes_align
+from femtrack_core.ssm import DEFAULT_MODEL_PATH, ShapeModel, procrustes_align
 from femtrack_core.transform import register_similarity
 
 _SUBJECT_FILE = re.compile(r"^(S\d+)_femur\.ply$")
+
+#: Length (mm) of the distal femur kept by :func:`crop_distal`, measured along
+#: the shaft axis from the most distal point. The condyles and the trochlea
+#: span the distal ~60 mm of an adult femur and the epicondyles lie 20--35 mm
+#: above the distal condyles; 100 mm adds ~40 mm of metaphysis and distal shaft,
+#: which is what a knee fluoroscopy field of view shows above the joint and
+#: what the paper's MRI knee volumes contain, and it gives the silhouette a
+#: shaft direction to lock the flexion angle on.
+DISTAL_LENGTH_MM = 100.0
+
+
+def crop_distal(vertices, faces, *, axis, length_mm: float = DISTAL_LENGTH_MM):
+    """Distal-femur crop rule that keeps correspondence.
+
+    Decided once, on the mean of the whole femurs; the returned vertex ids are
+    then taken from every subject, so the cropped shapes stay in correspondence.
+    Rule: keep the vertices whose coordinate along ``axis`` lies within
+    ``length_mm`` of the most distal vertex; keep the faces whose three vertices
+    are all kept; keep the largest connected component of those faces; reindex.
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+        Whole-femur mean shape.
+    faces : (F, 3) int
+    axis : (3,) float
+        Long (shaft) axis, pointing proximally; normalised here.
+    length_mm : float
+        Length kept above the most distal point (default :data:`DISTAL_LENGTH_MM`).
+
+    Returns
+    -------
+    kept_vertex_ids : (V',) int
+        Indices into ``vertices``, ascending.
+    new_faces : (F', 3) int
+        Triangles indexing the kept vertices (``vertices[kept_vertex_ids]``).
+    """
+    vertices = as_array("vertices", vertices, (None, 3))
+    faces = as_faces("faces", faces, len(vertices))
+    axis = as_array("axis", axis, (3,))
+    if np.linalg.norm(axis) < 1e-12:
+        raise ValueError(f"axis: expected a non-zero direction, got {axis.tolist()}")
+    axis = axis / np.linalg.norm(axis)
+    length_mm = positive("length_mm", length_mm)
+
+    # Step 1: vertices within length_mm of the most distal point.
+    height = vertices @ axis
+    inside = height <= height.min() + length_mm
+    # Step 2: faces entirely inside the slab.
+    kept_faces = faces[np.all(inside[faces], axis=1)]
+    if len(kept_faces) == 0:
+        raise ValueError(f"length_mm: expected a length keeping at least one face, got {length_mm!r}")
+    # Step 3: largest connected component (vertex graph of the kept faces).
+    edges = np.concatenate([kept_faces[:, [0, 1]], kept_faces[:, [1, 2]], kept_faces[:, [2, 0]]])
+    graph = scipy.sparse.coo_matrix((np.ones(len(edges)), (edges[:, 0], edges[:, 1])),
+                                    shape=(len(vertices), len(vertices)))
+    _, labels = scipy.sparse.csgraph.connected_components(graph, directed=False)
+    face_labels = labels[kept_faces[:, 0]]
+    largest = np.bincount(face_labels).argmax()
+    kept_faces = kept_faces[face_labels == largest]
+    # Step 4: reindex.
+    kept_vertex_ids = np.unique(kept_faces)
+    new_index = np.full(len(vertices), -1, dtype=np.int64)
+    new_index[kept_vertex_ids] = np.arange(len(kept_vertex_ids))
+    return kept_vertex_ids, new_index[kept_faces]
 
 
 def load_femurs(data_dir, *, exclude=()):
