@@ -40,19 +40,18 @@ trusted (:mod:`femtrack_core.loss_detection`).
 
 from __future__ import annotations
 
-import copy
 import dataclasses
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from femtrack_core._checks import as_array
+from femtrack_core.acquisition import AutomaticInitialisation, support_rank
 from femtrack_core.contours import band_edges
 from femtrack_core.cost import ContourObservation, match_views
+from femtrack_core.frame_result import FrameResult, WorkCounter
 from femtrack_core.geometry import XRayView
-from femtrack_core.global_search import search_poses
 from femtrack_core.imaging import ImagePreparation
 from femtrack_core.initialisation import InitialPose, initial_pose_from_clicks, side_candidates
 from femtrack_core.local_optimiser import Refinement, refine_pose
@@ -63,89 +62,10 @@ from femtrack_core.silhouette import MeshTopology, contour_outline, outer_contou
 from femtrack_core.tracker_config import MODES, PAPER_HALF_RANGE, TrackerConfig
 from femtrack_core.transform import SimilarityTransform
 
-#: ``initialisation="auto"``: two candidate closer than this (RMS over the model's vertices, mm) are the same pose.
-AUTO_DISTINCT_RMS_MM = 3.0
-
 __all__ = ["MODES", "PAPER_HALF_RANGE", "FemurTracker", "FrameResult", "Refinement", "TrackerConfig"]
 
 
-@dataclass(frozen=True)
-class FrameResult:
-    """Outcome of one tracked frame.
-
-    Attributes
-    ----------
-    frame_index : int
-    pose : SimilarityTransform
-        Model frame to world (mm).
-    shape_weights : (M,) float, mm
-    cost : float, mm
-        ``F = sum of D_k`` over both views (Eq. 5) at the final pose.
-    mean_distance : float, mm
-        ``F`` divided by the number of contour pixels.
-    median_distance : float, mm
-        Median ``D_k`` over both views (robust to edges of other objects).
-    lost_reason : str
-        Why the pose cannot be trusted (``""`` if it can):
-        :func:`~femtrack_core.loss_detection.check_pose`. See :attr:`lost`.
-    generations : int
-        GA generations plus local-optimiser rounds run for this frame.
-    evaluations : int
-        Cost (or residual vector) evaluations.
-    contours : tuple of (K, 2) float
-        Contour pixels ``(u, v)`` used in each view.
-    correspondences : tuple of Correspondences
-        Final silhouette/contour matches per view (for display).
-    covariance : (6, 6) float
-        Default mode: the pose's covariance from the local optimiser
-        (:attr:`Refinement.covariance`: translation mm, rotation rad about the
-        world axes, order tx, ty, tz, rx, ry, rz); all zeros where not
-        estimated (paper mode).
-    elapsed : float, s
-        Wall time of the optimisation.
-    timings : dict of str to float, s
-        Stages of the frame: ``"matching"`` (silhouettes of the model and
-        their matching to the contours: every cost or residual evaluation),
-        ``"optimiser"`` (the rest of :attr:`elapsed`: GA operators, solves,
-        shape fit) and, from :meth:`FemurTracker.track_images`, ``"contours"``.
-    support, region_agreement : (2,) float
-        The loss tests' measures per view
-        (:class:`~femtrack_core.loss_detection.PoseCheck`; NaN where not measured).
-    image_notes : tuple of str
-        Per view, how its image was read (from :meth:`FemurTracker.track_images`):
-        polarity, field of view and intensity window.
-    initialisation : str
-        ``initialisation="auto"``: how this frame's pose was found when the tracker found the femur
-        itself (:meth:`FemurTracker.track_images`; ``""`` on every other frame), e.g.
-        ``"global search: 2000 orientations, 3 candidates fitted, 6.1 s; left knee"``.
-    """
-
-    frame_index: int
-    pose: SimilarityTransform
-    shape_weights: np.ndarray
-    cost: float
-    mean_distance: float
-    median_distance: float
-    lost_reason: str
-    generations: int
-    evaluations: int
-    contours: tuple
-    correspondences: tuple
-    covariance: np.ndarray
-    elapsed: float
-    timings: dict = field(default_factory=dict)
-    support: tuple = (float("nan"), float("nan"))
-    region_agreement: tuple = (float("nan"), float("nan"))
-    image_notes: tuple = ()
-    initialisation: str = ""
-
-    @property
-    def lost(self) -> bool:
-        """True if the pose cannot be trusted (see :attr:`lost_reason`)."""
-        return bool(self.lost_reason)
-
-
-class FemurTracker:
+class FemurTracker(AutomaticInitialisation):
     """Tracks one femur through a sequence of biplane frames.
 
     Parameters
@@ -339,7 +259,7 @@ class FemurTracker:
 
         With ``initialisation="auto"`` a tracker without a pose (before the
         first frame, after :meth:`reset`, or after ``reacquire_after_lost``
-        lost frames in a row) finds the femur itself (:meth:`_acquire`): the
+        lost frames in a row) finds the femur itself (:mod:`femtrack_core.acquisition`): the
         candidates of :func:`~femtrack_core.global_search.search_poses` are
         each fitted as a frame 0 (GA, shape fit, refinement, loss tests), and
         the best is kept only if it passes the loss tests and no distinct
@@ -444,115 +364,6 @@ class FemurTracker:
         return result
 
     # ------------------------------------------------------------- internals
-    def _acquire(self, views, images, masks) -> FrameResult:
-        """``initialisation="auto"``: find the femur in this frame (see :meth:`track_images`).
-
-        Each candidate of the global search is screened by a local refinement on the edges around it
-        (with the polarity its outline reads, as frame 0 decides it) and the loss tests of a frame 0;
-        the best screened pose is then fitted as every frame 0 (GA, shape fit, refinement, tests).
-        """
-        config = self._config
-        started = time.perf_counter()
-        fields = [self._imaging.field_of_view(index, image, mask)
-                  for index, (image, mask) in enumerate(zip(images, masks))]
-        polarities = [self._imaging.polarity(index) for index in range(2)]
-        # A track already started keeps its knee and shape; the first one tries every knee.
-        sides = [self._side] if self._started else list(self._candidates)
-        models = {side: (self._candidates[side].instance(self._weights), self._topology_of(side)) for side in sides}
-        # The SSM's mean size to start with, adjusted by the search (a known shape keeps 1, a re-acquisition its scale).
-        search = search_poses(models, views, images, [f.mask for f in fields], polarities,
-                              scale=self._scale if self._started else 1.0,
-                              fit_scale=not (self._shape_known or self._started),
-                              n_orientations=config.auto_orientations, seed=config.seed)
-        before = self._snapshot()
-        screened = []
-        for candidate in search.candidates:
-            self._restore(before)
-            self._use_model(candidate.side)
-            pose = SimilarityTransform(candidate.rotation, candidate.translation, candidate.scale)
-            screened.append((candidate.side, *self._screen(views, images, masks, pose)))
-        screened.sort(key=lambda item: _support_rank(item[2]), reverse=True)
-        note = (f"global search: {search.orientations} orientations, {len(screened)} candidates screened in "
-                f"{time.perf_counter() - started:.1f} s")
-        self._restore(before)
-        if not screened:
-            return FrameResult(0, SimilarityTransform.identity(), self._weights.copy(), np.inf, np.inf, np.inf,
-                               f"automatic initialisation: no candidate pose seen in both views ({note})", 0, 0,
-                               (), (), np.zeros((6, 6)), time.perf_counter() - started,
-                               {"matching": 0.0, "optimiser": time.perf_counter() - started})
-        side, pose, check = screened[0]
-        if not min(check.support) >= config.min_support:
-            # Not even the best candidate is near the bone: lost now (a frame-0 fit would take long in clutter).
-            return FrameResult(0, pose, self._weights.copy(), np.inf, np.inf, np.inf,
-                               f"automatic initialisation: no candidate pose is supported by the images (best: "
-                               f"{check.reason}; {note})", 0, 0, (), (), np.zeros((6, 6)),
-                               time.perf_counter() - started, {"matching": 0.0, "optimiser": time.perf_counter()
-                                                               - started}, check.support, check.region_agreement)
-        rival = next((item for item in screened[1:] if not item[2].lost
-                      and self._pose_distance(side, pose, item[0], item[1]) > AUTO_DISTINCT_RMS_MM), None)
-        ambiguous = (not check.lost and rival is not None
-                     and min(rival[2].support) >= config.auto_max_ambiguity * min(check.support))
-        self._use_model(side)
-        self._pose, self._frame_index = pose, 0
-        result = self._track_frame(views, images, masks)
-        elapsed = time.perf_counter() - started
-        work = {"elapsed": elapsed, "timings": {**result.timings,
-                                                "optimiser": result.timings["optimiser"] + elapsed - result.elapsed}}
-        note = f"{note}, {elapsed:.1f} s in all" + ("" if side is None else f"; {side} knee")
-        reason = ""
-        if result.lost:
-            reason = f"automatic initialisation: {result.lost_reason} ({note})"
-        elif ambiguous:
-            reason = (f"automatic initialisation is ambiguous: another pose fits nearly as well ({side} knee "
-                      f"support {min(check.support):.2f}, {rival[0]} knee support {min(rival[2].support):.2f} at "
-                      f"{self._pose_distance(side, pose, rival[0], rival[1]):.0f} mm RMS; auto_max_ambiguity "
-                      f"{config.auto_max_ambiguity:g}); give landmarks, an initial pose or the side")
-        if reason:
-            self._restore(before)
-            return dataclasses.replace(result, lost_reason=reason, **work)
-        self._started = True
-        return dataclasses.replace(result, initialisation=note, **work)
-
-    def _screen(self, views, images, masks, pose: SimilarityTransform):
-        """A candidate's pose refined locally on the edges around it, and its frame-0 loss tests: ``(pose, check)``.
-
-        Changes the tracker's polarity decisions (the caller restores them).
-        """
-        self._decide_polarities(views, images, masks, pose)
-        prepared = tuple(self._imaging.prepare(index, image, mask)
-                         for index, (image, mask) in enumerate(zip(images, masks)))
-        edges = self._edges(views, images, prepared, pose=pose)
-        if any(len(contour) < self._config.min_contour_pixels for contour, _ in edges):
-            return pose, _NO_SUPPORT
-        observations = [ContourObservation(view, contour) for view, (contour, _) in zip(views, edges)]
-        self._frame_index = 0
-        refinement = self._refine(observations, pose, _Counter(), fit_scale=not self._shape_known)
-        evidence = tuple(ViewEvidence(image, p.field_of_view.mask, p.window.polarity, directions)
-                         for image, p, (_, directions) in zip(images, prepared, edges))
-        return refinement.pose, self._assess(views, observations, refinement.pose, refinement, evidence)[3]
-
-    def _pose_distance(self, first_side, first: SimilarityTransform, second_side, second: SimilarityTransform) -> float:
-        """RMS distance (mm) of the model's vertices at two poses (the knees' models share their vertex order)."""
-        posed = [pose.apply(self._candidates[side].instance(self._weights))
-                 for side, pose in ((first_side, first), (second_side, second))]
-        return float(np.sqrt(np.mean(np.sum((posed[0] - posed[1]) ** 2, axis=1))))
-
-    def _snapshot(self) -> dict:
-        """What a fit changes: pose, frame index, shape, model, random state, the images' polarity decisions."""
-        return {"pose": self._pose,
-                "frame_index": self._frame_index, "weights": self._weights.copy(), "vertices": self._vertices,
-                "shape_fixed": self._shape_fixed, "side": self._side, "model": self._model,
-                "topology": self._topology, "rng": copy.deepcopy(self._rng.bit_generator.state),
-                "imaging": copy.deepcopy(self._imaging)}
-
-    def _restore(self, state: dict) -> None:
-        self._pose, self._frame_index = state["pose"], state["frame_index"]
-        self._weights, self._vertices, self._shape_fixed = state["weights"].copy(), state["vertices"], \
-            state["shape_fixed"]
-        self._side, self._model, self._topology = state["side"], state["model"], state["topology"]
-        self._rng.bit_generator.state = copy.deepcopy(state["rng"])
-        self._imaging = copy.deepcopy(state["imaging"])
-
     def _use_model(self, side) -> None:
         self._side = side
         self._model = self._candidates[side]
@@ -637,7 +448,7 @@ class FemurTracker:
                                    (), np.zeros((6, 6)), 0.0, {"matching": 0.0, "optimiser": 0.0})
         observations = [ContourObservation(view, contour) for view, contour in zip(views, contours)]
         started = time.perf_counter()
-        counter = _Counter()
+        counter = WorkCounter()
         start = self._pose.apply(self._vertices)
         self._edge_masks = [self._outline_edges(start, view) for view in views]
         shape = (self._weights, self._vertices, self._shape_fixed)
@@ -651,7 +462,7 @@ class FemurTracker:
             self._weights, self._vertices, self._shape_fixed = shape
             wider = self._assess(views, observations, *self._fit(observations, counter,
                                                                range_factor=config.recovery_range_factor), evidence)
-            if _support_rank(first[3]) >= _support_rank(wider[3]):
+            if support_rank(first[3]) >= support_rank(wider[3]):
                 fitted = first
                 self._weights, self._vertices, self._shape_fixed = first_shape
             else:
@@ -687,7 +498,7 @@ class FemurTracker:
                     f"view {name}: only {len(contour)} contour pixels within fine_band_px {config.fine_band_px:g} "
                     f"of the fitted outline (min_contour_pixels {config.min_contour_pixels})"))
         observations = [ContourObservation(view, contour) for view, (contour, _) in zip(views, edges)]
-        counter = _Counter()
+        counter = WorkCounter()
         extracted = time.perf_counter() - started
         refinement = self._refine(observations, result.pose, counter, fit_scale=False)
         evidence = tuple(ViewEvidence(image, p.field_of_view.mask, p.window.polarity, directions)
@@ -792,13 +603,6 @@ class FemurTracker:
         return search.pose
 
 
-@dataclass
-class _Counter:
-    generations: int = 0
-    evaluations: int = 0
-    matching_s: float = 0.0
-
-
 def _z_order(pixels) -> np.ndarray:
     """Order of integer pixels ``(u, v)`` (K, 2) along the Z (Morton) curve, (K,) int."""
     def spread(values):
@@ -823,15 +627,6 @@ def _combined(*attempts: FrameResult) -> FrameResult:
         attempts[-1], generations=sum(a.generations for a in attempts),
         evaluations=sum(a.evaluations for a in attempts), elapsed=sum(a.elapsed for a in attempts),
         timings={stage: sum(a.timings[stage] for a in attempts) for stage in attempts[-1].timings})
-
-
-#: The check of a candidate without edges to fit.
-_NO_SUPPORT = PoseCheck("no edges near the candidate's outline", (0.0, 0.0), (float("nan"), float("nan")))
-
-
-def _support_rank(check) -> tuple:
-    """Which of two fits of a frame is better: a trusted one, then the one with the better-supported view."""
-    return (not check.lost, float(np.nan_to_num(min(check.support), nan=0.0)))
 
 
 def _check_views(views) -> tuple[XRayView, XRayView]:
