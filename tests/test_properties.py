@@ -280,3 +280,12 @@ def test_bag_reader_on_a_damaged_bag_raises_only_bag_errors(tmp_path_factory, sm
         damaged = damaged[:cut]
     assume(bytes(damaged) != small_bag)
     _only_bag_errors(tmp_path_factory, bytes(damaged), recover)
+
+
+def test_bag_reader_on_a_bag_whose_chunk_offset_is_damaged(tmp_path_factory, small_bag):
+    # Found by the test above: a damaged chunk offset makes the mcap library seek before the file's
+    # start (OSError, EINVAL), which reached the caller instead of a BagError.
+    damaged = bytearray(small_bag)
+    damaged[12070] = 1
+    for recover in (False, True):
+        _only_bag_errors(tmp_path_factory, bytes(damaged), recover)

@@ -83,9 +83,10 @@ _TYPE_NAME = re.compile(rf"^({_ROS_NAME})/(?:({_ROS_NAME})/)?({_ROS_NAME})$")
 _MAX_DEFINITION_DEPTH = 50
 # What the mcap library raises on damaged bytes: its own errors, short reads (struct.error), bad
 # lengths and text, and MemoryError or OverflowError when a damaged length field asks for an
-# impossible buffer (OverflowError: a length beyond the index range, e.g. 2^63 + 3128).
+# impossible buffer (OverflowError: a length beyond the index range, e.g. 2^63 + 3128), and OSError
+# when a damaged offset makes it seek before the file's start (EINVAL).
 MCAP_READ_ERRORS = (McapError, ValueError, EOFError, KeyError, UnicodeDecodeError, struct.error, MemoryError,
-                    OverflowError)
+                    OverflowError, OSError)
 
 
 class BagError(ValueError):

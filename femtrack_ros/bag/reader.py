@@ -52,7 +52,7 @@ def _read_complete(path: Path) -> _McapFile:
         handle.seek(0)
         try:
             summary = make_reader(handle, validate_crcs=True).get_summary()
-        except (*MCAP_READ_ERRORS, OSError) as error:
+        except MCAP_READ_ERRORS as error:
             raise BagError(f"{path}: corrupt MCAP summary: {one_line_reason(error)}") from None
     if summary is None or summary.statistics is None:
         raise BagError(f"{path}: MCAP file without summary statistics (not written by rosbag2 or femtrack)")
