@@ -218,14 +218,18 @@ def landmark_fit_to_state(state, names, ray_gaps_mm, residuals_mm, rms_mm: float
 
 
 def arrays_to_landmarks(names, pixels_a, pixels_b, header: Header) -> Landmarks:
-    """Pixel arrays (L, 2) per view to ``femtrack/Landmarks``."""
+    """Pixel arrays (L, 2) per view to ``femtrack/Landmarks``; a landmark clicked in neither view is left out.
+
+    The inverse of :func:`landmarks_to_arrays`: NaN rows (not clicked in that
+    view) become NaN ``u, v``; a landmark NaN in both views has no entry.
+    """
     pixels_a, pixels_b = np.asarray(pixels_a, dtype=float), np.asarray(pixels_b, dtype=float)
     if pixels_a.shape != (len(names), 2) or pixels_b.shape != (len(names), 2):
         raise ConversionError(f"pixels_a, pixels_b: expected shape ({len(names)}, 2), "
                               f"got {pixels_a.shape} and {pixels_b.shape}")
     return Landmarks(header=header, landmarks=[
         Landmark(name=name, u_a=float(a[0]), v_a=float(a[1]), u_b=float(b[0]), v_b=float(b[1]))
-        for name, a, b in zip(names, pixels_a, pixels_b)])
+        for name, a, b in zip(names, pixels_a, pixels_b) if not (np.isnan(a).all() and np.isnan(b).all())])
 
 
 # -------------------------------------------------------------------- poses

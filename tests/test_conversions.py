@@ -116,6 +116,15 @@ def test_landmarks_in_model_order_and_errors():
                                            v_b=float("nan"))])
     with pytest.raises(ConversionError, match="not in both views"):
         landmarks_to_arrays(hidden, names)
+    # A landmark clicked in neither view is left out of the message, so the round trip holds (femtrack import
+    # of a clicks file naming 4 of the 7 landmarks was refused before).
+    clicks_a, clicks_b = np.array([[1.0, 2.0], [np.nan, np.nan], [5, 6]]), np.array([[10.0, 20], [np.nan, np.nan],
+                                                                                        [np.nan, np.nan]])
+    some = arrays_to_landmarks(names, clicks_a, clicks_b, Header())
+    assert [landmark.name for landmark in some.landmarks] == ["a", "c"]
+    round_trip = landmarks_to_arrays(some, names)
+    np.testing.assert_array_equal(round_trip[0], clicks_a)
+    np.testing.assert_array_equal(round_trip[1], clicks_b)
     with pytest.raises(ConversionError, match="unknown landmark names \\['z'\\]"):
         landmarks_to_arrays(Landmarks(landmarks=[Landmark(name="z")]), names)
     nan = Landmarks(landmarks=[Landmark(name="a", u_a=float("nan"))])
