@@ -9,7 +9,8 @@ The paper's pipeline (Sect. 2.2--2.3):
 2. **Pose** at t = 0 by minimising F_pose (Eq. 5), then **shape**: the SSM
    weights minimising F_shape (Eq. 6) at that pose, then the pose again. The
    shape is then fixed.
-3. **Tracking**: frame t starts from frame t-1's pose.
+3. **Tracking**: frame t starts from frame t-1's pose. (Default mode: a frame 0
+   that fails its loss tests starts no track; the next frame is a frame 0 again.)
 
 Two modes share every step but the optimiser:
 
@@ -184,9 +185,9 @@ class FemurTracker(AutomaticInitialisation):
         views : (XRayView, XRayView)
             The two calibrated views of the frame.
         landmarks_a, landmarks_b : (L, 2) float
-            Clicked pixels ``(u, v)`` of the model's landmarks, in the order
-            of ``model.landmark_names``, in view a and view b; a row of NaN
-            where the landmark was not clicked in that view.
+            Clicked pixels ``(u, v)`` per view in the order of
+            ``model.landmark_names`` (NaN rows: not clicked), as
+            :func:`~femtrack_core.initialisation.initial_pose_from_clicks` takes them.
 
         Returns
         -------
@@ -290,6 +291,7 @@ class FemurTracker(AutomaticInitialisation):
     def _track_frame(self, views, images, masks) -> FrameResult:
         """:meth:`track_images` from the current pose (the frame's pose is committed)."""
         started = time.perf_counter()
+        unfitted_shape = (self._weights, self._vertices, self._shape_fixed)
         if self._frame_index == 0:
             self._decide_polarities(views, images, masks, self._pose)
         prepared = tuple(self._imaging.prepare(index, image, mask)
@@ -322,7 +324,7 @@ class FemurTracker(AutomaticInitialisation):
                                                                       "timings")})
         elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
-        self._commit(result)
+        result = self._commit(result, unfitted_shape)
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
         timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
@@ -359,9 +361,8 @@ class FemurTracker(AutomaticInitialisation):
         contours = tuple(contours)
         if len(contours) != 2:
             raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
-        result = self._solve(views, tuple((contour, None) for contour in contours))
-        self._commit(result)
-        return result
+        unfitted_shape = (self._weights, self._vertices, self._shape_fixed)
+        return self._commit(self._solve(views, tuple((contour, None) for contour in contours)), unfitted_shape)
 
     # ------------------------------------------------------------- internals
     def _use_model(self, side) -> None:
@@ -550,13 +551,22 @@ class FemurTracker(AutomaticInitialisation):
                            self._config, evidence, first_frame=self._frame_index == 0)
         return pose, refinement, matches, check
 
-    def _commit(self, result: FrameResult) -> None:
+    def _commit(self, result: FrameResult, unfitted_shape: tuple) -> FrameResult:
+        """Start the next frame from ``result`` (or not); ``unfitted_shape`` is the shape before this frame's fit."""
+        if self._frame_index == 0 and result.lost and self._config.mode == "default":
+            # No track starts from a frame 0 that failed its tests (a wrong frame-0 pose passes the weaker tests
+            # of the next frames while it converges: JTML with rough clicks gave a frame 1 OK 9 deg off): the
+            # next frame is fitted as a frame 0 again, from the same start, with the shape not yet fitted.
+            self._weights, self._vertices, self._shape_fixed = unfitted_shape
+            return dataclasses.replace(result, lost_reason=f"not initialised (the next frame is a frame 0 again): "
+                                                           f"{result.lost_reason}")
         # Default mode keeps the last good pose when a frame is lost, so that
         # the next frame searches from it instead of from a drifted pose; the
         # paper's frame t always starts from frame t-1's result.
         if not result.lost or self._config.mode == "paper" or self._frame_index == 0:
             self._pose = result.pose
         self._frame_index += 1
+        return result
 
     @property
     def _robust_scale(self) -> float | None:

@@ -264,6 +264,9 @@ class FrameProcessor:
                 return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS, text,
                                                 received))
             result = self.last_result = self._tracker.track_images(views, arrays, self._masks)
+            # A frame 0 that failed is fitted again at the next frame, from the same landmarks or pose.
+            initialising = initialising or (result.frame_index == 0 and not result.initialisation
+                                            and self._initialisation is not None)
         except (ConversionError, ValueError) as error:
             self.counters.bad_input += 1
             return FrameOutputs(self._state(header, index, TrackerState.STATUS_BAD_INPUT, str(error), received))

@@ -128,3 +128,29 @@ def test_the_initialising_state_publishes_the_landmark_fit_and_its_stamp(model, 
     fit = processor.last_initialisation
     np.testing.assert_allclose(gaps, fit.ray_gaps / 1000.0)
     assert np.isnan(gaps[3]) and np.all(np.isfinite(residuals)) and 0.0 < state.landmark_rms < 0.01  # m
+
+
+def test_after_a_failed_frame_0_the_next_frame_initialises_from_the_same_clicks(model, sequence):
+    from std_msgs.msg import Header
+
+    from femtrack.msg import TrackerState
+    from femtrack_ros.conversions import array_to_image, arrays_to_landmarks, ns_to_stamp, view_to_calibration
+    from femtrack_ros.processing import FrameProcessor, InputAssembler
+
+    processor = FrameProcessor(model, TrackerConfig(seed=1), publish_overlays=False)
+    assembler = InputAssembler(slop_ns=1_000_000, queue_size=4)
+    for index, view in enumerate(sequence.frames[0].views):
+        assembler.add_calibration(index, view_to_calibration(view, Header(stamp=ns_to_stamp(0))))
+    processor.set_landmarks(arrays_to_landmarks(model.landmark_names, sequence.landmarks_a, sequence.landmarks_b,
+                                                Header(stamp=ns_to_stamp(0))))
+    states = []
+    for stamp, blank in ((100_000_000, True), (200_000_000, False)):
+        header, paired = Header(stamp=ns_to_stamp(stamp)), []
+        for index, image in enumerate(uint8_images(sequence.frames[0])):
+            image = np.zeros_like(image) if blank else image
+            paired += assembler.add_image(index, array_to_image(image, "mono8", header), 0.0)
+        states.append(processor.process(paired[0]).state)
+    assert states[0].status == TrackerState.STATUS_LOST
+    assert "not initialised (the next frame is a frame 0 again)" in states[0].message
+    assert states[1].status == TrackerState.STATUS_INITIALISING, states[1].message
+    assert "landmarks of stamp 0.000 s, applied to this frame (200 ms later)" in states[1].message

@@ -166,6 +166,18 @@ def test_a_frame_without_the_bone_is_lost_and_the_last_good_pose_kept(model, seq
     assert np.abs(pose_error(result.pose, frame.true_pose)).max() < 0.5
 
 
+def test_a_failed_frame_0_starts_no_track(model, sequence):
+    tracker = known_shape_tracker(model, sequence, "default", np.zeros(7))
+    start, frame = tracker.pose, sequence.frames[0]
+    result = tracker.track_images(frame.views, tuple(np.zeros_like(image) for image in frame.images))
+    assert result.lost and result.lost_reason.startswith("not initialised (the next frame is a frame 0 again)")
+    assert tracker.pose is start
+    # The next frame is a frame 0 again (GA from the same start, frame-0 tests), not a step from a failed pose.
+    result = tracker.track_images(frame.views, frame.images)
+    assert result.frame_index == 0 and not result.lost, result.lost_reason
+    assert np.abs(pose_error(result.pose, frame.true_pose)).max() < 0.5
+
+
 def test_a_bone_leaving_the_field_of_view_is_reported(model):
     # The rig looks 60 mm above the knee: about a fifth of the distal femur is in the images.
     views = tuple(rig_view(angle, image_size=(256, 256), pixel_spacing_mm=0.6, centre=(0.0, 0.0, 60.0))
