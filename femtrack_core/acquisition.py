@@ -21,6 +21,7 @@ import time
 import numpy as np
 
 from femtrack_core.cost import ContourObservation
+from femtrack_core.frame_fit import support_rank
 from femtrack_core.frame_result import FrameResult, WorkCounter
 from femtrack_core.global_search import search_poses
 from femtrack_core.loss_detection import PoseCheck, ViewEvidence
@@ -31,12 +32,7 @@ AUTO_DISTINCT_RMS_MM = 3.0
 #: The check of a candidate without edges to fit.
 NO_SUPPORT = PoseCheck("no edges near the candidate's outline", (0.0, 0.0), (float("nan"), float("nan")))
 
-__all__ = ["AUTO_DISTINCT_RMS_MM", "NO_SUPPORT", "AutomaticInitialisation", "support_rank"]
-
-
-def support_rank(check: PoseCheck) -> tuple:
-    """Which of two fits of a frame is better: a trusted one, then the one with the better-supported view."""
-    return (not check.lost, float(np.nan_to_num(min(check.support), nan=0.0)))
+__all__ = ["AUTO_DISTINCT_RMS_MM", "NO_SUPPORT", "AutomaticInitialisation"]
 
 
 class AutomaticInitialisation:
@@ -50,7 +46,7 @@ class AutomaticInitialisation:
     """
 
     def _acquire(self, views, images, masks) -> FrameResult:
-        """``initialisation="auto"``: find the femur in this frame (see :meth:`FemurTracker.track_images`).
+        """``initialisation="auto"``: find the femur in this frame (see ``FemurTracker.track_images``).
 
         Each candidate of the global search is screened by a local refinement on the edges around it
         (with the polarity its outline reads, as frame 0 decides it) and the loss tests of a frame 0;

@@ -35,7 +35,7 @@ __all__ = ["MIN_LANDMARKS", "MIN_TRIANGULATED", "SIDE_MARGIN", "InitialPose", "i
 
 @dataclass(frozen=True)
 class InitialPose:
-    """Result of :func:`initial_pose_from_clicks` (and :meth:`FemurTracker.initialise <femtrack_core.tracker.FemurTracker.initialise>`).
+    """Result of :func:`initial_pose_from_clicks` (and of ``FemurTracker.initialise``).
 
     Attributes
     ----------

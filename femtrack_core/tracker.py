@@ -48,25 +48,21 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from femtrack_core._checks import as_array
-from femtrack_core.acquisition import AutomaticInitialisation, support_rank
-from femtrack_core.contours import band_edges
-from femtrack_core.cost import ContourObservation, match_views
-from femtrack_core.frame_result import FrameResult, WorkCounter
+from femtrack_core.acquisition import AutomaticInitialisation
+from femtrack_core.frame_fit import FrameFitting
+from femtrack_core.frame_result import FrameResult
 from femtrack_core.geometry import XRayView
 from femtrack_core.imaging import ImagePreparation
 from femtrack_core.initialisation import InitialPose, initial_pose_from_clicks, side_candidates
-from femtrack_core.local_optimiser import Refinement, refine_pose
-from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_pose, polarity_hint
-from femtrack_core.pose_search import search_pose_ga
-from femtrack_core.shape_fit import fit_shape
-from femtrack_core.silhouette import MeshTopology, contour_outline, outer_contour_edges
+from femtrack_core.local_optimiser import Refinement
+from femtrack_core.silhouette import MeshTopology
 from femtrack_core.tracker_config import MODES, PAPER_HALF_RANGE, TrackerConfig
 from femtrack_core.transform import SimilarityTransform
 
 __all__ = ["MODES", "PAPER_HALF_RANGE", "FemurTracker", "FrameResult", "Refinement", "TrackerConfig"]
 
 
-class FemurTracker(AutomaticInitialisation):
+class FemurTracker(FrameFitting, AutomaticInitialisation):
     """Tracks one femur through a sequence of biplane frames.
 
     Parameters
@@ -330,15 +326,6 @@ class FemurTracker(AutomaticInitialisation):
         timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
         return dataclasses.replace(result, timings=timings, image_notes=notes)
 
-    def _decide_polarities(self, views, images, masks, pose: SimilarityTransform) -> None:
-        """Each view's polarity read from the image around the outer outline of the model at ``pose`` (frame 0)."""
-        world = pose.apply(self._vertices)
-        for index, (view, image) in enumerate(zip(views, images)):
-            pixels, normals = contour_outline(world, self._topology, view,
-                                              outer_contour_edges(world, self._topology, view))
-            self._imaging.decide_polarity(index, image, pixels, normals,
-                                          self._imaging.field_of_view(index, image, masks[index]))
-
     def track(self, views, contours) -> FrameResult:
         """Track one frame from its two views' contour pixels (no images: the loss tests use the contours only).
 
@@ -377,180 +364,6 @@ class FemurTracker(AutomaticInitialisation):
             self._topologies[side] = MeshTopology.from_faces(model.faces, len(model.mean))
         return self._topologies[side]
 
-    def _views_executor(self) -> ThreadPoolExecutor:
-        """Two threads for per-view work and halves of GA populations (kernels release the GIL; made on first use)."""
-        if self._executor is None:
-            self._executor = ThreadPoolExecutor(max_workers=2, thread_name_prefix="femtrack-views")
-        return self._executor
-
-    def _outline_edges(self, world, view):
-        """The interior edges the default mode fits in ``view`` (``None``: all; see ``TrackerConfig.silhouette``)."""
-        if self._config.silhouette == "all":
-            return None
-        # The outer outline at this pose, and the edges near it, where it may move within a frame.
-        outer = outer_contour_edges(world, self._topology, view)
-        for _ in range(2):
-            near = np.zeros(self._topology.n_vertices, dtype=bool)
-            near[self._topology.edges[outer].ravel()] = True
-            outer = near[self._topology.edges].any(axis=1)
-        return outer
-
-    def _edges(self, views, images, prepared, *, band_px: float | None = None, pose=None) -> tuple:
-        """Each view's edge pixels ``(u, v)`` (Z order) and their unit gradients, in a band around the prediction.
-
-        Canny edges (:func:`femtrack_core.contours.band_edges`) of the
-        bone-bright reading of each image inside its field of view, within
-        ``band_px`` of the outline of the current pose (or ``pose``); in default mode only
-        those whose gradient agrees with the outline's (bright inside). The
-        two views run in two threads (the edge kernel releases the GIL).
-        """
-        config = self._config
-        band_px = config.band_px if band_px is None else band_px
-        test_polarity = config.mode == "default" and config.edge_polarity_min_cosine is not None
-        world = (self._pose if pose is None else pose).apply(self._vertices)
-
-        def edges(index):
-            pixels, normals = contour_outline(world, self._topology, views[index],
-                                              self._outline_edges(world, views[index]))
-            found, directions = band_edges(
-                images[index], pixels, normals if test_polarity else None, band_px=band_px,
-                sigma=config.edge_sigma_px, low_threshold=config.edge_low_threshold,
-                high_threshold=config.edge_high_threshold,
-                min_cosine=config.edge_polarity_min_cosine if test_polarity else None,
-                mask=prepared[index].field_of_view.mask, intensity_window=prepared[index].window.as_endpoints())
-            # Z-order: neighbouring pixels mostly adjacent, so that the matching
-            # kernels' first candidate (the previous pixel's match) is close.
-            order = _z_order(found)
-            return found[order], directions[order]
-
-        return tuple(self._views_executor().map(edges, range(2)))
-
-    def _solve(self, views, edges, images=None, prepared=None, *, assess: bool = True) -> FrameResult:
-        """One frame's pose (and shape at t = 0); the pose and frame index are left to :meth:`_commit`.
-
-        ``edges`` holds ``(contour, directions or None)`` per view; with
-        ``images`` and ``prepared`` the loss tests use the images too.
-        ``assess=False`` leaves the loss tests to the caller: the result is
-        LOST (:data:`_NOT_JUDGED`) until a later step judges a pose.
-        """
-        if self._pose is None:
-            raise RuntimeError("track: the tracker is not initialised; call initialise() with landmarks first")
-        contours = tuple(as_array(f"contours[{i}]", contour, (None, 2)) for i, (contour, _) in enumerate(edges))
-        evidence = None if images is None else tuple(
-            ViewEvidence(image, p.field_of_view.mask, p.window.polarity, directions)
-            for image, p, (_, directions) in zip(images, prepared, edges))
-        for name, contour in zip(("a", "b"), contours):
-            if len(contour) < self._config.min_contour_pixels:
-                # Nothing to fit (the bone left the band or the image): report, do not move.
-                hint = polarity_hint(self._pose.apply(self._vertices), self._topology, views, evidence)
-                return FrameResult(self._frame_index, self._pose, self._weights.copy(), np.inf, np.inf, np.inf,
-                                   f"view {name}: only {len(contour)} contour pixels near the predicted silhouette "
-                                   f"(min_contour_pixels {self._config.min_contour_pixels}){hint}", 0, 0, contours,
-                                   (), np.zeros((6, 6)), 0.0, {"matching": 0.0, "optimiser": 0.0})
-        observations = [ContourObservation(view, contour) for view, contour in zip(views, contours)]
-        started = time.perf_counter()
-        counter = WorkCounter()
-        start = self._pose.apply(self._vertices)
-        self._edge_masks = [self._outline_edges(start, view) for view in views]
-        shape = (self._weights, self._vertices, self._shape_fixed)
-        fitted = self._assess(views, observations, *self._fit(observations, counter), evidence, judge=assess)
-        config = self._config
-        if self._frame_index == 0 and config.mode == "default" and (
-                fitted[3].lost or min(fitted[3].support) < config.frame0_retry_support):
-            # Frame 0 fitted poorly: clicks or an initial pose farther off than the GA's spread. A wider
-            # search from the same start, with the shape fitted again; the better-supported fit wins.
-            first, first_shape = fitted, (self._weights, self._vertices, self._shape_fixed)
-            self._weights, self._vertices, self._shape_fixed = shape
-            wider = self._assess(views, observations, *self._fit(observations, counter,
-                                                               range_factor=config.recovery_range_factor), evidence)
-            if support_rank(first[3]) >= support_rank(wider[3]):
-                fitted = first
-                self._weights, self._vertices, self._shape_fixed = first_shape
-            else:
-                fitted = wider
-        pose, refinement, matches, check = fitted
-        cost = float(sum(m.distances.sum() for m in matches)) if matches else np.inf
-        pixels = sum(len(o.contour) for o in observations)
-        median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
-        return FrameResult(self._frame_index, pose, self._weights.copy(), cost, cost / pixels, median_distance,
-                           check.reason, counter.generations, counter.evaluations,
-                           tuple(o.contour for o in observations), tuple(matches or ()),
-                           np.zeros((6, 6)) if refinement is None else refinement.covariance,
-                           elapsed := time.perf_counter() - started,
-                           {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
-                           check.support, check.region_agreement)
-
-    def _refine_in_fine_band(self, views, images, prepared, result: FrameResult) -> FrameResult:
-        """The default mode's last step: the pose refined on the edges within ``fine_band_px`` of itself.
-
-        The search band (``band_px``) must hold the bone wherever it moved
-        since the last frame, so it also holds edges of neighbouring
-        structures (another bone, an implant's tray, beads) that a robust
-        loss still feels; around the converged pose a narrow band keeps only
-        the outline's own edges. The loss tests are made on them.
-        """
-        config = self._config
-        started = time.perf_counter()
-        edges = self._edges(views, images, prepared, band_px=config.fine_band_px, pose=result.pose)
-        for name, (contour, _) in zip("ab", edges):
-            if len(contour) < config.min_contour_pixels:
-                # The outline has almost no edge near it: no pose to trust (whatever the wide band said).
-                return dataclasses.replace(result, lost_reason=(
-                    f"view {name}: only {len(contour)} contour pixels within fine_band_px {config.fine_band_px:g} "
-                    f"of the fitted outline (min_contour_pixels {config.min_contour_pixels})"))
-        observations = [ContourObservation(view, contour) for view, (contour, _) in zip(views, edges)]
-        counter = WorkCounter()
-        extracted = time.perf_counter() - started
-        refinement = self._refine(observations, result.pose, counter, fit_scale=False)
-        evidence = tuple(ViewEvidence(image, p.field_of_view.mask, p.window.polarity, directions)
-                         for image, p, (_, directions) in zip(images, prepared, edges))
-        pose, refinement, matches, check = self._assess(views, observations, refinement.pose, refinement, evidence)
-        if matches is None:
-            return dataclasses.replace(result, lost_reason=check.reason)
-        cost = float(sum(m.distances.sum() for m in matches))
-        median_distance = float(np.median(np.concatenate([m.distances for m in matches])))
-        elapsed = time.perf_counter() - started
-        timings = dict(result.timings)
-        timings["contours"] = timings.get("contours", 0.0) + extracted
-        timings["matching"] += counter.matching_s
-        timings["optimiser"] += elapsed - extracted - counter.matching_s
-        return dataclasses.replace(
-            result, pose=pose, cost=cost, mean_distance=cost / sum(len(o.contour) for o in observations),
-            median_distance=median_distance, lost_reason=check.reason,
-            generations=result.generations + counter.generations, evaluations=result.evaluations + counter.evaluations,
-            contours=tuple(o.contour for o in observations), correspondences=tuple(matches),
-            covariance=refinement.covariance, elapsed=result.elapsed + elapsed, timings=timings,
-            support=check.support, region_agreement=check.region_agreement)
-
-    def _fit(self, observations, counter, *, range_factor: float = 1.0):
-        """The frame's pose from the current one (GA first at frame 0, then the shape fit); ``(pose, refinement)``."""
-        config = self._config
-        first_frame = self._frame_index == 0
-        pose, refinement = self._optimise_pose(observations, self._pose, counter, global_search=first_frame,
-                                               range_factor=range_factor)
-        if first_frame and not self._shape_fixed:
-            self._weights = fit_shape(self._model, self._topology, observations, pose, self._weights,
-                                      silhouette=config.silhouette_points, iterations=config.shape_iterations,
-                                      noise_mm=config.shape_noise_mm, robust_scale_mm=self._robust_scale)
-            self._vertices = self._model.instance(self._weights)
-            self._shape_fixed = True
-            pose, refinement = self._optimise_pose(observations, pose, counter, global_search=config.mode == "paper")
-        return pose, refinement
-
-    def _assess(self, views, observations, pose, refinement, evidence, *, judge: bool = True):
-        """``(pose, refinement, matches, PoseCheck)`` of a fitted pose (``judge=False``: :data:`_NOT_JUDGED`)."""
-        # The local optimiser's last round already matched (at convergence its
-        # step is below tolerance); the GA's result is matched once more.
-        matches = (refinement.matches if refinement is not None
-                   else match_views(pose.apply(self._vertices), self._topology, observations,
-                                    self._config.silhouette_points))
-        median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
-        if not judge:
-            return pose, refinement, matches, _NOT_JUDGED
-        check = check_pose(pose.apply(self._vertices), self._topology, views, observations, matches, median_distance,
-                           self._config, evidence, first_frame=self._frame_index == 0)
-        return pose, refinement, matches, check
-
     def _commit(self, result: FrameResult, unfitted_shape: tuple) -> FrameResult:
         """Start the next frame from ``result`` (or not); ``unfitted_shape`` is the shape before this frame's fit."""
         if self._frame_index == 0 and result.lost and self._config.mode == "default":
@@ -567,69 +380,6 @@ class FemurTracker(AutomaticInitialisation):
             self._pose = result.pose
         self._frame_index += 1
         return result
-
-    @property
-    def _robust_scale(self) -> float | None:
-        return self._config.robust_scale_mm if self._config.mode == "default" else None
-
-    def _optimise_pose(self, observations, start, counter, *, global_search: bool, range_factor: float = 1.0):
-        """Pose of one frame and, in default mode, its local refinement (None after a bare GA)."""
-        config = self._config
-        if config.mode == "paper":
-            return self._ga_pose(observations, start, counter, fit_scale=True), None
-        fit_scale = not self._shape_known and self._frame_index == 0
-        half_range = np.asarray(config.ga_half_range) * range_factor
-        if not global_search:
-            refinement = self._refine(observations, start, counter, fit_scale)
-            if refinement.median_distance <= config.lost_residual_mm:
-                return refinement.pose, refinement
-            # The local optimiser lost the track: a wider global search.
-            half_range = half_range * config.recovery_range_factor
-        # First frame, or lost: global search, then refine.
-        pose = self._ga_pose(observations, start, counter, fit_scale=fit_scale, half_range=half_range)
-        refinement = self._refine(observations, pose, counter, fit_scale)
-        return refinement.pose, refinement
-
-    def _refine(self, observations, start, counter, fit_scale) -> "Refinement":
-        config = self._config
-        refinement = refine_pose(self._vertices, self._topology, observations, start,
-                                 iterations=config.refine_iterations, robust_scale_mm=config.robust_scale_mm,
-                                 fit_scale=fit_scale, correlation_px=2.0 * config.edge_sigma_px,
-                                 executor=self._views_executor(), edge_masks=self._edge_masks)
-        counter.generations += refinement.rounds
-        counter.evaluations += refinement.evaluations
-        counter.matching_s += refinement.matching_s
-        return refinement
-
-    def _ga_pose(self, observations, start, counter, *, fit_scale: bool, half_range=None) -> SimilarityTransform:
-        config = self._config
-        search = search_pose_ga(self._vertices, self._topology, observations, start, self._rng, config=config.ga,
-                                half_range=config.ga_half_range if half_range is None else half_range,
-                                silhouette=config.silhouette_points, fit_scale=fit_scale,
-                                executor=self._views_executor())
-        counter.generations += search.generations
-        counter.evaluations += search.evaluations
-        counter.matching_s += search.matching_s
-        return search.pose
-
-
-def _z_order(pixels) -> np.ndarray:
-    """Order of integer pixels ``(u, v)`` (K, 2) along the Z (Morton) curve, (K,) int."""
-    def spread(values):
-        # Interleave the 16 bits of each coordinate with zeros (bit-twiddling).
-        values = values & 0xFFFF
-        values = (values | (values << 8)) & 0x00FF00FF
-        values = (values | (values << 4)) & 0x0F0F0F0F
-        values = (values | (values << 2)) & 0x33333333
-        return (values | (values << 1)) & 0x55555555
-
-    integer = np.round(pixels).astype(np.int64)
-    return np.argsort(spread(integer[:, 0]) | (spread(integer[:, 1]) << 1), kind="stable")
-
-
-#: The verdict of a pose the loss tests have not judged yet (never reported as OK).
-_NOT_JUDGED = PoseCheck("pose not judged by the loss tests", (float("nan"), float("nan")), (float("nan"), float("nan")))
-
 
 def _combined(*attempts: FrameResult) -> FrameResult:
     """The last attempt at a frame, with the work of all of them (generations, evaluations, times)."""
