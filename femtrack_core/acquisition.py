@@ -63,12 +63,14 @@ class AutomaticInitialisation:
         polarities = [self._imaging.polarity(index) for index in range(2)]
         # A track already started keeps its knee and shape; the first one tries every knee.
         sides = [self._side] if self._started else list(self._candidates)
-        models = {side: (self._candidates[side].instance(self._weights), self._topology_of(side)) for side in sides}
+        # With its shaft axis (an SSM built from whole femurs has one) the search turns the model about the images' shaft.
+        models = {side: (self._candidates[side].instance(self._weights), self._topology_of(side),
+                         self._candidates[side].metadata.get("anatomy", {}).get("shaft_axis")) for side in sides}
         # The SSM's mean size to start with, adjusted by the search (a known shape keeps 1, a re-acquisition its scale).
         search = search_poses(models, views, images, [f.mask for f in fields], polarities,
                               scale=self._scale if self._started else 1.0,
                               fit_scale=not (self._shape_known or self._started),
-                              n_orientations=config.auto_orientations, seed=config.seed)
+                              n_orientations=config.auto_orientations)
         before = self._snapshot()
         screened = []
         for candidate in search.candidates:
@@ -77,7 +79,8 @@ class AutomaticInitialisation:
             pose = SimilarityTransform(candidate.rotation, candidate.translation, candidate.scale)
             screened.append((candidate.side, *self._screen(views, images, masks, pose)))
         screened.sort(key=lambda item: support_rank(item[2]), reverse=True)
-        note = (f"global search: {search.orientations} orientations, {len(screened)} candidates screened in "
+        about = f" about {search.shafts} shaft direction{'s' * (search.shafts != 1)}" if search.shafts else ""
+        note = (f"global search: {search.orientations} orientations{about}, {len(screened)} candidates screened in "
                 f"{time.perf_counter() - started:.1f} s")
         self._restore(before)
         if not screened:

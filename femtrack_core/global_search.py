@@ -14,16 +14,25 @@ frame and after a loss; the candidates it returns are then fitted and checked as
    bone inside, -1 for a bone-dark one, about 0 beside the bone (edges of either sign and direction).
    An unknown polarity (``image_polarity: auto``) takes the magnitude per view: each view may be
    either.
-3. **Coarse search** (:func:`search_poses`): orientations of a deterministic, uniform grid of SO(3)
-   (:func:`orientation_grid`, a super-Fibonacci spiral), each model (both knees for a model of known
-   side), at the SSM mean's size and +-10 % together. For each orientation the outline is projected
+3. **Orientations** per model (both knees for a model of known side). The femoral shaft first
+   (:func:`shaft_lines`): in each view, a Hough transform of the edges (each votes for the lines along
+   it, its gradient's side kept) and pairs of long, about antiparallel lines whose gradients both point
+   into the bone (or out of it), about the model's shaft width apart: their midline. The two views'
+   midlines span two planes through their sources, which meet in the shaft's 3D direction
+   (:func:`shaft_directions`; views less than 15 deg apart about it, as L0-L10, do not measure it). The
+   model's shaft axis laid along it either way and turned about it every 5 deg fixes the orientation
+   but for those 2 x 72 turns: the femur turned 180 deg about its shaft, whose outline is nearly the
+   same, is among them and is told apart by the finer scores that follow. Without a shaft (or a model's
+   axis), a deterministic, uniform grid of SO(3) (:func:`orientation_grid`, a super-Fibonacci spiral).
+   **Coarse search** (:func:`search_poses`): each orientation at the SSM mean's size and +-10 % together. For each orientation the outline is projected
    once, at a reference point seen by both views (the midpoint of the central rays); its score for
    *every* image position of the model origin is one FFT cross-correlation per view (the outline moves
    rigidly in the image for small moves of the bone). The best positions in each view are paired by
    triangulation (their rays must meet), which gives the 3D position.
-4. **Local search**: the best distinct candidates are refined by a shrinking random search of the
-   pose and scale with the exact projected outline of each pose, on full-resolution fields whose edges
-   reach 12, then 6, then 3 px (each pixel carries its nearest edge's gradient, weighted by distance).
+4. **Local search**: the best distinct candidates are refined by a deterministic pattern search of
+   the pose and scale (:func:`_local`) with the exact projected outline of each pose, on
+   full-resolution fields whose edges reach 12, then 6, then 3 px (each pixel carries its nearest
+   edge's gradient, weighted by distance).
 
 The search only proposes: it says nothing about whether a pose is right. The tracker fits each
 proposal and trusts it only if it passes the loss tests and no other proposal fits nearly as well.
@@ -59,8 +68,19 @@ SCALE_SPREAD = 0.1
 N_LOCAL, N_REFINED = 24, 8
 #: Local search: how far from an edge a projected outline point still scores (Gaussian), px, per round.
 FINE_REACH_PX = (12.0, 6.0, 3.0)
+#: Local search: iterations at most per candidate and field.
+_LOCAL_ITERATIONS = 40
 #: Candidates closer than this (same model) count as one: deg, mm.
 DISTINCT_DEG, DISTINCT_MM = 20.0, 15.0
+#: Shaft stage: midline candidates per view, and turns about each 3D shaft axis (5 deg apart).
+SHAFT_LINES, N_SPIN = 2, 72
+#: Shaft stage: a shaft's two edges are antiparallel within this (deg); plausible widths, times the model's.
+_SHAFT_PARALLEL_DEG, _SHAFT_WIDTHS = 12.0, (0.5, 1.5)
+#: Hough of the shaft edges: an edge pixel votes for lines whose normal is within this of its gradient (deg);
+#: the accumulator's best peaks that are paired.
+_HOUGH_SPREAD_DEG, _HOUGH_PEAKS = 6.0, 24
+#: Shaft stage: views closer than this about the shaft do not measure its tilt towards them (deg).
+_SHAFT_BASELINE_DEG = 15.0
 #: Grey level (window-scaled) within which of 0 or 1 a region touching the border is air, not anatomy.
 _BACKGROUND_LEVEL = 0.03
 #: Canny hysteresis quantiles of the gradient magnitude: edges are the strongest gradients.
@@ -100,11 +120,14 @@ class SearchResult:
         Distinct candidates, best first.
     orientations : int
         Orientations scored by the coarse search (all models).
+    shafts : int
+        3D shaft directions the orientations turned about (all models; 0: the orientation grid only).
     elapsed : float, s
     """
 
     candidates: tuple
     orientations: int
+    shafts: int
     elapsed: float
 
 
@@ -119,7 +142,7 @@ class _Outline:
     edge_normals: np.ndarray       # (E, 3) sum of the two faces' unit normals
 
     @classmethod
-    def of(cls, vertices, topology: MeshTopology) -> "_Outline":
+    def of(cls, vertices, topology: MeshTopology) -> _Outline:
         vertices = as_array("vertices", vertices, (topology.n_vertices, 3))
         corners = vertices[topology.faces]
         normals = face_normals(corners)
@@ -127,29 +150,6 @@ class _Outline:
         offsets = np.einsum("fi,fi->f", normals, corners.mean(axis=1))
         middles = 0.5 * (vertices[topology.edges[:, 0]] + vertices[topology.edges[:, 1]])
         return cls(normals, offsets, topology.edge_faces, middles, normals[topology.edge_faces].sum(axis=1))
-
-    def project(self, rotations, translations, view: XRayView, scales=None):
-        """Projected contour-edge midpoints of many poses ``x -> scale R x + t``.
-
-        Returns ``(pose index (K,), pixels (K, 2), unit outward normals (K, 2))``.
-        """
-        scales = np.ones(len(rotations)) if scales is None else np.asarray(scales, dtype=float)
-        # Face f faces the source s if n.(x - s) < 0; in the model frame scale n_f.c_f + n_f.R^T (t - s).
-        towards = np.einsum("bji,bj->bi", rotations, translations - view.source)           # (B, 3)
-        facing = (scales[:, None] * self.face_offsets[None, :] + towards @ self.face_normals.T) < 0.0   # (B, F)
-        contour = facing[:, self.edge_faces[:, 0]] != facing[:, self.edge_faces[:, 1]]     # (B, E)
-        pose, edge = np.nonzero(contour)
-        world = (scales[pose, None] * np.einsum("kij,kj->ki", rotations[pose], self.edge_middles[edge])
-                 + translations[pose])
-        tip = world + np.einsum("kij,kj->ki", rotations[pose], self.edge_normals[edge])
-        projection = view.as_projection_matrix()
-        homogeneous = world @ projection[:, :3].T + projection[:, 3]
-        tips = tip @ projection[:, :3].T + projection[:, 3]
-        front = (homogeneous[:, 2] > 0) & (tips[:, 2] > 0)
-        pixels = homogeneous[front, :2] / homogeneous[front, 2:]
-        step = tips[front, :2] / tips[front, 2:] - pixels
-        normals = step / np.maximum(np.linalg.norm(step, axis=1, keepdims=True), 1e-300)
-        return pose[front], pixels, normals
 
 
 def orientation_grid(n: int) -> Rotation:
@@ -186,6 +186,41 @@ def edge_field(image, mask, factor: int, window: IntensityWindow | None = None, 
     field : (ceil(H / factor), ceil(W / factor)) complex, or a list of them (one per ``reach_px``)
         Blurred unit gradients ``g_u + i g_v`` of the bone-bright reading at its edges (0 elsewhere).
     """
+    unit = unit_edges(image, mask, factor, window, fine=reach_px is not None)
+    if reach_px is None:
+        return ndimage.gaussian_filter(unit.real, 1.0) + 1j * ndimage.gaussian_filter(unit.imag, 1.0)
+    return _reach_fields(unit, reach_px)
+
+
+def _reach_fields(unit, reach_px) -> list:
+    """Every cell given its nearest edge's unit gradient, weighted by a Gaussian of its distance: one per reach."""
+    if not np.any(unit):
+        return [unit for _ in reach_px]
+    distance, (rows, cols) = ndimage.distance_transform_edt(unit == 0, return_indices=True)
+    nearest = unit[rows, cols]
+    return [nearest * np.exp(-0.5 * (distance / reach) ** 2) for reach in reach_px]
+
+
+def unit_edges(image, mask, factor: int, window: IntensityWindow | None = None, *, fine: bool = False) -> np.ndarray:
+    """Canny edges of the bone-bright reading on cells of ``factor`` px, skin removed, as unit gradients.
+
+    Parameters
+    ----------
+    image : (H, W) array
+    mask : (H, W) bool
+        Field of view (edges only inside it).
+    factor : int, px
+    window : IntensityWindow, optional
+        As :func:`edge_field`'s.
+    fine : bool
+        Smooth more before Canny (sigma 2 cells instead of 1) and reach further for the skin: for
+        cells of a pixel or two.
+
+    Returns
+    -------
+    (ceil(H / factor), ceil(W / factor)) complex
+        ``g_u + i g_v`` of unit length at the edges (pointing to the brighter side), 0 elsewhere.
+    """
     image = as_image("image", image)
     mask = np.asarray(mask, dtype=bool)
     window = IntensityWindow.from_image(image, mask) if window is None else window.with_polarity("bright")
@@ -193,19 +228,13 @@ def edge_field(image, mask, factor: int, window: IntensityWindow | None = None, 
     inside = _block_mean(mask.astype(np.float64), factor) > 0.999
     # Not across the field of view's border: it would be the strongest edge.
     inside = ndimage.binary_erosion(inside, iterations=2)
-    edges = feature.canny(small, sigma=1.0 if reach_px is None else 2.0, low_threshold=_EDGE_QUANTILES[0], high_threshold=_EDGE_QUANTILES[1],
-                          use_quantiles=True, mask=inside)
+    edges = feature.canny(small, sigma=2.0 if fine else 1.0, low_threshold=_EDGE_QUANTILES[0],
+                          high_threshold=_EDGE_QUANTILES[1], use_quantiles=True, mask=inside)
     smooth = ndimage.gaussian_filter(small, 1.0)
     gradient = ndimage.sobel(smooth, axis=1) + 1j * ndimage.sobel(smooth, axis=0)
     unit = np.where(edges, gradient / np.maximum(np.abs(gradient), 1e-12), 0.0)
-    unit[_skin_edges(small, unit, 2.0 if reach_px is None else 8.0)] = 0.0
-    if reach_px is None:
-        return ndimage.gaussian_filter(unit.real, 1.0) + 1j * ndimage.gaussian_filter(unit.imag, 1.0)
-    if not np.any(unit):
-        return [unit for _ in reach_px]
-    distance, (rows, cols) = ndimage.distance_transform_edt(unit == 0, return_indices=True)
-    nearest = unit[rows, cols]
-    return [nearest * np.exp(-0.5 * (distance / reach) ** 2) for reach in reach_px]
+    unit[_skin_edges(small, unit, 8.0 if fine else 2.0)] = 0.0
+    return unit
 
 
 def _skin_edges(small, unit, reach_cells: float = 2.0) -> np.ndarray:
@@ -240,31 +269,207 @@ def _skin_edges(small, unit, reach_cells: float = 2.0) -> np.ndarray:
 
 def outline_scores(outline: _Outline, rotations, translations, view: XRayView, field, factor: int,
                    polarity: str | None, scales=None) -> np.ndarray:
-    """Each pose's score in one view (module docstring, step 2), (B,) in [-1, 1].
+    """Each pose ``x -> scale R x + t``'s score in one view (module docstring, step 2), (B,) in [-1, 1].
 
     ``polarity`` ``"bright"`` or ``"dark"`` signs it; ``None`` (unknown) takes its magnitude.
     """
-    pose, pixels, normals = outline.project(rotations, translations, view, scales)
-    cells = np.floor((pixels + 0.5) / factor).astype(np.int64)
-    rows, cols = field.shape
-    inside = (cells[:, 0] >= 0) & (cells[:, 0] < cols) & (cells[:, 1] >= 0) & (cells[:, 1] < rows)
-    values = np.zeros(len(pose))
-    sampled = field[cells[inside, 1], cells[inside, 0]]
-    values[inside] = -(normals[inside, 0] * sampled.real + normals[inside, 1] * sampled.imag)
-    count = np.bincount(pose, minlength=len(rotations))
-    total = np.bincount(pose, weights=values, minlength=len(rotations))
-    scores = total / np.maximum(count, 1)
+    rotations = np.ascontiguousarray(rotations, dtype=np.float64)
+    translations = np.ascontiguousarray(translations, dtype=np.float64)
+    scales = np.ones(len(rotations)) if scales is None else np.ascontiguousarray(scales, dtype=np.float64)
+    scores = _outline_scores(rotations, translations, scales, outline.face_normals, outline.face_offsets,
+                             outline.edge_faces, outline.edge_middles, outline.edge_normals,
+                             view.as_projection_matrix(), view.source, np.ascontiguousarray(field, dtype=np.complex128),
+                             float(factor))
     return _signed(scores, polarity)
 
 
+@numba.njit(nogil=True, cache=True)
+def _outline_scores(rotations, translations, scales, face_normals, face_offsets, edge_faces, edge_middles,
+                    edge_normals, projection, source, field, factor):
+    """:func:`outline_scores` before its polarity: the mean of ``-n . field`` over each pose's contour-edge midpoints.
+
+    A contour edge joins a face towards the source and one away from it; its midpoint projects to a
+    pixel and its faces' summed normal to the outline's outward normal ``n`` there. Points outside the
+    field count (as 0).
+    """
+    rows, cols = field.shape
+    n_faces, n_edges = face_normals.shape[0], edge_faces.shape[0]
+    facing = np.empty(n_faces, dtype=np.bool_)
+    scores = np.zeros(rotations.shape[0])
+    towards = np.empty(3)
+    for b in range(rotations.shape[0]):
+        r, t, scale = rotations[b], translations[b], scales[b]
+        for i in range(3):
+            towards[i] = r[0, i] * (t[0] - source[0]) + r[1, i] * (t[1] - source[1]) + r[2, i] * (t[2] - source[2])
+        for f in range(n_faces):
+            facing[f] = scale * face_offsets[f] + (face_normals[f, 0] * towards[0] + face_normals[f, 1] * towards[1]
+                                                   + face_normals[f, 2] * towards[2]) < 0.0
+        total, count = 0.0, 0
+        for e in range(n_edges):
+            if facing[edge_faces[e, 0]] == facing[edge_faces[e, 1]]:
+                continue
+            hp0, hp1, hp2 = projection[0, 3], projection[1, 3], projection[2, 3]
+            ht0, ht1, ht2 = hp0, hp1, hp2
+            for i in range(3):
+                point = scale * (r[i, 0] * edge_middles[e, 0] + r[i, 1] * edge_middles[e, 1]
+                                 + r[i, 2] * edge_middles[e, 2]) + t[i]
+                tip = point + r[i, 0] * edge_normals[e, 0] + r[i, 1] * edge_normals[e, 1] + r[i, 2] * edge_normals[e, 2]
+                hp0 += projection[0, i] * point
+                hp1 += projection[1, i] * point
+                hp2 += projection[2, i] * point
+                ht0 += projection[0, i] * tip
+                ht1 += projection[1, i] * tip
+                ht2 += projection[2, i] * tip
+            if hp2 <= 0.0 or ht2 <= 0.0:
+                continue
+            u, v = hp0 / hp2, hp1 / hp2
+            du, dv = ht0 / ht2 - u, ht1 / ht2 - v
+            norm = max(np.sqrt(du * du + dv * dv), 1e-300)
+            count += 1
+            col, row = int(np.floor((u + 0.5) / factor)), int(np.floor((v + 0.5) / factor))
+            if 0 <= col < cols and 0 <= row < rows:
+                value = field[row, col]
+                total -= (du * value.real + dv * value.imag) / norm
+        scores[b] = total / max(count, 1)
+    return scores
+
+
+@dataclass(frozen=True)
+class ShaftLine:
+    """The midline of a bone shaft's two straight edges in one view.
+
+    Attributes
+    ----------
+    point : (2,) float, px
+        The midline's point nearest the image origin.
+    direction : (2,) float, unit
+    votes : float
+        Edge pixels along the weaker of the two edges.
+    width : float, px
+        Distance between the edges.
+    """
+
+    point: np.ndarray
+    direction: np.ndarray
+    votes: float
+    width: float
+
+
+def shaft_lines(unit, widths_px, polarity: str | None = None, n: int = SHAFT_LINES) -> list:
+    """A view's candidate shaft midlines: pairs of long, straight, facing edges (module docstring, step 3).
+
+    Each edge pixel votes in a Hough accumulator over the lines through it whose normal is within
+    :data:`_HOUGH_SPREAD_DEG` of its gradient (the gradient's side is kept: angles over 360 deg). A
+    shaft is two lines about antiparallel (within :data:`_SHAFT_PARALLEL_DEG`) whose gradients both point
+    in to the bone (bone bright) or out of it (bone dark; either if ``polarity`` is unknown), ``widths_px``
+    apart; pairs are ranked by the votes of their weaker line.
+
+    Parameters
+    ----------
+    unit : (H, W) complex
+        :func:`unit_edges` at full resolution.
+    widths_px : (float, float), px
+        Plausible shaft widths.
+    polarity : str or None
+        ``"bright"``, ``"dark"`` or ``None``.
+    n : int
+        Midlines returned at most, best first, none within 10 deg and half the smaller width of another.
+
+    Returns
+    -------
+    list of ShaftLine
+    """
+    rows, cols = np.nonzero(unit)
+    if len(rows) == 0:
+        return []
+    spread = np.radians(np.arange(-_HOUGH_SPREAD_DEG, _HOUGH_SPREAD_DEG + 1.0))
+    theta = (np.angle(unit[rows, cols])[:, None] + spread[None, :]) % (2.0 * np.pi)
+    diagonal = int(np.ceil(np.hypot(*unit.shape)))
+    angle_bins = np.rint(np.degrees(theta)).astype(np.int64) % 360
+    rho_bins = np.rint(cols[:, None] * np.cos(theta) + rows[:, None] * np.sin(theta)).astype(np.int64) + diagonal
+    accumulator = np.bincount((angle_bins * (2 * diagonal + 1) + rho_bins).ravel(),
+                              minlength=360 * (2 * diagonal + 1)).reshape(360, -1).astype(float)
+    peak = accumulator == ndimage.maximum_filter(accumulator, size=(7, 7), mode=("wrap", "constant"))
+    # A shaft's edges have a straight stretch of at least half its width.
+    angles, rhos = np.nonzero(peak & (accumulator >= 0.5 * widths_px[0]))
+    votes = accumulator[angles, rhos]
+    order = np.argsort(-votes)[:_HOUGH_PEAKS]
+    angles, rhos, votes = np.radians(angles[order]), (rhos[order] - diagonal).astype(float), votes[order]
+    normals = np.column_stack([np.cos(angles), np.sin(angles)])
+    pairs = []
+    for i in range(len(angles)):
+        for j in range(i + 1, len(angles)):
+            off = (angles[j] - angles[i] - np.pi + np.pi) % (2.0 * np.pi) - np.pi
+            if abs(off) > np.radians(_SHAFT_PARALLEL_DEG):
+                continue
+            # Bone between the lines on their gradients' sides (bright) has n_i.x > rho_i and n_j.x > rho_j.
+            width = -rhos[j] - rhos[i]
+            width = {"bright": width, "dark": -width}.get(polarity, abs(width))
+            if widths_px[0] <= width <= widths_px[1]:
+                pairs.append((min(votes[i], votes[j]), i, j, width))
+    pairs.sort(key=lambda pair: -pair[0])
+    found = []
+    for weight, i, j, width in pairs:
+        # The bisector: points equally far from both lines, (n_i - n_j).x = rho_i - rho_j.
+        normal = normals[i] - normals[j]
+        length = np.linalg.norm(normal)
+        normal, rho = normal / length, (rhos[i] - rhos[j]) / length
+        line = ShaftLine(rho * normal, np.array([-normal[1], normal[0]]), float(weight), float(width))
+        if all(abs(line.direction @ other.direction) < np.cos(np.radians(10.0))
+               or abs(line.direction[0] * (line.point - other.point)[1] - line.direction[1] * (line.point - other.point)[0])
+               > 0.5 * widths_px[0] for other in found):
+            found.append(line)
+        if len(found) == n:
+            break
+    return found
+
+
+def shaft_directions(views, lines_a, lines_b) -> list:
+    """Candidate 3D directions (unit, either way) of the shaft whose midlines are ``lines_a`` and ``lines_b``.
+
+    A midline and its view's source span a plane, and the shaft's axis lies in both views' planes: their
+    intersection is its direction (one per pair of midlines). Views closer than :data:`_SHAFT_BASELINE_DEG`
+    about the axis (e.g. L0-L10's 10 deg) leave its tilt towards them unmeasured: no direction.
+    """
+    planes = []
+    for view, lines in zip(views, (lines_a, lines_b)):
+        planes.append([])
+        for line in lines:
+            rays = view.back_project(np.array([line.point - 100.0 * line.direction, line.point + 100.0 * line.direction]))
+            planes[-1].append(np.cross(rays.directions[0], rays.directions[1]))
+    directions = []
+    for normal_a in planes[0]:
+        for normal_b in planes[1]:
+            crossing = np.cross(_unit(normal_a), _unit(normal_b))
+            if np.linalg.norm(crossing) >= np.sin(np.radians(_SHAFT_BASELINE_DEG)):
+                directions.append(_unit(crossing))
+    return directions
+
+
+def _unit(vector) -> np.ndarray:
+    return vector / np.linalg.norm(vector)
+
+
+def _spin_orientations(directions, model_axis, n_spin: int) -> np.ndarray:
+    """Rotations taking ``model_axis`` onto each direction, either way along it, at ``n_spin`` turns about it: (N, 3, 3)."""
+    spins = np.arange(n_spin) * 2.0 * np.pi / n_spin
+    rotations = []
+    for direction in directions:
+        for sign in (1.0, -1.0):
+            align = Rotation.align_vectors([sign * direction], [model_axis])[0]
+            rotations.append((Rotation.from_rotvec(np.outer(spins, direction)) * align).as_matrix())
+    return np.concatenate(rotations) if rotations else np.zeros((0, 3, 3))
+
+
 def search_poses(models: dict, views, images, masks, polarities=(None, None), *, scale: float = 1.0,
-                 fit_scale: bool = True, n_orientations: int = N_ORIENTATIONS, seed: int = 0) -> SearchResult:
+                 fit_scale: bool = True, n_orientations: int = N_ORIENTATIONS) -> SearchResult:
     """Candidate poses of the models from the two images (module docstring, steps 1-4).
 
     Parameters
     ----------
-    models : dict of (str or None) to ((V, 3) float mm, MeshTopology)
-        Per model (e.g. each knee), its model-frame vertices and topology.
+    models : dict of (str or None) to ((V, 3) float mm, MeshTopology, (3,) float or None)
+        Per model (e.g. each knee), its model-frame vertices, topology and shaft axis (unit, model frame:
+        the long axis of the femur's shaft; ``None``: the orientation grid).
     views : (XRayView, XRayView)
     images : ((H, W) array, (H, W) array)
     masks : ((H, W) bool, (H, W) bool)
@@ -278,8 +483,6 @@ def search_poses(models: dict, views, images, masks, polarities=(None, None), *,
         shape keeps ``scale``).
     n_orientations : int
         Orientations of the coarse grid per model.
-    seed : int
-        Seeds the local search.
 
     Returns
     -------
@@ -287,30 +490,44 @@ def search_poses(models: dict, views, images, masks, polarities=(None, None), *,
     """
     started = time.perf_counter()
     views, images, masks = tuple(views), tuple(images), tuple(masks)
-    rng = np.random.default_rng(seed)
     factor = max(1, int(np.ceil(max(images[0].shape + images[1].shape) / COARSE_CELLS)))
     windows = [IntensityWindow.from_image(image, mask) for image, mask in zip(images, masks)]
     coarse = [edge_field(image, mask, factor, w) for image, mask, w in zip(images, masks, windows)]
+    units = [unit_edges(image, mask, 1, w, fine=True) for image, mask, w in zip(images, masks, windows)]
     # Per view, the full-resolution fields of each reach; then per reach, the two views' fields.
-    fine = [edge_field(image, mask, 1, w, reach_px=FINE_REACH_PX) for image, mask, w in zip(images, masks, windows)]
+    fine = [_reach_fields(unit, FINE_REACH_PX) for unit in units]
     fine = [tuple(view_fields[i] for view_fields in fine) for i in range(len(FINE_REACH_PX))]
     centre = _reference_point(views)
-    outlines = {side: _Outline.of(vertices, topology) for side, (vertices, topology) in models.items()}
-    grid = orientation_grid(n_orientations)
-    found = []
+    outlines = {side: _Outline.of(vertices, topology) for side, (vertices, topology, _) in models.items()}
+    found, orientations, shafts = [], 0, 0
     for side, outline in outlines.items():
+        vertices, _, model_axis = models[side]
+        rotations = None
+        if model_axis is not None:
+            model_axis = np.asarray(model_axis, dtype=float) / np.linalg.norm(model_axis)
+            pixels_per_mm = [view.source_to_detector_distance / np.linalg.norm(centre - view.source)
+                             / np.mean(view.pixel_spacing) for view in views]
+            width = scale * _shaft_width(vertices, model_axis)
+            lines = [shaft_lines(unit, (_SHAFT_WIDTHS[0] * width * k, _SHAFT_WIDTHS[1] * width * k), polarity)
+                     for unit, k, polarity in zip(units, pixels_per_mm, polarities)]
+            directions = shaft_directions(views, *lines)
+            if directions:
+                rotations, shafts = _spin_orientations(directions, model_axis, N_SPIN), shafts + len(directions)
+        if rotations is None:
+            rotations = orientation_grid(n_orientations).as_matrix()
+        orientations += len(rotations)
         radius = float(np.max(np.linalg.norm(outline.edge_middles, axis=1)))
-        found += _coarse(side, outline, grid, views, coarse, factor, polarities, centre, scale * radius, scale)
+        found += _coarse(side, outline, rotations, views, coarse, factor, polarities, centre, scale * radius, scale)
     found.sort(key=lambda c: -c.score)
     # Two rounds: a short search of many candidates, then a longer one of the best of them.
-    refined = [_local(c, outlines[c.side], views, fine[0], polarities, rng, fit_scale, (8.0, 6.0, 4.0), 32)
+    refined = [_local(c, outlines[c.side], views, fine[0], polarities, fit_scale, 4.0, 1.0)
                for c in _distinct(found, N_LOCAL)]
     refined.sort(key=lambda c: -c.score)
     refined = _distinct(refined, N_REFINED)
-    for fields, steps in zip(fine[1:], ((4.0, 3.0, 2.0, 2.0), (2.0, 1.0, 1.0, 0.5))):
-        refined = [_local(c, outlines[c.side], views, fields, polarities, rng, fit_scale, steps, 64) for c in refined]
+    for fields, (step, min_step) in zip(fine[1:], ((1.0, 0.5), (0.5, 0.25))):
+        refined = [_local(c, outlines[c.side], views, fields, polarities, fit_scale, step, min_step) for c in refined]
     refined.sort(key=lambda c: -c.score)
-    return SearchResult(tuple(_distinct(refined, N_REFINED)), len(grid) * len(outlines), time.perf_counter() - started)
+    return SearchResult(tuple(_distinct(refined, N_REFINED)), orientations, shafts, time.perf_counter() - started)
 
 
 # ----------------------------------------------------------------- internals
@@ -320,6 +537,14 @@ def _signed(scores, polarity):
     return scores if polarity == "bright" else -scores
 
 
+def _shaft_width(vertices, axis) -> float:
+    """The model's shaft diameter (mm): twice the mean distance from the axis of its top 15 mm (the cut shaft)."""
+    height = vertices @ axis
+    top = vertices[height > height.max() - 15.0]
+    offsets = top - top.mean(axis=0)
+    return 2.0 * float(np.mean(np.linalg.norm(offsets - np.outer(offsets @ axis, axis), axis=1)))
+
+
 def _reference_point(views) -> np.ndarray:
     """Where the two views' central rays pass closest: a point both views see."""
     rays = [view.back_project(np.array([[(view.image_size[0] - 1) / 2.0, (view.image_size[1] - 1) / 2.0]]))
@@ -327,9 +552,9 @@ def _reference_point(views) -> np.ndarray:
     return triangulate(*rays)[0][0]
 
 
-def _coarse(side, outline: _Outline, grid: Rotation, views, fields, factor, polarities, centre, radius_mm, scale,
+def _coarse(side, outline: _Outline, matrices, views, fields, factor, polarities, centre, radius_mm, scale,
             batch: int = 100) -> list:
-    """Best (pose, score) of each orientation of ``grid``: FFT correlation per view, peaks paired in 3D."""
+    """Best (pose, score) of each orientation (``matrices`` (N, 3, 3)): FFT correlation per view, peaks paired in 3D."""
     candidates = []
     shapes, spectra, extents = [], [], []
     for view, field in zip(views, fields):
@@ -342,7 +567,6 @@ def _coarse(side, outline: _Outline, grid: Rotation, views, fields, factor, pola
         spectra.append(scipy.fft.fft2(padded))
         extents.append(field.shape)
     origins = [view.project(centre[None])[0] for view in views]
-    matrices = grid.as_matrix()
     for start in range(0, len(matrices), batch):
         rotations = matrices[start:start + batch]
         maps = []
@@ -367,7 +591,7 @@ def _coarse(side, outline: _Outline, grid: Rotation, views, fields, factor, pola
 @numba.njit(nogil=True, cache=True)
 def _splat_outlines(rotations, translation, scale, face_normals, face_offsets, edge_faces, edge_middles,
                     edge_normals, projection, origin, factor, factors, source, weights, count):
-    """:meth:`_Outline.project` of each rotation at ``translation``, splatted as ``-n`` into ``weights``' cells.
+    """:func:`_outline_scores`' points of each rotation at ``translation``, splatted as ``-n`` into ``weights``' cells.
 
     The cell of a point is its pixel offset from ``origin`` divided by ``factor`` (wrapped into the grid);
     ``count`` gets the points per rotation.
@@ -459,28 +683,52 @@ def _distinct(candidates, n: int) -> list:
     return kept
 
 
-def _local(candidate: Candidate, outline: _Outline, views, fields, polarities, rng, fit_scale: bool, steps_deg,
-           batch: int) -> Candidate:
-    """A shrinking random search of the pose (and scale) around ``candidate`` on full-resolution fields.
+def _local(candidate: Candidate, outline: _Outline, views, fields, polarities, fit_scale: bool, step: float,
+           min_step: float) -> Candidate:
+    """A pattern search of the pose (and scale) around ``candidate`` on full-resolution fields: deterministic.
 
-    Each step draws ``batch`` poses around the best so far: rotations of ``step`` deg, translations of
-    ``step / 2`` mm and scales of ``step / 2`` % (standard deviations).
+    The pose's coordinates are a rotation vector (deg, about the model's origin), the translation (mm)
+    and the log scale (%), about equally felt by the outline. Each iteration scores, in one batch, the
+    pose moved by ``step`` either way along each coordinate and by 1, 2, 4 and 8 ``step`` along the
+    finite-difference gradient those moves give; it moves to the best if that is better, and halves
+    ``step`` otherwise, until ``step`` falls below ``min_step`` (or after :data:`_LOCAL_ITERATIONS`).
     """
-    factor = 1
     rotation, translation, scale = candidate.rotation, np.asarray(candidate.translation, dtype=float), candidate.scale
+    n = 7 if fit_scale else 6
+    best = None
+    for _ in range(_LOCAL_ITERATIONS):
+        basis = np.vstack([np.eye(n), -np.eye(n)]) * step
+        moves = np.vstack([np.zeros((1, n)), basis])
+        values = _pose_scores(outline, views, fields, polarities, rotation, translation, scale, moves)
+        if best is None:
+            best = values[0]
+        gradient = (values[1:n + 1] - values[n + 1:]) / (2.0 * step)
+        norm = np.linalg.norm(gradient)
+        if norm > 0.0:
+            along = np.outer([1.0, 2.0, 4.0, 8.0], gradient / norm * step)
+            moves = np.vstack([moves, along])
+            values = np.concatenate([values, _pose_scores(outline, views, fields, polarities, rotation, translation,
+                                                          scale, along)])
+        index = int(np.argmax(values))
+        if values[index] > best:
+            best = float(values[index])
+            rotation, translation, scale = _moved(rotation, translation, scale, moves[index])
+        else:
+            step /= 2.0
+            if step < min_step:
+                break
+    return Candidate(candidate.side, rotation, translation, scale, float(best))
 
-    def score(rotations, translations, scales):
-        matrices = rotations.as_matrix()
-        return sum(outline_scores(outline, matrices, translations, view, field, factor, polarity, scales)
-                   for view, field, polarity in zip(views, fields, polarities))
 
-    best = float(score(Rotation.concatenate([rotation]), translation[None], [scale])[0])
-    for step_deg in steps_deg:
-        trials = Rotation.from_rotvec(rng.normal(0.0, np.radians(step_deg), (batch, 3))) * rotation
-        moved = translation + rng.normal(0.0, step_deg / 2.0, (batch, 3))
-        scales = scale * np.exp(rng.normal(0.0, step_deg / 200.0, batch)) if fit_scale else np.full(batch, scale)
-        values = score(trials, moved, scales)
-        if values.max() > best:
-            index = int(np.argmax(values))
-            best, rotation, translation, scale = float(values[index]), trials[index], moved[index], float(scales[index])
-    return Candidate(candidate.side, rotation, translation, scale, best)
+def _moved(rotation, translation, scale, move):
+    """The pose moved by ``move`` = (rotation vector deg, translation mm[, log scale %])."""
+    scale = scale * np.exp(move[6] / 100.0) if len(move) > 6 else scale
+    return Rotation.from_rotvec(np.radians(move[:3])) * rotation, translation + move[3:6], scale
+
+
+def _pose_scores(outline, views, fields, polarities, rotation, translation, scale, moves) -> np.ndarray:
+    """Scores summed over the views of the pose moved by each of ``moves`` (M, 6 or 7): (M,)."""
+    rotations = (Rotation.from_rotvec(np.radians(moves[:, :3])) * rotation).as_matrix()
+    scales = scale * np.exp(moves[:, 6] / 100.0) if moves.shape[1] > 6 else np.full(len(moves), scale)
+    return sum(outline_scores(outline, rotations, translation + moves[:, 3:6], view, field, 1, polarity, scales)
+               for view, field, polarity in zip(views, fields, polarities))

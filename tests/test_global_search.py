@@ -7,10 +7,18 @@ frame 0 of the same images, and a frame without the bone, which must be LOST, ne
 
 import numpy as np
 import pytest
-
 from _sequences import uint8_images
 
-from femtrack_core.global_search import _Outline, edge_field, orientation_grid, outline_scores
+from femtrack_core.global_search import (
+    ShaftLine,
+    _Outline,
+    edge_field,
+    orientation_grid,
+    outline_scores,
+    shaft_directions,
+    shaft_lines,
+    unit_edges,
+)
 from femtrack_core.silhouette import MeshTopology
 from femtrack_core.ssm import default_model
 from femtrack_core.tracker import FemurTracker, TrackerConfig
@@ -39,6 +47,32 @@ def test_the_orientation_grid_covers_so3_evenly():
         orientation_grid(0)
 
 
+def test_a_shaft_is_the_midline_of_two_facing_edges_and_its_direction_comes_from_two_views(sequence):
+    # A bright bar 40 px wide, 10 deg from vertical, in soft tissue: its midline through (128, 128).
+    rows, cols = np.mgrid[:256, :256]
+    angle = np.radians(10.0)
+    across = (cols - 128.0) * np.cos(angle) + (rows - 128.0) * np.sin(angle)
+    image = np.where(np.abs(across) < 20.0, 200, 100).astype(np.uint8)
+    image += np.random.default_rng(0).integers(0, 3, image.shape, dtype=np.uint8)
+    unit = unit_edges(image, np.ones(image.shape, dtype=bool), 1, fine=True)
+    line = shaft_lines(unit, (20.0, 60.0), "bright")[0]
+    assert abs(abs(line.direction @ [-np.sin(angle), np.cos(angle)]) - 1.0) < 1e-3
+    offset = np.array([128.0, 128.0]) - line.point
+    assert abs(line.direction[0] * offset[1] - line.direction[1] * offset[0]) < 1.5 and abs(line.width - 40.0) < 2.0
+    # Read as bone dark, the same edges face away from each other: no shaft.
+    assert shaft_lines(unit, (20.0, 60.0), "dark") == []
+    # A 3D line's projections in the two views give back its direction.
+    views = sequence.frames[0].views
+    point, direction = np.array([0.0, 0.0, 0.0]), np.array([0.2, -0.1, 1.0]) / np.linalg.norm([0.2, -0.1, 1.0])
+    lines = []
+    for view in views:
+        ends = view.project(np.array([point, point + 50.0 * direction]))
+        along = (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0])
+        lines.append([ShaftLine(ends[0], along, 100.0, 30.0)])
+    (found,) = shaft_directions(views, *lines)
+    assert abs(abs(found @ direction) - 1.0) < 1e-9
+
+
 def test_the_outline_score_is_highest_at_the_true_pose(model, sequence):
     frame = sequence.frames[0]
     topology = MeshTopology.from_faces(model.faces, len(model.mean))
@@ -65,7 +99,9 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
     auto = FemurTracker(model, TrackerConfig(initialisation="auto"))
     result = auto.track_images(frames[0].views, uint8_images(frames[0]))
     assert not result.lost, result.lost_reason
-    assert result.initialisation.startswith("global search: 2000 orientations") and "left knee" in \
+    # (The shaft is found in both views: each knee's model turned about it, 2 x 72 orientations.)
+    assert result.initialisation.startswith("global search: 288 orientations about 2 shaft directions") and \
+        "left knee" in \
         result.initialisation, result.initialisation
     difference = reference.pose.inverse() * result.pose
     assert np.degrees(difference.rotation.magnitude()) < 2.0
