@@ -39,7 +39,7 @@ STATUS_NAMES = {getattr(TrackerState, name): name[len("STATUS_"):] for name in d
 _FIRST_STAMP_NS = 1_000_000_000
 
 
-def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=None) -> dict:
+def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: bool = True, progress=None) -> dict:
     """Feed one sequence through the node's processing path; per-frame timings, errors and statuses.
 
     Parameters
@@ -50,6 +50,9 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         mirrored by the tracker for a right knee, as the node does).
     config : NodeConfig
         The node's parameters (``model_path`` is ignored: ``model`` is tracked).
+    clicks : bool
+        Send the sequence's frame-0 clicks (``False``: none, the tracker finds the femur itself, with
+        ``initialisation: auto``).
     progress : callable, optional
         Called after every frame.
 
@@ -74,8 +77,9 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
     """
     processor = FrameProcessor.from_config(config, model)
     assembler = InputAssembler.from_config(config)
-    processor.set_landmarks(arrays_to_landmarks(model.landmark_names, *sequence.clicks,
-                                                Header(stamp=ns_to_stamp(_FIRST_STAMP_NS), frame_id="world")))
+    if clicks:
+        processor.set_landmarks(arrays_to_landmarks(model.landmark_names, *sequence.clicks,
+                                                    Header(stamp=ns_to_stamp(_FIRST_STAMP_NS), frame_id="world")))
     patient = sequence.patient
     run = {"end_to_end_s": [], "cpu_s": [], "elapsed_s": [], "stages": {stage: [] for stage in STAGES}, "errors": [],
            "lost": [], "status": [], "reasons": [], "support": [], "region_agreement": [], "mean_distance_mm": [],
