@@ -15,11 +15,11 @@ frame and after a loss; the candidates it returns are then fitted and checked as
    An unknown polarity (``image_polarity: auto``) takes the magnitude per view: each view may be
    either.
 3. **Orientations** per model (both knees for a model of known side). The femoral shaft first
-   (:func:`shaft_lines`): in each view, a Hough transform of the edges (each votes for the lines along
+   (:func:`~femtrack_core.shaft_axis.shaft_lines`): in each view, a Hough transform of the edges (each votes for the lines along
    it, its gradient's side kept) and pairs of long, about antiparallel lines whose gradients both point
    into the bone (or out of it), about the model's shaft width apart: their midline. The two views'
    midlines span two planes through their sources, which meet in the shaft's 3D direction
-   (:func:`shaft_directions`; views less than 15 deg apart about it, as L0-L10, do not measure it). The
+   (:func:`~femtrack_core.shaft_axis.shaft_directions`; views less than 15 deg apart about it, as L0-L10, do not measure it). The
    model's shaft axis laid along it either way and turned about it every 5 deg fixes the orientation
    but for those 2 x 72 turns: the femur turned 180 deg about its shaft, whose outline is nearly the
    same, is among them and is told apart by the finer scores that follow. Without a shaft (or a model's
@@ -54,6 +54,7 @@ from skimage import feature
 from femtrack_core._checks import as_array, as_image
 from femtrack_core.geometry import XRayView, triangulate
 from femtrack_core.imaging import IntensityWindow, _block_mean
+from femtrack_core.shaft_axis import shaft_orientations
 from femtrack_core.silhouette import MeshTopology, face_normals
 
 #: Long side of the coarse search's grid, cells (the fine search uses cells half as large).
@@ -72,15 +73,6 @@ FINE_REACH_PX = (12.0, 6.0, 3.0)
 _LOCAL_ITERATIONS = 40
 #: Candidates closer than this (same model) count as one: deg, mm.
 DISTINCT_DEG, DISTINCT_MM = 20.0, 15.0
-#: Shaft stage: midline candidates per view, and turns about each 3D shaft axis (5 deg apart).
-SHAFT_LINES, N_SPIN = 2, 72
-#: Shaft stage: a shaft's two edges are antiparallel within this (deg); plausible widths, times the model's.
-_SHAFT_PARALLEL_DEG, _SHAFT_WIDTHS = 12.0, (0.5, 1.5)
-#: Hough of the shaft edges: an edge pixel votes for lines whose normal is within this of its gradient (deg);
-#: the accumulator's best peaks that are paired.
-_HOUGH_SPREAD_DEG, _HOUGH_PEAKS = 6.0, 24
-#: Shaft stage: views closer than this about the shaft do not measure its tilt towards them (deg).
-_SHAFT_BASELINE_DEG = 15.0
 #: Grey level (window-scaled) within which of 0 or 1 a region touching the border is air, not anatomy.
 _BACKGROUND_LEVEL = 0.03
 #: Canny hysteresis quantiles of the gradient magnitude: edges are the strongest gradients.
@@ -334,133 +326,6 @@ def _outline_scores(rotations, translations, scales, face_normals, face_offsets,
     return scores
 
 
-@dataclass(frozen=True)
-class ShaftLine:
-    """The midline of a bone shaft's two straight edges in one view.
-
-    Attributes
-    ----------
-    point : (2,) float, px
-        The midline's point nearest the image origin.
-    direction : (2,) float, unit
-    votes : float
-        Edge pixels along the weaker of the two edges.
-    width : float, px
-        Distance between the edges.
-    """
-
-    point: np.ndarray
-    direction: np.ndarray
-    votes: float
-    width: float
-
-
-def shaft_lines(unit, widths_px, polarity: str | None = None, n: int = SHAFT_LINES) -> list:
-    """A view's candidate shaft midlines: pairs of long, straight, facing edges (module docstring, step 3).
-
-    Each edge pixel votes in a Hough accumulator over the lines through it whose normal is within
-    :data:`_HOUGH_SPREAD_DEG` of its gradient (the gradient's side is kept: angles over 360 deg). A
-    shaft is two lines about antiparallel (within :data:`_SHAFT_PARALLEL_DEG`) whose gradients both point
-    in to the bone (bone bright) or out of it (bone dark; either if ``polarity`` is unknown), ``widths_px``
-    apart; pairs are ranked by the votes of their weaker line.
-
-    Parameters
-    ----------
-    unit : (H, W) complex
-        :func:`unit_edges` at full resolution.
-    widths_px : (float, float), px
-        Plausible shaft widths.
-    polarity : str or None
-        ``"bright"``, ``"dark"`` or ``None``.
-    n : int
-        Midlines returned at most, best first, none within 10 deg and half the smaller width of another.
-
-    Returns
-    -------
-    list of ShaftLine
-    """
-    rows, cols = np.nonzero(unit)
-    if len(rows) == 0:
-        return []
-    spread = np.radians(np.arange(-_HOUGH_SPREAD_DEG, _HOUGH_SPREAD_DEG + 1.0))
-    theta = (np.angle(unit[rows, cols])[:, None] + spread[None, :]) % (2.0 * np.pi)
-    diagonal = int(np.ceil(np.hypot(*unit.shape)))
-    angle_bins = np.rint(np.degrees(theta)).astype(np.int64) % 360
-    rho_bins = np.rint(cols[:, None] * np.cos(theta) + rows[:, None] * np.sin(theta)).astype(np.int64) + diagonal
-    accumulator = np.bincount((angle_bins * (2 * diagonal + 1) + rho_bins).ravel(),
-                              minlength=360 * (2 * diagonal + 1)).reshape(360, -1).astype(float)
-    peak = accumulator == ndimage.maximum_filter(accumulator, size=(7, 7), mode=("wrap", "constant"))
-    # A shaft's edges have a straight stretch of at least half its width.
-    angles, rhos = np.nonzero(peak & (accumulator >= 0.5 * widths_px[0]))
-    votes = accumulator[angles, rhos]
-    order = np.argsort(-votes)[:_HOUGH_PEAKS]
-    angles, rhos, votes = np.radians(angles[order]), (rhos[order] - diagonal).astype(float), votes[order]
-    normals = np.column_stack([np.cos(angles), np.sin(angles)])
-    pairs = []
-    for i in range(len(angles)):
-        for j in range(i + 1, len(angles)):
-            off = (angles[j] - angles[i] - np.pi + np.pi) % (2.0 * np.pi) - np.pi
-            if abs(off) > np.radians(_SHAFT_PARALLEL_DEG):
-                continue
-            # Bone between the lines on their gradients' sides (bright) has n_i.x > rho_i and n_j.x > rho_j.
-            width = -rhos[j] - rhos[i]
-            width = {"bright": width, "dark": -width}.get(polarity, abs(width))
-            if widths_px[0] <= width <= widths_px[1]:
-                pairs.append((min(votes[i], votes[j]), i, j, width))
-    pairs.sort(key=lambda pair: -pair[0])
-    found = []
-    for weight, i, j, width in pairs:
-        # The bisector: points equally far from both lines, (n_i - n_j).x = rho_i - rho_j.
-        normal = normals[i] - normals[j]
-        length = np.linalg.norm(normal)
-        normal, rho = normal / length, (rhos[i] - rhos[j]) / length
-        line = ShaftLine(rho * normal, np.array([-normal[1], normal[0]]), float(weight), float(width))
-        if all(abs(line.direction @ other.direction) < np.cos(np.radians(10.0))
-               or abs(line.direction[0] * (line.point - other.point)[1] - line.direction[1] * (line.point - other.point)[0])
-               > 0.5 * widths_px[0] for other in found):
-            found.append(line)
-        if len(found) == n:
-            break
-    return found
-
-
-def shaft_directions(views, lines_a, lines_b) -> list:
-    """Candidate 3D directions (unit, either way) of the shaft whose midlines are ``lines_a`` and ``lines_b``.
-
-    A midline and its view's source span a plane, and the shaft's axis lies in both views' planes: their
-    intersection is its direction (one per pair of midlines). Views closer than :data:`_SHAFT_BASELINE_DEG`
-    about the axis (e.g. L0-L10's 10 deg) leave its tilt towards them unmeasured: no direction.
-    """
-    planes = []
-    for view, lines in zip(views, (lines_a, lines_b)):
-        planes.append([])
-        for line in lines:
-            rays = view.back_project(np.array([line.point - 100.0 * line.direction, line.point + 100.0 * line.direction]))
-            planes[-1].append(np.cross(rays.directions[0], rays.directions[1]))
-    directions = []
-    for normal_a in planes[0]:
-        for normal_b in planes[1]:
-            crossing = np.cross(_unit(normal_a), _unit(normal_b))
-            if np.linalg.norm(crossing) >= np.sin(np.radians(_SHAFT_BASELINE_DEG)):
-                directions.append(_unit(crossing))
-    return directions
-
-
-def _unit(vector) -> np.ndarray:
-    return vector / np.linalg.norm(vector)
-
-
-def _spin_orientations(directions, model_axis, n_spin: int) -> np.ndarray:
-    """Rotations taking ``model_axis`` onto each direction, either way along it, at ``n_spin`` turns about it: (N, 3, 3)."""
-    spins = np.arange(n_spin) * 2.0 * np.pi / n_spin
-    rotations = []
-    for direction in directions:
-        for sign in (1.0, -1.0):
-            align = Rotation.align_vectors([sign * direction], [model_axis])[0]
-            rotations.append((Rotation.from_rotvec(np.outer(spins, direction)) * align).as_matrix())
-    return np.concatenate(rotations) if rotations else np.zeros((0, 3, 3))
-
-
 def search_poses(models: dict, views, images, masks, polarities=(None, None), *, scale: float = 1.0,
                  fit_scale: bool = True, n_orientations: int = N_ORIENTATIONS) -> SearchResult:
     """Candidate poses of the models from the two images (module docstring, steps 1-4).
@@ -502,18 +367,11 @@ def search_poses(models: dict, views, images, masks, polarities=(None, None), *,
     found, orientations, shafts = [], 0, 0
     for side, outline in outlines.items():
         vertices, _, model_axis = models[side]
-        rotations = None
+        rotations, directions = None, 0
         if model_axis is not None:
-            model_axis = np.asarray(model_axis, dtype=float) / np.linalg.norm(model_axis)
-            pixels_per_mm = [view.source_to_detector_distance / np.linalg.norm(centre - view.source)
-                             / np.mean(view.pixel_spacing) for view in views]
-            width = scale * _shaft_width(vertices, model_axis)
-            lines = [shaft_lines(unit, (_SHAFT_WIDTHS[0] * width * k, _SHAFT_WIDTHS[1] * width * k), polarity)
-                     for unit, k, polarity in zip(units, pixels_per_mm, polarities)]
-            directions = shaft_directions(views, *lines)
-            if directions:
-                rotations, shafts = _spin_orientations(directions, model_axis, N_SPIN), shafts + len(directions)
-        if rotations is None:
+            rotations, directions = shaft_orientations(views, units, polarities, vertices, model_axis, scale, centre)
+            shafts += directions
+        if not directions:
             rotations = orientation_grid(n_orientations).as_matrix()
         orientations += len(rotations)
         radius = float(np.max(np.linalg.norm(outline.edge_middles, axis=1)))
@@ -535,14 +393,6 @@ def _signed(scores, polarity):
     if polarity is None:
         return np.abs(scores)
     return scores if polarity == "bright" else -scores
-
-
-def _shaft_width(vertices, axis) -> float:
-    """The model's shaft diameter (mm): twice the mean distance from the axis of its top 15 mm (the cut shaft)."""
-    height = vertices @ axis
-    top = vertices[height > height.max() - 15.0]
-    offsets = top - top.mean(axis=0)
-    return 2.0 * float(np.mean(np.linalg.norm(offsets - np.outer(offsets @ axis, axis), axis=1)))
 
 
 def _reference_point(views) -> np.ndarray:

@@ -9,16 +9,8 @@ import numpy as np
 import pytest
 from _sequences import uint8_images
 
-from femtrack_core.global_search import (
-    ShaftLine,
-    _Outline,
-    edge_field,
-    orientation_grid,
-    outline_scores,
-    shaft_directions,
-    shaft_lines,
-    unit_edges,
-)
+from femtrack_core.global_search import _Outline, edge_field, orientation_grid, outline_scores, unit_edges
+from femtrack_core.shaft_axis import ShaftLine, shaft_directions, shaft_lines
 from femtrack_core.silhouette import MeshTopology
 from femtrack_core.ssm import default_model
 from femtrack_core.tracker import FemurTracker, TrackerConfig
