@@ -1,7 +1,9 @@
-"""Compiled rasteriser of :func:`femtrack_core.silhouette.outer_contour_edges`: which pixels a projected mesh covers.
+"""Compiled coverage test of :func:`femtrack_core.silhouette.outer_contour_edges`: which probe pixels a projected mesh covers.
 
-Private: the caller checks its inputs. Scanline fill of each projected
-triangle into a boolean grid (pixel centres), GIL released.
+Private: the caller checks its inputs. Each projected triangle is
+scan-converted row by row into the column span of pixel centres it covers,
+and only the probes on those rows are tested against the span (no grid of
+the whole projection is filled), GIL released.
 """
 
 from __future__ import annotations
@@ -11,13 +13,26 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
-def covered(corners, top, left, height, width):
-    """Pixels ``(row - top, col - left)`` whose centre lies in a projected triangle.
+def covered(corners, top, left, height, width, rows, cols):
+    """1 for each probe pixel ``(rows[k], cols[k])`` whose centre lies in a projected triangle, else 0.
 
-    ``corners`` (F, 3, 2) are the triangles' projected ``(u, v)``; the grid
-    is ``height`` x ``width`` pixels from ``(top, left)``.
+    ``corners`` (F, 3, 2) are the triangles' projected ``(u, v)``; the
+    probes are in the coordinates of the ``height`` x ``width`` grid of
+    pixels from ``(top, left)``, inside it. A pixel centre on a triangle's
+    border is covered.
     """
-    grid = np.zeros((height, width), dtype=np.uint8)
+    # The probes grouped by row (a counting sort), so that a triangle's row finds its probes at once.
+    start = np.zeros(height + 1, dtype=np.int64)
+    for k in range(len(rows)):
+        start[rows[k] + 1] += 1
+    for r in range(height):
+        start[r + 1] += start[r]
+    fill = start[:-1].copy()
+    order = np.empty(len(rows), dtype=np.int64)
+    for k in range(len(rows)):
+        order[fill[rows[k]]] = k
+        fill[rows[k]] += 1
+    hit = np.zeros(len(rows), dtype=np.uint8)
     for f in range(corners.shape[0]):
         u0, v0 = corners[f, 0, 0] - left, corners[f, 0, 1] - top
         u1, v1 = corners[f, 1, 0] - left, corners[f, 1, 1] - top
@@ -28,6 +43,8 @@ def covered(corners, top, left, height, width):
         row_lo = max(int(np.ceil(min(v0, min(v1, v2)))), 0)
         row_hi = min(int(np.floor(max(v0, max(v1, v2)))), height - 1)
         for r in range(row_lo, row_hi + 1):
+            if start[r] == start[r + 1]:
+                continue
             # The triangle's span on this row: intersect the row with its three edges.
             lo, hi = np.inf, -np.inf
             for (ua, va, ub, vb) in ((u0, v0, u1, v1), (u1, v1, u2, v2), (u2, v2, u0, v0)):
@@ -37,7 +54,11 @@ def covered(corners, top, left, height, width):
                     else:
                         u = ua + (r - va) * (ub - ua) / (vb - va)
                         lo, hi = min(lo, u), max(hi, u)
+            if not lo <= hi:
+                continue
             c_lo, c_hi = max(int(np.ceil(lo)), 0), min(int(np.floor(hi)), width - 1)
-            for c in range(c_lo, c_hi + 1):
-                grid[r, c] = 1
-    return grid
+            for t in range(start[r], start[r + 1]):
+                c = cols[order[t]]
+                if c_lo <= c <= c_hi:
+                    hit[order[t]] = 1
+    return hit

@@ -124,6 +124,10 @@ class XRayView:
         object.__setattr__(self, "detector_v", axis_v)
         object.__setattr__(self, "pixel_spacing", spacing)
         object.__setattr__(self, "image_size", (int(size[0]), int(size[1])))
+        # M^-1, which every projection uses: computed once (the fields are not changed after construction).
+        inverse = inverse3(self._frame())
+        inverse.setflags(write=False)
+        object.__setattr__(self, "_inverse_frame", inverse)
 
     # ----------------------------------------------------------------- builders
     @classmethod
@@ -252,7 +256,7 @@ class XRayView:
         ``w > 0`` for points on the detector side of the source; ``w = 1`` on
         the detector plane itself.
         """
-        inverse = inverse3(self._frame())
+        inverse = self._inverse_frame
         return np.column_stack([inverse, -np.einsum("ij,j->i", inverse, self.source)])
 
     def as_pinhole(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -301,7 +305,7 @@ class XRayView:
         """
         points = as_array("points", points, (None, 3))
         # Without BLAS (femtrack_core.reproducible): the same pixels on every machine.
-        homogeneous = np.einsum("ij,nj->ni", inverse3(self._frame()), points - self.source)
+        homogeneous = np.einsum("ij,nj->ni", self._inverse_frame, points - self.source)
         depth = homogeneous[:, 2]
         if np.any(depth <= 1e-12):
             raise ValueError(f"points: expected points in front of the source, got "
@@ -311,7 +315,7 @@ class XRayView:
     def in_front(self, points) -> np.ndarray:
         """Mask (N,) of world points (N, 3) mm on the detector side of the source."""
         points = as_array("points", points, (None, 3))
-        return np.einsum("j,nj->n", inverse3(self._frame())[2], points - self.source) > 1e-12
+        return np.einsum("j,nj->n", self._inverse_frame[2], points - self.source) > 1e-12
 
     def pixels_to_world(self, pixels) -> np.ndarray:
         """Detector-plane points of pixels ``(u, v)`` (N, 2), returned (N, 3) mm."""

@@ -35,7 +35,7 @@ import numpy as np
 
 from femtrack_core.imaging import bright_fraction, outline_contrast
 from femtrack_core.kernels import nearest_neighbours
-from femtrack_core.silhouette import contour_outline, outer_contour_edges
+from femtrack_core.silhouette import outer_outline
 
 #: Outline points compared by the region test below which it cannot judge a view (it then passes).
 MIN_REGION_POINTS = 20
@@ -130,8 +130,7 @@ def check_pose(world_vertices, topology, views, observations, matches, median_di
     if matches is None or not np.isfinite(median_distance):
         return PoseCheck("no silhouette in a view", nan2, nan2)
     evidence = (None, None) if evidence is None else tuple(evidence)
-    outlines = [contour_outline(world_vertices, topology, view, outer_contour_edges(world_vertices, topology, view))
-                for view in views]
+    outlines = [outer_outline(world_vertices, topology, view) for view in views]
     support = tuple(silhouette_support(pixels, normals, observation.contour,
                                        None if e is None else e.directions, config.support_px,
                                        config.edge_polarity_min_cosine or 0.0)
@@ -170,8 +169,7 @@ def polarity_hint(world_vertices, topology, views, evidence) -> str:
     if evidence is None:
         return ""
     for name, view, e in zip("ab", views, evidence):
-        pixels, normals = contour_outline(world_vertices, topology, view,
-                                          outer_contour_edges(world_vertices, topology, view))
+        pixels, normals = outer_outline(world_vertices, topology, view)
         if region_agreement(e.image, pixels, normals, e.field_of_view, e.polarity) < 0.3:
             other = "dark" if e.polarity == "bright" else "bright"
             return f"; view {name} looks bone-{other} around the model: check image_polarity (now {e.polarity})"

@@ -96,7 +96,11 @@ def face_normals(vertices) -> np.ndarray:
     normals : (..., F, 3) float
         ``(v1 - v0) x (v2 - v0)`` (length = twice the area).
     """
-    return np.cross(vertices[..., 1, :] - vertices[..., 0, :], vertices[..., 2, :] - vertices[..., 0, :])
+    a = vertices[..., 1, :] - vertices[..., 0, :]
+    b = vertices[..., 2, :] - vertices[..., 0, :]
+    # The products of np.cross, in its order, without its axis shuffling (a hot path).
+    return np.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                     a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
 def contour_edge_mask(vertices, topology: MeshTopology, source) -> np.ndarray:
@@ -240,28 +244,58 @@ def outer_contour_edges(vertices, topology: MeshTopology, view, *, probe_px: flo
     outer : (E,) bool
         True for the interior edges of ``topology`` that are outer contour edges.
     """
+    found = _outer_contour(vertices, topology, view, probe_px)
+    outer = np.zeros(len(topology.edges), dtype=bool)
+    if found is not None:
+        contour, _, _, uncovered = found
+        outer[contour[uncovered]] = True
+    return outer
+
+
+def outer_outline(vertices, topology: MeshTopology, view, *, probe_px: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """``contour_outline(vertices, topology, view, outer_contour_edges(vertices, topology, view))``, in one pass.
+
+    The outer outline's points and outward normals (the loss tests' and the
+    polarity's outline), with the contour edges found and projected once.
+
+    Returns
+    -------
+    pixels, normals : (J, 2) float
+        As :func:`contour_outline`.
+    """
+    found = _outer_contour(vertices, topology, view, probe_px)
+    if found is None:
+        return np.zeros((0, 2)), np.zeros((0, 2))
+    contour, pixels, normals, uncovered = found
+    vertices = np.asarray(vertices, dtype=float)
+    pairs = topology.edges[contour[uncovered]]
+    front = view.in_front(0.5 * (vertices[pairs[:, 0]] + vertices[pairs[:, 1]]))
+    return pixels[uncovered][front], normals[uncovered][front]
+
+
+def _outer_contour(vertices, topology: MeshTopology, view, probe_px: float):
+    """``(contour, pixels, normals, uncovered)`` of :func:`outer_contour_edges`: the contour edges' ids, their
+    :func:`_edge_outline` and which are outer; ``None`` when none is (no contour, or a vertex behind the source)."""
     from femtrack_core import _coverage
 
     vertices, _ = _as_vertices(vertices, topology)
     vertices = vertices[0]
     probe_px = positive("probe_px", probe_px)
     contour = np.flatnonzero(contour_edge_mask(vertices, topology, view.source))
-    outer = np.zeros(len(topology.edges), dtype=bool)
     front = view.in_front(vertices)
     if len(contour) == 0 or not np.all(front):
-        return outer
+        return None
     pixels, normals = _edge_outline(vertices, topology, view, contour)
     corners = view.project(vertices)[topology.faces]                 # (F, 3, 2)
     top, left = np.floor(corners[..., 1].min()) - 2, np.floor(corners[..., 0].min()) - 2
     height = int(np.ceil(corners[..., 1].max() - top)) + 3
     width = int(np.ceil(corners[..., 0].max() - left)) + 3
-    grid = _coverage.covered(np.ascontiguousarray(corners), float(top), float(left), height, width)
     probes = np.rint(pixels + probe_px * normals - [left, top]).astype(np.int64)
     inside = (probes[:, 0] >= 0) & (probes[:, 0] < width) & (probes[:, 1] >= 0) & (probes[:, 1] < height)
     uncovered = np.ones(len(contour), dtype=bool)
-    uncovered[inside] = grid[probes[inside, 1], probes[inside, 0]] == 0
-    outer[contour[uncovered]] = True
-    return outer
+    uncovered[inside] = _coverage.covered(np.ascontiguousarray(corners), float(top), float(left), height, width,
+                                          probes[inside, 1].copy(), probes[inside, 0].copy()) == 0
+    return contour, pixels, normals, uncovered
 
 
 def _edge_outline(vertices, topology: MeshTopology, view, edges) -> tuple[np.ndarray, np.ndarray]:

@@ -114,10 +114,9 @@ def outline_edge_distances(image, view, world_vertices, topology, *, polarity: s
     from femtrack_core.contours import band_edges
     from femtrack_core.imaging import IntensityWindow
     from femtrack_core.kernels import nearest_neighbours
-    from femtrack_core.silhouette import contour_outline, outer_contour_edges
+    from femtrack_core.silhouette import outer_outline
 
-    pixels, normals = contour_outline(world_vertices, topology, view,
-                                      outer_contour_edges(world_vertices, topology, view))
+    pixels, normals = outer_outline(world_vertices, topology, view)
     if len(pixels) == 0:
         raise ValueError("world_vertices: the model has no outline in the view")
     window = IntensityWindow.from_image(image, field_of_view, polarity=polarity)
