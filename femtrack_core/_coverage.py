@@ -1,15 +1,39 @@
-"""Compiled coverage test of :func:`femtrack_core.silhouette.outer_contour_edges`: which probe pixels a projected mesh covers.
+"""Compiled kernels of :mod:`femtrack_core.silhouette` (private: the caller checks its inputs; GIL released).
 
-Private: the caller checks its inputs. Each projected triangle is
-scan-converted row by row into the column span of pixel centres it covers,
-and only the probes on those rows are tested against the span (no grid of
-the whole projection is filled), GIL released.
+* :func:`facing`: which faces of posed meshes face a source
+  (:func:`~femtrack_core.silhouette.contour_edge_mask`), in the arithmetic
+  of :func:`~femtrack_core.silhouette.face_normals` and a dot product in
+  order, so the same bits as NumPy's.
+* :func:`covered`: which probe pixels a projected mesh covers
+  (:func:`~femtrack_core.silhouette.outer_contour_edges`). Each projected
+  triangle is scan-converted row by row into the column span of pixel
+  centres it covers, and only the probes on those rows are tested against
+  the span (no grid of the whole projection is filled).
 """
 
 from __future__ import annotations
 
 import numba
 import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def facing(vertices, faces, source):
+    """(P, F) bool: face ``f`` of mesh ``p`` (``vertices`` (P, V, 3)) turned towards ``source`` (3,).
+
+    ``n . (v0 - source) < 0`` with ``n = (v1 - v0) x (v2 - v0)``.
+    """
+    result = np.empty((vertices.shape[0], faces.shape[0]), dtype=np.bool_)
+    for p in range(vertices.shape[0]):
+        mesh = vertices[p]
+        for f in range(faces.shape[0]):
+            a, b, c = faces[f, 0], faces[f, 1], faces[f, 2]
+            ax, ay, az = mesh[a, 0], mesh[a, 1], mesh[a, 2]
+            e1x, e1y, e1z = mesh[b, 0] - ax, mesh[b, 1] - ay, mesh[b, 2] - az
+            e2x, e2y, e2z = mesh[c, 0] - ax, mesh[c, 1] - ay, mesh[c, 2] - az
+            nx, ny, nz = e1y * e2z - e1z * e2y, e1z * e2x - e1x * e2z, e1x * e2y - e1y * e2x
+            result[p, f] = nx * (ax - source[0]) + ny * (ay - source[1]) + nz * (az - source[2]) < 0.0
+    return result
 
 
 @numba.njit(cache=True, nogil=True)

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from femtrack_core import _coverage
 from femtrack_core._checks import as_array, positive
 
 
@@ -121,9 +122,7 @@ def contour_edge_mask(vertices, topology: MeshTopology, source) -> np.ndarray:
     """
     vertices, batched = _as_vertices(vertices, topology)
     source = as_array("source", source, (3,))
-    corners = vertices[:, topology.faces]                      # (P, F, 3, 3)
-    normals = face_normals(corners)
-    facing = np.einsum("pfi,pfi->pf", normals, corners[:, :, 0, :] - source) < 0.0
+    facing = _coverage.facing(np.ascontiguousarray(vertices), topology.faces, source)       # (P, F)
     mask = facing[:, topology.edge_faces[:, 0]] != facing[:, topology.edge_faces[:, 1]]
     return mask if batched else mask[0]
 
@@ -276,8 +275,6 @@ def outer_outline(vertices, topology: MeshTopology, view, *, probe_px: float = 1
 def _outer_contour(vertices, topology: MeshTopology, view, probe_px: float):
     """``(contour, pixels, normals, uncovered)`` of :func:`outer_contour_edges`: the contour edges' ids, their
     :func:`_edge_outline` and which are outer; ``None`` when none is (no contour, or a vertex behind the source)."""
-    from femtrack_core import _coverage
-
     vertices, _ = _as_vertices(vertices, topology)
     vertices = vertices[0]
     probe_px = positive("probe_px", probe_px)
