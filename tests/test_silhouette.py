@@ -7,7 +7,7 @@ import trimesh
 from femtrack_core.contours import mask_outline, render_mask
 from femtrack_core.geometry import XRayView
 from femtrack_core.silhouette import (MeshTopology, contour_edge_mask, contour_outline, contour_vertices,
-                                     sample_contour_edges)
+                                     outer_contour_edges, outer_outline, sample_contour_edges)
 
 
 def test_sphere_silhouette_matches_tangent_cone():
@@ -110,3 +110,36 @@ def test_contour_outline_normals_point_out_of_a_projected_sphere():
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0)
     # A sphere's outline normal is radial (within the mesh's facet angles).
     assert np.all(np.einsum("ij,ij->i", normals, (pixels - centre) / radius[:, None]) > 0.9)
+
+
+def test_contour_edge_mask_has_the_bits_of_numpy_cross_and_dot():
+    # The compiled facing test repeats NumPy's arithmetic: the same mask even for faces nearly edge-on.
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    topology = MeshTopology.from_faces(sphere.faces, len(sphere.vertices))
+    rng = np.random.default_rng(4)
+    population = np.asarray(sphere.vertices)[None] + rng.normal(0.0, 0.5, (5, len(sphere.vertices), 3))
+    source = np.array([-300.0, 7.0, 3.0])
+    corners = population[:, topology.faces]
+    normals = np.cross(corners[:, :, 1] - corners[:, :, 0], corners[:, :, 2] - corners[:, :, 0])
+    facing = np.einsum("pfi,pfi->pf", normals, corners[:, :, 0] - source) < 0.0
+    expected = facing[:, topology.edge_faces[:, 0]] != facing[:, topology.edge_faces[:, 1]]
+    np.testing.assert_array_equal(contour_edge_mask(population, topology, source), expected)
+
+
+def test_outer_outline_is_the_contour_outline_of_the_outer_edges():
+    # Two overlapping spheres: folds inside the projection, which the outer outline leaves out.
+    front = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    back = trimesh.creation.icosphere(subdivisions=3, radius=20.0)
+    back.apply_translation([12.0, 4.0, 30.0])
+    both = trimesh.util.concatenate([front, back])
+    topology = MeshTopology.from_faces(both.faces, len(both.vertices))
+    view = XRayView.from_source_and_centre([0.0, 0.0, -1000.0], [0.0, 0.0, 200.0], [0.0, 1.0, 0.0],
+                                           0.5, (256, 256))
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        world = np.asarray(both.vertices) @ np.linalg.qr(rng.normal(size=(3, 3)))[0].T
+        pixels, normals = outer_outline(world, topology, view)
+        expected = contour_outline(world, topology, view, outer_contour_edges(world, topology, view))
+        assert 0 < len(pixels) < len(contour_outline(world, topology, view)[0])
+        np.testing.assert_array_equal(pixels, expected[0])
+        np.testing.assert_array_equal(normals, expected[1])
