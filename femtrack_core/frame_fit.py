@@ -32,7 +32,7 @@ from femtrack_core.local_optimiser import Refinement, refine_pose
 from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_pose, polarity_hint
 from femtrack_core.pose_search import search_pose_ga
 from femtrack_core.shape_fit import fit_shape
-from femtrack_core.silhouette import contour_outline, outer_contour_edges
+from femtrack_core.silhouette import contour_outline, outer_contour_edges, outer_outline
 from femtrack_core.transform import SimilarityTransform
 
 __all__ = ["FrameFitting", "support_rank"]
@@ -51,8 +51,7 @@ class FrameFitting:
         """Each view's polarity read from the image around the outer outline of the model at ``pose`` (frame 0)."""
         world = pose.apply(self._vertices)
         for index, (view, image) in enumerate(zip(views, images)):
-            pixels, normals = contour_outline(world, self._topology, view,
-                                              outer_contour_edges(world, self._topology, view))
+            pixels, normals = outer_outline(world, self._topology, view)
             self._imaging.decide_polarity(index, image, pixels, normals,
                                           self._imaging.field_of_view(index, image, masks[index]))
 
