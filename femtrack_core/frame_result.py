@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from femtrack_core.loss_detection import NOT_MEASURED, Determinacy
 from femtrack_core.transform import SimilarityTransform
 
 __all__ = ["FrameResult", "WorkCounter"]
@@ -60,6 +61,13 @@ class FrameResult:
         ``initialisation="auto"``: how this frame's pose was found when the tracker found the femur
         itself (:meth:`~femtrack_core.tracker.FemurTracker.track_images`; ``""`` on every other frame), e.g.
         ``"global search: 2000 orientations, 3 candidates fitted, 6.1 s; left knee"``.
+    determinacy : Determinacy
+        Default mode: how well the two views determine the pose
+        (:func:`~femtrack_core.loss_detection.pose_determinacy`; not measured in paper mode).
+    undetermined : bool
+        Lost only because the views do not determine the pose
+        (:func:`~femtrack_core.loss_detection.check_determinacy`): the pose
+        passed the image tests, and the next frame starts from it.
     """
 
     frame_index: int
@@ -80,6 +88,8 @@ class FrameResult:
     region_agreement: tuple = (float("nan"), float("nan"))
     image_notes: tuple = ()
     initialisation: str = ""
+    determinacy: Determinacy = NOT_MEASURED
+    undetermined: bool = False
 
     @classmethod
     def unfitted(cls, frame_index: int, pose, shape_weights, reason: str, *, elapsed: float = 0.0, contours=(),

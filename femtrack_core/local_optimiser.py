@@ -28,6 +28,12 @@ class Refinement:
         rz (the ROS ``PoseWithCovariance`` order): ``s^2 (J^T W J)^-1`` of the
         last Gauss--Newton step, inflated by ``correlation_px`` (see
         :func:`refine_pose`). NaN-free; all zeros if it could not be estimated.
+    information : (6, 6) float
+        ``J^T W J / n`` of the same step, per residual, same order (mm per mm
+        and per rad): how fast the weighted point-to-ray distances change when
+        the pose moves (a fitted scale re-fitted along: its Schur complement).
+        What :func:`~femtrack_core.loss_detection.check_determinacy` reads;
+        all zeros if it could not be estimated.
     matches : list of Correspondences or None
         The last round's matches (at the pose before its step, which is
         below ``step_tolerance`` at convergence); ``None`` if no round matched.
@@ -43,6 +49,7 @@ class Refinement:
 
     pose: SimilarityTransform
     covariance: np.ndarray
+    information: np.ndarray
     matches: list | None
     median_distance: float
     rounds: int
@@ -159,13 +166,24 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
         if np.degrees(np.abs(step[0:3])).max() < step_tolerance and np.abs(step[3:6]).max() < step_tolerance:
             break
     if last_round is None:
-        return Refinement(pose, np.zeros((6, 6)), None, np.inf, round_index, round_index, matching_s)
+        return Refinement(pose, np.zeros((6, 6)), np.zeros((6, 6)), None, np.inf, round_index, round_index,
+                          matching_s)
     views, hessian, weighted, used = last_round
     matches = [Correspondences(ends, np.column_stack([1.0 - along, along]), points, pixels, nearest, distances)
                for ends, along, points, pixels, nearest, distances in views]
     median = float(np.median(np.concatenate([m.distances for m in matches])))
-    return Refinement(pose, _pose_covariance(hessian, weighted, used, n_parameters, correlation_px), matches,
-                      median, round_index, round_index, matching_s)
+    return Refinement(pose, _pose_covariance(hessian, weighted, used, n_parameters, correlation_px),
+                      _pose_information(hessian, used), matches, median, round_index, round_index, matching_s)
+
+
+def _pose_information(hessian, used) -> np.ndarray:
+    """``H / n`` reordered to (translation, rotation), 6 x 6; a fitted scale's Schur complement (it re-fits)."""
+    rigid = hessian[:6, :6]
+    if len(hessian) == 7 and hessian[6, 6] > 0:
+        rigid = rigid - np.outer(hessian[:6, 6], hessian[6, :6]) / hessian[6, 6]
+    order = [3, 4, 5, 0, 1, 2]
+    information = rigid[np.ix_(order, order)] / used
+    return information if np.all(np.isfinite(information)) else np.zeros((6, 6))
 
 
 def _pose_covariance(hessian, weighted, used, n_parameters, correlation_px) -> np.ndarray:

@@ -25,6 +25,19 @@ images (a bone's cortex) and not on others (solid metal, a silhouette), so
 
 Both modes report a lost frame; the default mode then re-searches it
 (:class:`~femtrack_core.tracker.FemurTracker`).
+
+A pose can pass all five and still be wrong when the two views do not pin it
+down: with views a few degrees apart, a move along the beams or a turn out of
+the image planes barely changes either outline, so edges a fraction of a
+pixel off (the model's shape, the edge detector's bias, the calibration)
+shift the fit by millimetres and degrees, and a wrong pose keeps as much
+support as a right one. :func:`check_determinacy` (default mode) asks the
+local optimiser's information matrix how little the outline changes when
+the pose is ``ok_max_error_mm`` / ``ok_max_error_deg`` off along its weakest
+direction (the other degrees of freedom re-fitted); if that is below
+``min_determinacy_mm`` (RMS over the contour pixels), the frame is lost,
+"pose not determined by the views", though the tracker goes on from it (the
+fit is not known to be wrong, only not known to be right).
 """
 
 from __future__ import annotations
@@ -63,6 +76,32 @@ class ViewEvidence:
     field_of_view: np.ndarray
     polarity: str
     directions: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class Determinacy:
+    """How well two views determine a pose: :func:`pose_determinacy`.
+
+    Attributes
+    ----------
+    rise_mm : float, mm
+        RMS change of the weighted point-to-ray distances when the pose is
+        moved by the tolerance along its weakest direction (the other
+        degrees of freedom re-fitted); NaN: not measured (no local fit).
+    kind : {"translation", "rotation", ""}
+        Which of the two is weakest (``""``: not measured).
+    axis : (3,) float
+        The weakest move's direction (translation) or turn's axis
+        (rotation), a unit world vector (NaN: not measured).
+    """
+
+    rise_mm: float
+    kind: str
+    axis: np.ndarray
+
+
+#: A pose whose determinacy was not measured (paper mode, contours without a local fit).
+NOT_MEASURED = Determinacy(float("nan"), "", np.full(3, np.nan))
 
 
 @dataclass(frozen=True)
@@ -159,6 +198,79 @@ def check_pose(world_vertices, topology, views, observations, matches, median_di
         return PoseCheck(f"median silhouette-to-contour distance {median_distance:.2f} mm > lost_residual_mm "
                          f"{config.lost_residual_mm:g} mm after the global search", support, agreement)
     return PoseCheck("", support, agreement)
+
+
+def pose_determinacy(information, max_error_mm: float, max_error_deg: float) -> Determinacy:
+    """The least outline change of a pose ``max_error_mm`` or ``max_error_deg`` off: how well it is determined.
+
+    With ``I`` the information per residual of the fit
+    (:attr:`~femtrack_core.local_optimiser.Refinement.information`), a move
+    ``d`` changes the weighted point-to-ray distances by ``sqrt(d' I d)``
+    RMS (to first order). Among the moves whose translation along a unit
+    vector ``a`` is ``max_error_mm`` (the rest free), the least change is
+    ``max_error_mm / sqrt(a' C a)`` with ``C = I^-1``; over all ``a`` it is
+    ``max_error_mm / sqrt(lambda_max(C_tt))``; likewise for the rotation.
+
+    Parameters
+    ----------
+    information : (6, 6) float
+        Translation (mm) then rotation (rad), per residual; all zeros: not measured.
+    max_error_mm, max_error_deg : float, mm and deg
+
+    Returns
+    -------
+    Determinacy
+        The smaller of the translation's and the rotation's least change.
+    """
+    information = np.asarray(information, dtype=float)
+    if information.shape != (6, 6):
+        raise ValueError(f"information: expected a (6, 6) array, got shape {information.shape}")
+    if not np.any(information):
+        return NOT_MEASURED
+    try:
+        covariance = np.linalg.inv(information)
+    except np.linalg.LinAlgError:
+        return Determinacy(0.0, "translation", np.full(3, np.nan))
+    weakest = NOT_MEASURED
+    for kind, block, tolerance in (("translation", slice(0, 3), max_error_mm),
+                                   ("rotation", slice(3, 6), np.radians(max_error_deg))):
+        values, vectors = np.linalg.eigh(covariance[block, block])
+        rise = tolerance / np.sqrt(values[-1]) if values[-1] > 0 else 0.0
+        if not rise >= weakest.rise_mm:  # NaN (the first) is replaced
+            weakest = Determinacy(float(rise), kind, vectors[:, -1])
+    return weakest
+
+
+def check_determinacy(determinacy: Determinacy, views, centre, config) -> str:
+    """Why a pose is not determined by the views (``""``: it is, or it was not measured).
+
+    Parameters
+    ----------
+    determinacy : Determinacy
+        Of the pose (:func:`pose_determinacy`).
+    views : (XRayView, XRayView)
+    centre : (3,) float, mm
+        The model's origin in the world (where the beams are measured).
+    config : TrackerConfig
+        ``min_determinacy_mm``, ``ok_max_error_mm``, ``ok_max_error_deg``.
+    """
+    if not determinacy.rise_mm < config.min_determinacy_mm:  # NaN (not measured) passes
+        return ""
+    beams = [(centre - view.source) / np.linalg.norm(centre - view.source) for view in views]
+    apart = np.degrees(np.arccos(np.clip(abs(np.dot(*beams)), 0.0, 1.0)))
+    if np.all(np.isfinite(determinacy.axis)):
+        to_beams = [np.degrees(np.arccos(np.clip(abs(np.dot(determinacy.axis, beam)), 0.0, 1.0))) for beam in beams]
+        line = (f"along a line at {to_beams[0]:.0f} / {to_beams[1]:.0f} deg to the beams of views a / b"
+                if determinacy.kind == "translation" else
+                f"about an axis at {to_beams[0]:.0f} / {to_beams[1]:.0f} deg to the beams of views a / b")
+    else:
+        line = "in some direction"
+    move = (f"moving it {config.ok_max_error_mm:g} mm" if determinacy.kind == "translation"
+            else f"turning it {config.ok_max_error_deg:g} deg")
+    return (f"pose not determined by the views (their beams {apart:.0f} deg apart): {move} {line} changes the "
+            f"model's outline by only {determinacy.rise_mm:.2f} mm RMS (min_determinacy_mm "
+            f"{config.min_determinacy_mm:g}), so edge or calibration errors of that size could hide an error that "
+            f"large")
 
 
 def polarity_hint(world_vertices, topology, views, evidence) -> str:

@@ -55,7 +55,16 @@ from femtrack_core.geometry import XRayView
 from femtrack_core.imaging import ImagePreparation
 from femtrack_core.initialisation import InitialPose, initial_pose_from_clicks, side_candidates
 from femtrack_core.local_optimiser import Refinement, refine_pose
-from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_pose, polarity_hint
+from femtrack_core.loss_detection import (
+    NOT_MEASURED,
+    Determinacy,
+    PoseCheck,
+    ViewEvidence,
+    check_determinacy,
+    check_pose,
+    polarity_hint,
+    pose_determinacy,
+)
 from femtrack_core.pose_search import search_pose_ga
 from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import MeshTopology, contour_outline, outer_contour_edges
@@ -280,7 +289,7 @@ class FemurTracker(AutomaticInitialisation):
             return self._acquire(views, images, masks)
         result = self._track_frame(views, images, masks)
         if self._config.initialisation == "auto" and self._frame_index > 1:
-            self._lost_in_row = self._lost_in_row + 1 if result.lost else 0
+            self._lost_in_row = self._lost_in_row + 1 if result.lost and not result.undetermined else 0
             if self._lost_in_row >= self._config.reacquire_after_lost:
                 # Re-acquire at the next frame: the knee, the shape, its scale and the polarity stay.
                 self._scale = float(self._pose.scale)
@@ -322,6 +331,7 @@ class FemurTracker(AutomaticInitialisation):
                                                                       "timings")})
         elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
+        result = self._judge_determinacy(views, result)
         self._commit(result)
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
@@ -359,7 +369,7 @@ class FemurTracker(AutomaticInitialisation):
         contours = tuple(contours)
         if len(contours) != 2:
             raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
-        result = self._solve(views, tuple((contour, None) for contour in contours))
+        result = self._judge_determinacy(views, self._solve(views, tuple((contour, None) for contour in contours)))
         self._commit(result)
         return result
 
@@ -477,7 +487,7 @@ class FemurTracker(AutomaticInitialisation):
                            np.zeros((6, 6)) if refinement is None else refinement.covariance,
                            elapsed := time.perf_counter() - started,
                            {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
-                           check.support, check.region_agreement)
+                           check.support, check.region_agreement, determinacy=self._determinacy(refinement))
 
     def _refine_in_fine_band(self, views, images, prepared, result: FrameResult) -> FrameResult:
         """The default mode's last step: the pose refined on the edges within ``fine_band_px`` of itself.
@@ -519,7 +529,7 @@ class FemurTracker(AutomaticInitialisation):
             generations=result.generations + counter.generations, evaluations=result.evaluations + counter.evaluations,
             contours=tuple(o.contour for o in observations), correspondences=tuple(matches),
             covariance=refinement.covariance, elapsed=result.elapsed + elapsed, timings=timings,
-            support=check.support, region_agreement=check.region_agreement)
+            support=check.support, region_agreement=check.region_agreement, determinacy=self._determinacy(refinement))
 
     def _fit(self, observations, counter, *, range_factor: float = 1.0):
         """The frame's pose from the current one (GA first at frame 0, then the shape fit); ``(pose, refinement)``."""
@@ -550,11 +560,25 @@ class FemurTracker(AutomaticInitialisation):
                            self._config, evidence, first_frame=self._frame_index == 0)
         return pose, refinement, matches, check
 
+    def _determinacy(self, refinement) -> Determinacy:
+        """How well the views determine a local fit's pose (not measured after a bare GA)."""
+        if refinement is None:
+            return NOT_MEASURED
+        return pose_determinacy(refinement.information, self._config.ok_max_error_mm, self._config.ok_max_error_deg)
+
+    def _judge_determinacy(self, views, result: FrameResult) -> FrameResult:
+        """``result`` lost (:attr:`FrameResult.undetermined`) if it passed the other tests but the views do not determine it."""
+        if result.lost:
+            return result
+        reason = check_determinacy(result.determinacy, views, result.pose.translation, self._config)
+        return dataclasses.replace(result, lost_reason=reason, undetermined=True) if reason else result
+
     def _commit(self, result: FrameResult) -> None:
         # Default mode keeps the last good pose when a frame is lost, so that
         # the next frame searches from it instead of from a drifted pose; the
         # paper's frame t always starts from frame t-1's result.
-        if not result.lost or self._config.mode == "paper" or self._frame_index == 0:
+        # An undetermined pose passed the image tests: the next frame starts from it.
+        if not result.lost or result.undetermined or self._config.mode == "paper" or self._frame_index == 0:
             self._pose = result.pose
         self._frame_index += 1
 

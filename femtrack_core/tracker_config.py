@@ -80,6 +80,15 @@ class TrackerConfig:
         A pose is lost if less than this fraction of its outline in a view
         has the inside brighter than the outside in the bone-bright reading
         of the image (:func:`~femtrack_core.loss_detection.region_agreement`).
+    min_determinacy_mm : float, mm
+        Default mode: a pose is lost ("not determined by the views") if
+        moving it ``ok_max_error_mm`` or turning it ``ok_max_error_deg``
+        along its weakest direction changes its outline's point-to-ray
+        distances by less than this RMS
+        (:func:`~femtrack_core.loss_detection.check_determinacy`); the
+        tracker goes on from it. 0: no test.
+    ok_max_error_mm, ok_max_error_deg : float, mm and deg
+        The pose error status OK promises not to exceed (the determinacy test's move).
     image_polarity : {"auto", "bright", "dark"}
         How the images show bone (:mod:`femtrack_core.imaging`): ``"auto"``
         decides per view at initialisation from the image around the
@@ -175,6 +184,9 @@ class TrackerConfig:
     support_px: float = 4.0
     min_region_agreement: float = 0.6
     frame0_retry_support: float = 0.6
+    min_determinacy_mm: float = 0.3
+    ok_max_error_mm: float = 3.0
+    ok_max_error_deg: float = 3.0
     image_polarity: str = "auto"
     field_of_view: str = "auto"
     side: str = "auto"
@@ -209,6 +221,10 @@ class TrackerConfig:
         positive_int("refine_iterations", self.refine_iterations)
         positive("robust_scale_mm", self.robust_scale_mm)
         positive("lost_residual_mm", self.lost_residual_mm)
+        if not self.min_determinacy_mm >= 0.0:
+            raise ValueError(f"min_determinacy_mm: expected a number >= 0, got {self.min_determinacy_mm!r}")
+        positive("ok_max_error_mm", self.ok_max_error_mm)
+        positive("ok_max_error_deg", self.ok_max_error_deg)
         if not self.recovery_range_factor >= 1.0:
             raise ValueError(f"recovery_range_factor: expected a number >= 1, got {self.recovery_range_factor!r}")
         positive("support_px", self.support_px)

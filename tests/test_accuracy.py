@@ -9,8 +9,11 @@ FrameProcessor with the node's defaults), at half the benchmark's speed
 loses the femur and its recovery search takes about a minute a frame, see
 ``docs/benchmark/README.md``). The tolerances are about twice the medians
 measured at this size (:data:`MEASURED_MEDIANS`), so a change that costs
-accuracy fails here; ``make benchmark`` measures the full size. One negative
-case (a view panned off the bone) must never be OK. Also the conditions'
+accuracy fails here; ``make benchmark`` measures the full size. No pose may
+be OK and wrong: L0-L10's views, 10 deg apart, do not determine the depth,
+so its frames are LOST ("pose not determined by the views") while their
+poses are still tracked (and measured here). One negative case (a view
+panned off the bone) must never be OK. Also the conditions'
 known answers (the mirrored leg, the displays, the calibration error) and
 the benchmark's provenance. Skipped without the llp26 data.
 """
@@ -25,8 +28,8 @@ pytestmark = pytest.mark.skipif(lower_limb_dir() is None, reason="../shared/data
 
 PATIENT = "S05"
 
-#: Median |error| per axis (deg X, Y, Z, mm X, Y, Z) of the published poses, measured at this size
-#: (512 px, 1 mm voxels, 4 half-speed squat frames, CT shape, default mode).
+#: Median |error| per axis (deg X, Y, Z, mm X, Y, Z) of the tracked poses (published or not), measured at
+#: this size (512 px, 1 mm voxels, 4 half-speed squat frames, CT shape, default mode).
 MEASURED_MEDIANS = {"L0-F": (0.28, 0.02, 0.28, 0.03, 0.10, 0.07),
                     "L0-L10": (1.11, 8.35, 1.34, 2.13, 0.43, 2.99)}
 #: The CI-sized squat: 4 frames at 512 px, 1 mm voxels, half the benchmark's speed.
@@ -85,9 +88,8 @@ def nominal_runs(patient, squat):
 
 @pytest.mark.parametrize("setup", ["L0-F", "L0-L10"])
 def test_a_moving_femur_is_tracked_as_accurately_as_measured(nominal_runs, setup):
-    from femtrack_core.validation.report import status_summary
-    summary = status_summary([nominal_runs[setup]])
-    medians = np.array(list(summary["median_abs"].values()))
+    # The fit of every tracked frame: L0-L10's are LOST as not determined, but the track goes on from them.
+    medians = np.median(np.abs([e for e in nominal_runs[setup]["errors"] if e is not None]), axis=0)
     tolerance = np.maximum(2.0 * np.array(MEASURED_MEDIANS[setup]), TOLERANCE_FLOOR)
     assert np.all(medians <= tolerance), (medians.round(3).tolist(), tolerance.tolist())
 
@@ -98,12 +100,14 @@ def test_the_moving_femur_has_no_false_ok_in_l0_f(nominal_runs):
     assert summary["false_ok"] == 0 and summary["true_ok_rate"] == 1.0, nominal_runs["L0-F"]["reasons"]
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13, measured: at 512 px / 1 mm voxels L0-L10 initialises about 6 deg "
-                   "off about Y (support 0.69 / 0.70, region 0.80 / 0.85) and stays there with status OK; the "
-                   "loss tests pass it")
 def test_the_moving_femur_has_no_false_ok_in_l0_l10(nominal_runs):
+    # Measured before the determinacy test: L0-L10 initialised about 6 deg off about Y (support 0.69 / 0.70,
+    # region 0.80 / 0.85) and stayed there with status OK. Views 10 deg apart do not determine such a pose.
     from femtrack_core.validation.report import status_summary
-    assert status_summary([nominal_runs["L0-L10"]])["false_ok"] == 0
+    run = nominal_runs["L0-L10"]
+    assert status_summary([run])["false_ok"] == 0
+    assert all(status == "LOST" and reason.startswith("pose not determined by the views")
+               for status, reason in zip(run["status"], run["reasons"])), run["reasons"]
 
 
 def test_a_view_panned_off_the_bone_is_never_ok(patient, squat):

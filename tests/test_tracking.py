@@ -190,3 +190,40 @@ def test_default_mode_publishes_a_consistent_covariance(model, sequence):
     assert np.all(sd[:3] < 0.2) and np.all(np.degrees(sd[3:]) < 0.2)
     paper = known_shape_tracker(model, sequence, "paper", np.zeros(7)).track(frame.views, frame.contours)
     assert not np.any(paper.covariance)  # not estimated by the GA
+
+
+def test_pose_determinacy_is_the_least_outline_change_of_a_pose_off_by_the_tolerance():
+    from femtrack_core.loss_detection import pose_determinacy
+    # 1 mm of translation moves the distances by 1 mm RMS, 1 rad of rotation by 100 mm; x is coupled to
+    # the rotation about y (a move along x is mostly undone by re-fitting that turn).
+    information = np.diag([1.0, 1.0, 1.0, 1e4, 1e4, 1e4])
+    information[0, 4] = information[4, 0] = 99.0
+    weakest = pose_determinacy(information, 3.0, 3.0)
+    assert weakest.kind == "translation"
+    assert weakest.rise_mm == pytest.approx(3.0 * np.sqrt(1.0 - 99.0 ** 2 / 1e4))
+    np.testing.assert_allclose(np.abs(weakest.axis), [1.0, 0.0, 0.0], atol=1e-12)
+    turn = pose_determinacy(information, 30.0, 3.0)  # a 30 mm move is far from ambiguous: the turn is weakest
+    assert turn.kind == "rotation" and turn.rise_mm == pytest.approx(np.radians(3.0) * np.sqrt(1e4 - 99.0 ** 2))
+    assert np.isnan(pose_determinacy(np.zeros((6, 6)), 3.0, 3.0).rise_mm)  # not measured
+    with pytest.raises(ValueError, match=r"information: expected a \(6, 6\) array"):
+        pose_determinacy(np.eye(3), 3.0, 3.0)
+
+
+def test_views_a_few_degrees_apart_do_not_determine_the_pose(model):
+    """Two views 10 deg apart barely see a move along their beams: lost, and the track goes on from the pose."""
+    config = TrackerConfig(seed=3, min_determinacy_mm=0.35)
+    rises = {}
+    for angles in ((0.0, 90.0), (0.0, 10.0)):
+        views = tuple(rig_view(angle, image_size=(256, 256), pixel_spacing_mm=0.6) for angle in angles)
+        scene = simulate_sequence(model, n_frames=1, views=views, seed=2)
+        frame = scene.frames[0]
+        tracker = FemurTracker(model, config, shape_weights=scene.true_weights)
+        tracker.initialise_from_pose(frame.true_pose)
+        result = tracker.track(frame.views, frame.contours)
+        rises[angles[1]] = result.determinacy.rise_mm
+        assert np.abs(pose_error(result.pose, frame.true_pose)).max() < 0.5  # the fit is good either way
+        assert tracker.pose is result.pose
+    assert rises[10.0] < 0.35 < rises[90.0], rises
+    assert result.lost and result.undetermined
+    assert result.lost_reason.startswith("pose not determined by the views (their beams 10 deg apart): moving it "
+                                         "3 mm along a line at"), result.lost_reason

@@ -62,7 +62,8 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         ``stages`` {stage: s}, ``errors`` (deg, deg, deg, mm, mm, mm; the pose
         error in the true anatomical frame), ``lost``, ``status`` (the
         state's status name), ``reasons`` (the lost reason or the state's
-        message), ``mean_distance_mm``, ``scale``,
+        message), ``support`` and ``region_agreement`` per view, ``determinacy_mm``
+        (:attr:`~femtrack_core.loss_detection.Determinacy.rise_mm`), ``mean_distance_mm``, ``scale``,
         ``predicted_sd`` (mm, mm, mm, deg, deg, deg; 0 where not estimated),
         ``pose`` (the tracked ``[s R | t]``, (3, 4) row by row, mm), each
         ``None`` on a frame that was not tracked (``BAD_INPUT``,
@@ -78,7 +79,8 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
                                                 Header(stamp=ns_to_stamp(_FIRST_STAMP_NS), frame_id="world")))
     patient = sequence.patient
     run = {"end_to_end_s": [], "cpu_s": [], "elapsed_s": [], "stages": {stage: [] for stage in STAGES}, "errors": [],
-           "lost": [], "status": [], "reasons": [], "support": [], "region_agreement": [], "mean_distance_mm": [],
+           "lost": [], "status": [], "reasons": [], "support": [], "region_agreement": [], "determinacy_mm": [],
+           "mean_distance_mm": [],
            "scale": [], "predicted_sd": [],
            "pose": [], "initial_error": None, "surface": None}
     calibrated = [None, None]  # projection matrix of each view's last calibration message
@@ -115,8 +117,8 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         if result is None:
             # Not tracked (the clicks refused, BAD_INPUT, or still waiting for valid ones): no pose to judge.
             run["reasons"].append(outputs.state.message)
-            for key in ("elapsed_s", "errors", "lost", "support", "region_agreement", "mean_distance_mm", "scale",
-                        "pose", "predicted_sd"):
+            for key in ("elapsed_s", "errors", "lost", "support", "region_agreement", "determinacy_mm",
+                        "mean_distance_mm", "scale", "pose", "predicted_sd"):
                 run[key].append(None)
             for stage in STAGES:
                 run["stages"][stage].append(None)
@@ -149,6 +151,8 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, progress=No
         # The loss tests' evidence per view (NaN where not measured -> None in JSON).
         run["support"].append([None if not np.isfinite(v) else float(v) for v in result.support])
         run["region_agreement"].append([None if not np.isfinite(v) else float(v) for v in result.region_agreement])
+        rise = result.determinacy.rise_mm
+        run["determinacy_mm"].append(float(rise) if np.isfinite(rise) else None)
         run["mean_distance_mm"].append(float(result.mean_distance))
         run["scale"].append(float(result.pose.scale))
         run["pose"].append(result.pose.as_matrix()[:3].ravel().tolist())
