@@ -64,10 +64,11 @@ class FrameResult:
     determinacy : Determinacy
         Default mode: how well the two views determine the pose
         (:func:`~femtrack_core.loss_detection.pose_determinacy`; not measured in paper mode).
-    undetermined : bool
-        Lost only because the views do not determine the pose
-        (:func:`~femtrack_core.loss_detection.check_determinacy`): the pose
-        passed the image tests, and the next frame starts from it.
+    passed_image_tests : bool
+        Lost by a test of the track, not of this frame's images: the views do
+        not determine the pose (:func:`~femtrack_core.loss_detection.check_determinacy`),
+        or the shape was fitted at a frame 0 that was lost. The pose passed
+        the image tests, and the next frame starts from it.
     """
 
     frame_index: int
@@ -89,7 +90,7 @@ class FrameResult:
     image_notes: tuple = ()
     initialisation: str = ""
     determinacy: Determinacy = NOT_MEASURED
-    undetermined: bool = False
+    passed_image_tests: bool = False
 
     @classmethod
     def unfitted(cls, frame_index: int, pose, shape_weights, reason: str, *, elapsed: float = 0.0, contours=(),

@@ -119,6 +119,8 @@ class FemurTracker(AutomaticInitialisation):
         self._lost_in_row = 0
         self._started = False
         self._scale = 1.0
+        # Why the frame 0 the shape was fitted at was lost ("": it was not, or no shape was fitted).
+        self._untrusted_shape = ""
 
     @property
     def config(self) -> TrackerConfig:
@@ -289,7 +291,7 @@ class FemurTracker(AutomaticInitialisation):
             return self._acquire(views, images, masks)
         result = self._track_frame(views, images, masks)
         if self._config.initialisation == "auto" and self._frame_index > 1:
-            self._lost_in_row = self._lost_in_row + 1 if result.lost and not result.undetermined else 0
+            self._lost_in_row = self._lost_in_row + 1 if result.lost and not result.passed_image_tests else 0
             if self._lost_in_row >= self._config.reacquire_after_lost:
                 # Re-acquire at the next frame: the knee, the shape, its scale and the polarity stay.
                 self._scale = float(self._pose.scale)
@@ -299,6 +301,7 @@ class FemurTracker(AutomaticInitialisation):
     def _track_frame(self, views, images, masks) -> FrameResult:
         """:meth:`track_images` from the current pose (the frame's pose is committed)."""
         started = time.perf_counter()
+        shape_open = not self._shape_fixed  # the shape is fitted in this frame if it gets fixed
         if self._frame_index == 0:
             self._decide_polarities(views, images, masks, self._pose)
         prepared = tuple(self._imaging.prepare(index, image, mask)
@@ -331,7 +334,7 @@ class FemurTracker(AutomaticInitialisation):
                                                                       "timings")})
         elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
-        result = self._judge_determinacy(views, result)
+        result = self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed)
         self._commit(result)
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
@@ -369,7 +372,9 @@ class FemurTracker(AutomaticInitialisation):
         contours = tuple(contours)
         if len(contours) != 2:
             raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
-        result = self._judge_determinacy(views, self._solve(views, tuple((contour, None) for contour in contours)))
+        shape_open = not self._shape_fixed  # the shape is fitted in this frame if it gets fixed
+        result = self._solve(views, tuple((contour, None) for contour in contours))
+        result = self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed)
         self._commit(result)
         return result
 
@@ -566,19 +571,30 @@ class FemurTracker(AutomaticInitialisation):
             return NOT_MEASURED
         return pose_determinacy(refinement.information, self._config.ok_max_error_mm, self._config.ok_max_error_deg)
 
-    def _judge_determinacy(self, views, result: FrameResult) -> FrameResult:
-        """``result`` lost (:attr:`FrameResult.undetermined`) if it passed the other tests but the views do not determine it."""
+    def _judge_track(self, views, result: FrameResult, *, fitted_shape: bool) -> FrameResult:
+        """The tests of the track on a frame that passed the image tests (:attr:`FrameResult.passed_image_tests`).
+
+        The views must determine the pose; and a shape fitted at frame 0
+        (``fitted_shape``: in this frame) is only trusted if that frame's pose
+        was: a start far off is fitted with a shape that absorbs the error,
+        and later frames can then fit the images well with both wrong.
+        """
+        if fitted_shape:
+            # Kept as long as this shape is (a reset keeps a fitted shape).
+            self._untrusted_shape = result.lost_reason
         if result.lost:
             return result
         reason = check_determinacy(result.determinacy, views, result.pose.translation, self._config)
-        return dataclasses.replace(result, lost_reason=reason, undetermined=True) if reason else result
+        if not reason and self._untrusted_shape:
+            reason = f"the shape fitted at frame 0 is not trusted: that frame was lost ({self._untrusted_shape})"
+        return dataclasses.replace(result, lost_reason=reason, passed_image_tests=True) if reason else result
 
     def _commit(self, result: FrameResult) -> None:
         # Default mode keeps the last good pose when a frame is lost, so that
         # the next frame searches from it instead of from a drifted pose; the
         # paper's frame t always starts from frame t-1's result.
-        # An undetermined pose passed the image tests: the next frame starts from it.
-        if not result.lost or result.undetermined or self._config.mode == "paper" or self._frame_index == 0:
+        # A pose lost by a test of the track passed the image tests: the next frame starts from it.
+        if not result.lost or result.passed_image_tests or self._config.mode == "paper" or self._frame_index == 0:
             self._pose = result.pose
         self._frame_index += 1
 

@@ -224,6 +224,19 @@ def test_views_a_few_degrees_apart_do_not_determine_the_pose(model):
         assert np.abs(pose_error(result.pose, frame.true_pose)).max() < 0.5  # the fit is good either way
         assert tracker.pose is result.pose
     assert rises[10.0] < 0.35 < rises[90.0], rises
-    assert result.lost and result.undetermined
+    assert result.lost and result.passed_image_tests
     assert result.lost_reason.startswith("pose not determined by the views (their beams 10 deg apart): moving it "
                                          "3 mm along a line at"), result.lost_reason
+
+
+def test_a_shape_fitted_at_a_lost_frame_0_is_not_trusted_later(model, sequence):
+    """A start far off is fitted with a shape that absorbs the error: later frames that fit well are still LOST."""
+    first, second = sequence.frames[:2]
+    tracker = FemurTracker(model, TrackerConfig(seed=3, lost_residual_mm=1e-3))  # frame 0 made to fail its test
+    tracker.initialise_from_pose(first.true_pose)
+    assert "lost_residual_mm" in tracker.track(first.views, first.contours).lost_reason
+    tracker.reconfigure(TrackerConfig(seed=3))
+    result = tracker.track(second.views, second.contours)
+    assert result.lost and result.passed_image_tests, result.lost_reason
+    assert result.lost_reason.startswith("the shape fitted at frame 0 is not trusted: that frame was lost (median")
+    assert tracker.pose is result.pose  # the track goes on from it
