@@ -184,7 +184,7 @@ class TrackerConfig:
     support_px: float = 4.0
     min_region_agreement: float = 0.6
     frame0_retry_support: float = 0.6
-    min_determinacy_mm: float = 0.3
+    min_determinacy_mm: float = 0.25
     ok_max_error_mm: float = 3.0
     ok_max_error_deg: float = 3.0
     image_polarity: str = "auto"

@@ -36,7 +36,7 @@
     # A frame is lost if less than this fraction of the model's outer outline has an image edge of the model's polarity within 4 px; a number in [0, 1]
     min_support: 0.4
     # Default mode: a frame is lost ('pose not determined by the views') if moving the pose 3 mm or turning it 3 deg along its weakest direction changes the outline's point-to-ray distances by less than this RMS (views a few degrees apart barely see depth); 0: no test; a number in [0, 10] (mm)
-    min_determinacy_mm: 0.3
+    min_determinacy_mm: 0.25
     # How the images show bone: 'auto' (decided per view at initialisation), 'bright' (bone bright, as DRRs) or 'dark' (bone dark, the usual fluoroscopy display); one of 'auto', 'bright', 'dark'; read-only
     image_polarity: "auto"
     # Where edges are taken: 'auto' (inside the detected image-intensifier disc or collimated rectangle), 'none' (the whole image) or 'MASK_A,MASK_B' (mask image files, non-zero = exposed); 'auto', 'none' or two existing mask image files 'MASK_A,MASK_B'; read-only

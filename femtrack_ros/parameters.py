@@ -223,7 +223,7 @@ SPECS = (
          "after the global search", low=0.01, high=100.0, unit="mm", live=True, tracker=True),
     Spec("min_support", 0.4, "A frame is lost if less than this fraction of the model's outer outline has an "
          "image edge of the model's polarity within 4 px", low=0.0, high=1.0, live=True, tracker=True),
-    Spec("min_determinacy_mm", 0.3, "Default mode: a frame is lost ('pose not determined by the views') if moving "
+    Spec("min_determinacy_mm", 0.25, "Default mode: a frame is lost ('pose not determined by the views') if moving "
          "the pose 3 mm or turning it 3 deg along its weakest direction changes the outline's point-to-ray distances "
          "by less than this RMS (views a few degrees apart barely see depth); 0: no test", low=0.0, high=10.0,
          unit="mm", live=True, tracker=True),

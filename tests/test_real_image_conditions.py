@@ -86,7 +86,7 @@ def test_a_right_knee_is_tracked_with_the_mirrored_model(model):
     scene = simulate_sequence(right, n_frames=2, flexion_step_deg=4.0, shape_sd=0.0, seed=5)
     initial, results = _track(model, scene, _bright8)
     assert initial.side == "right" and "side auto" in initial.side_note
-    assert not any(r.lost for r in results)
+    assert not any(r.lost for r in results), [(r.lost_reason, r.determinacy.rise_mm) for r in results]
     assert _errors(results, scene).max() < 0.5
     # The other knee's model must not be tracked: its landmarks cannot fit the clicks.
     with pytest.raises(ValueError, match="landmarks: the clicks do not fit the model .*side left"):
