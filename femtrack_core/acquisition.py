@@ -143,7 +143,8 @@ class AutomaticInitialisation:
         """What a fit changes: pose, frame index, shape, model, random state, the images' polarity decisions."""
         return {"pose": self._pose,
                 "frame_index": self._frame_index, "weights": self._weights.copy(), "vertices": self._vertices,
-                "shape_fixed": self._shape_fixed, "side": self._side, "model": self._model,
+                "shape_fixed": self._shape_fixed, "untrusted_shape": self._untrusted_shape, "side": self._side,
+                "model": self._model,
                 "topology": self._topology, "rng": copy.deepcopy(self._rng.bit_generator.state),
                 "imaging": copy.deepcopy(self._imaging)}
 
@@ -151,6 +152,7 @@ class AutomaticInitialisation:
         self._pose, self._frame_index = state["pose"], state["frame_index"]
         self._weights, self._vertices, self._shape_fixed = state["weights"].copy(), state["vertices"], \
             state["shape_fixed"]
+        self._untrusted_shape = state["untrusted_shape"]
         self._side, self._model, self._topology = state["side"], state["model"], state["topology"]
         self._rng.bit_generator.state = copy.deepcopy(state["rng"])
         self._imaging = copy.deepcopy(state["imaging"])

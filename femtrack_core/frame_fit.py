@@ -29,7 +29,8 @@ from femtrack_core.contours import band_edges
 from femtrack_core.cost import ContourObservation, match_views
 from femtrack_core.frame_result import FrameResult, WorkCounter
 from femtrack_core.local_optimiser import Refinement, refine_pose
-from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_pose, polarity_hint
+from femtrack_core.loss_detection import (NOT_MEASURED, Determinacy, PoseCheck, ViewEvidence, check_determinacy,
+                                          check_pose, polarity_hint, pose_determinacy)
 from femtrack_core.pose_search import search_pose_ga
 from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import contour_outline, outer_contour_edges, outer_outline
@@ -156,7 +157,7 @@ class FrameFitting:
                            np.zeros((6, 6)) if refinement is None else refinement.covariance,
                            elapsed := time.perf_counter() - started,
                            {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
-                           check.support, check.region_agreement)
+                           check.support, check.region_agreement, determinacy=self._determinacy(refinement))
 
     def _refine_in_fine_band(self, views, images, prepared, result: FrameResult) -> FrameResult:
         """The default mode's last step: the pose refined on the edges within ``fine_band_px`` of itself.
@@ -198,7 +199,7 @@ class FrameFitting:
             generations=result.generations + counter.generations, evaluations=result.evaluations + counter.evaluations,
             contours=tuple(o.contour for o in observations), correspondences=tuple(matches),
             covariance=refinement.covariance, elapsed=result.elapsed + elapsed, timings=timings,
-            support=check.support, region_agreement=check.region_agreement)
+            support=check.support, region_agreement=check.region_agreement, determinacy=self._determinacy(refinement))
 
     def _fit(self, observations, counter, *, range_factor: float = 1.0):
         """The frame's pose from the current one (GA first at frame 0, then the shape fit); ``(pose, refinement)``."""
@@ -228,6 +229,30 @@ class FrameFitting:
         check = check_pose(pose.apply(self._vertices), self._topology, views, observations, matches, median_distance,
                            self._config, evidence, first_frame=self._frame_index == 0)
         return pose, refinement, matches, check
+
+    def _determinacy(self, refinement) -> Determinacy:
+        """How well the views determine a local fit's pose (not measured after a bare GA)."""
+        if refinement is None:
+            return NOT_MEASURED
+        return pose_determinacy(refinement.information, self._config.ok_max_error_mm, self._config.ok_max_error_deg)
+
+    def _judge_track(self, views, result: FrameResult, *, fitted_shape: bool) -> FrameResult:
+        """The tests of the track on a frame that passed the image tests (:attr:`FrameResult.passed_image_tests`).
+
+        The views must determine the pose; and a shape fitted at frame 0
+        (``fitted_shape``: in this frame) is only trusted if that frame's pose
+        was: a start far off is fitted with a shape that absorbs the error,
+        and later frames can then fit the images well with both wrong.
+        """
+        if fitted_shape:
+            # Kept as long as this shape is (until a reset or the next frame 0 fits it again).
+            self._untrusted_shape = result.lost_reason
+        if result.lost:
+            return result
+        reason = check_determinacy(result.determinacy, views, result.pose.translation, self._config)
+        if not reason and self._untrusted_shape:
+            reason = f"the shape fitted at frame 0 is not trusted: that frame was lost ({self._untrusted_shape})"
+        return dataclasses.replace(result, lost_reason=reason, passed_image_tests=True) if reason else result
 
     @property
     def _robust_scale(self) -> float | None:

@@ -9,8 +9,7 @@ The paper's pipeline (Sect. 2.2--2.3):
 2. **Pose** at t = 0 by minimising F_pose (Eq. 5), then **shape**: the SSM
    weights minimising F_shape (Eq. 6) at that pose, then the pose again. The
    shape is then fixed.
-3. **Tracking**: frame t starts from frame t-1's pose. (Default mode: a frame 0
-   that fails its loss tests starts no track; the next frame is a frame 0 again.)
+3. **Tracking**: frame t starts from frame t-1's pose.
 
 Two modes share every step but the optimiser:
 
@@ -107,6 +106,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._lost_in_row = 0
         self._started = False
         self._scale = 1.0
+        # Why the frame 0 the shape was fitted at was lost ("": it was not, or no shape was fitted).
+        self._untrusted_shape = ""
 
     @property
     def config(self) -> TrackerConfig:
@@ -161,9 +162,11 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._started = False
         self._rng = np.random.default_rng(self._config.seed)
         self._imaging.reset()
-        if not self._shape_fixed:
-            self._weights = np.zeros(len(self._model.variances))
+        if not self._shape_known:
+            # A shape fitted at frame 0 belongs to that track (the next frame 0 fits it again).
+            self._weights, self._shape_fixed = np.zeros(len(self._model.variances)), False
             self._vertices = self._model.instance(self._weights)
+            self._untrusted_shape = ""
 
     def initialise(self, views, landmarks_a, landmarks_b) -> InitialPose:
         """Landmark initialisation (paper Sect. 2.2, Eq. 3--4), from any 4 or more of the model's landmarks.
@@ -277,7 +280,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             return self._acquire(views, images, masks)
         result = self._track_frame(views, images, masks)
         if self._config.initialisation == "auto" and self._frame_index > 1:
-            self._lost_in_row = self._lost_in_row + 1 if result.lost else 0
+            self._lost_in_row = self._lost_in_row + 1 if result.lost and not result.passed_image_tests else 0
             if self._lost_in_row >= self._config.reacquire_after_lost:
                 # Re-acquire at the next frame: the knee, the shape, its scale and the polarity stay.
                 self._scale = float(self._pose.scale)
@@ -287,7 +290,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
     def _track_frame(self, views, images, masks) -> FrameResult:
         """:meth:`track_images` from the current pose (the frame's pose is committed)."""
         started = time.perf_counter()
-        unfitted_shape = (self._weights, self._vertices, self._shape_fixed)
+        shape_open = not self._shape_fixed  # the shape is fitted in this frame if it gets fixed
         if self._frame_index == 0:
             self._decide_polarities(views, images, masks, self._pose)
         prepared = tuple(self._imaging.prepare(index, image, mask)
@@ -320,7 +323,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                                                                       "timings")})
         elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
-        result = self._commit(result, unfitted_shape)
+        result = self._commit(self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed))
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
         timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
@@ -348,8 +351,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         contours = tuple(contours)
         if len(contours) != 2:
             raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
-        unfitted_shape = (self._weights, self._vertices, self._shape_fixed)
-        return self._commit(self._solve(views, tuple((contour, None) for contour in contours)), unfitted_shape)
+        shape_open = not self._shape_fixed  # the shape is fitted in this frame if it gets fixed
+        result = self._solve(views, tuple((contour, None) for contour in contours))
+        return self._commit(self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed))
 
     # ------------------------------------------------------------- internals
     def _use_model(self, side) -> None:
@@ -364,19 +368,14 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             self._topologies[side] = MeshTopology.from_faces(model.faces, len(model.mean))
         return self._topologies[side]
 
-    def _commit(self, result: FrameResult, unfitted_shape: tuple) -> FrameResult:
-        """Start the next frame from ``result`` (or not); ``unfitted_shape`` is the shape before this frame's fit."""
-        if self._frame_index == 0 and result.lost and self._config.mode == "default":
-            # No track starts from a frame 0 that failed its tests (a wrong frame-0 pose passes the weaker tests
-            # of the next frames while it converges: JTML with rough clicks gave a frame 1 OK 9 deg off): the
-            # next frame is fitted as a frame 0 again, from the same start, with the shape not yet fitted.
-            self._weights, self._vertices, self._shape_fixed = unfitted_shape
-            return dataclasses.replace(result, lost_reason=f"not initialised (the next frame is a frame 0 again): "
-                                                           f"{result.lost_reason}")
+    def _commit(self, result: FrameResult) -> FrameResult:
+        """Start the next frame from ``result`` (or from the last good pose); ``result`` is returned."""
         # Default mode keeps the last good pose when a frame is lost, so that
         # the next frame searches from it instead of from a drifted pose; the
         # paper's frame t always starts from frame t-1's result.
-        if not result.lost or self._config.mode == "paper" or self._frame_index == 0:
+        # A pose lost by a test of the track (determinacy, an untrusted shape) passed the image tests: the next
+        # frame starts from it.
+        if not result.lost or result.passed_image_tests or self._config.mode == "paper" or self._frame_index == 0:
             self._pose = result.pose
         self._frame_index += 1
         return result
