@@ -122,10 +122,10 @@ class FrameFitting:
             if len(contour) < self._config.min_contour_pixels:
                 # Nothing to fit (the bone left the band or the image): report, do not move.
                 hint = polarity_hint(self._pose.apply(self._vertices), self._topology, views, evidence)
-                return FrameResult(self._frame_index, self._pose, self._weights.copy(), np.inf, np.inf, np.inf,
-                                   f"view {name}: only {len(contour)} contour pixels near the predicted silhouette "
-                                   f"(min_contour_pixels {self._config.min_contour_pixels}){hint}", 0, 0, contours,
-                                   (), np.zeros((6, 6)), 0.0, {"matching": 0.0, "optimiser": 0.0})
+                return FrameResult.unfitted(self._frame_index, self._pose, self._weights,
+                                            f"view {name}: only {len(contour)} contour pixels near the predicted "
+                                            f"silhouette (min_contour_pixels {self._config.min_contour_pixels}){hint}",
+                                            contours=contours)
         observations = [ContourObservation(view, contour) for view, contour in zip(views, contours)]
         started = time.perf_counter()
         counter = WorkCounter()
