@@ -61,7 +61,7 @@ benchmark-live: $(STAMP)
 # number, overlays, our poses); a few minutes. JTML_ARGS adds options, e.g.
 # make jtml JTML_ARGS="--frames 5 --modes default -o /tmp/jtml"
 jtml: $(STAMP)
-	$(PY) -m femtrack_ros.benchmarks.jtml -o docs/jtml --landmarks docs/jtml/landmarks_frame000.yaml \
+	$(PY) -m femtrack_ros.benchmarks.jtml -o docs/jtml --landmarks docs/jtml/clicks_frame000.yaml \
 		--model-landmarks docs/jtml/femur0_landmarks.yaml $(JTML_ARGS)
 
 # Build products and caches; the venv stays (distclean removes it too).

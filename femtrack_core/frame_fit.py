@@ -36,7 +36,7 @@ from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import contour_outline, outer_contour_edges, outer_outline
 from femtrack_core.transform import SimilarityTransform
 
-__all__ = ["FrameFitting", "support_rank"]
+__all__ = ["FrameFitting", "pose_step", "support_rank"]
 
 
 class FrameFitting:
@@ -104,13 +104,16 @@ class FrameFitting:
 
         return tuple(self._views_executor().map(edges, range(2)))
 
-    def _solve(self, views, edges, images=None, prepared=None, *, assess: bool = True) -> FrameResult:
+    def _solve(self, views, edges, images=None, prepared=None, *, assess: bool = True,
+               local: bool = False) -> FrameResult:
         """One frame's pose (and shape at t = 0); the pose and frame index are left to the tracker (``_commit``).
 
         ``edges`` holds ``(contour, directions or None)`` per view; with
         ``images`` and ``prepared`` the loss tests use the images too.
         ``assess=False`` leaves the loss tests to the caller: the result is
         LOST (:data:`_NOT_JUDGED`) until a later step judges a pose.
+        ``local=True``: the local fit of a tracked frame even at frame 0 (no
+        GA, no shape fit: :meth:`_fit_to_fixed_point`).
         """
         if self._pose is None:
             raise RuntimeError("track: the tracker is not initialised; call initialise() with landmarks first")
@@ -132,9 +135,10 @@ class FrameFitting:
         start = self._pose.apply(self._vertices)
         self._edge_masks = [self._outline_edges(start, view) for view in views]
         shape = (self._weights, self._vertices, self._shape_fixed)
-        fitted = self._assess(views, observations, *self._fit(observations, counter), evidence, judge=assess)
+        fitted = self._assess(views, observations, *self._fit(observations, counter, local=local), evidence,
+                              judge=assess)
         config = self._config
-        if self._frame_index == 0 and config.mode == "default" and (
+        if self._frame_index == 0 and not local and config.mode == "default" and (
                 fitted[3].lost or min(fitted[3].support) < config.frame0_retry_support):
             # Frame 0 fitted poorly: clicks or an initial pose farther off than the GA's spread. A wider
             # search from the same start, with the shape fitted again; the better-supported fit wins.
@@ -201,10 +205,46 @@ class FrameFitting:
             covariance=refinement.covariance, elapsed=result.elapsed + elapsed, timings=timings,
             support=check.support, region_agreement=check.region_agreement, determinacy=self._determinacy(refinement))
 
-    def _fit(self, observations, counter, *, range_factor: float = 1.0):
+    def _fit_to_fixed_point(self, views, images, prepared, result: FrameResult) -> tuple[FrameResult, bool]:
+        """A pose recovered from an untrusted start, fitted again from itself until it stops moving.
+
+        A local fit from a wrong start can stop on its way to the right pose
+        (the edge band it started with held only part of the outline), where
+        the image tests may pass as well as at the right pose; the next fit
+        from there moves on. So up to ``recovery_fits`` times: the edges
+        around the pose, the local fit, the fine band, the loss tests.
+        Returns ``(result, converged)``: the last fit, judged by the loss
+        tests; if it still moved the pose by more than ``converged_step`` and
+        passed them, LOST "not converged" (the image tests passed: the next
+        frame starts from it).
+        """
+        config = self._config
+        start, attempts = self._pose, [result]
+        try:
+            for _ in range(config.recovery_fits):
+                self._pose = attempts[-1].pose
+                edges = self._edges(views, images, prepared)
+                again = self._solve(views, edges, images, prepared, assess=False, local=True)
+                if np.isfinite(again.median_distance):
+                    again = self._refine_in_fine_band(views, images, prepared, again)
+                turned, moved = pose_step(attempts[-1].pose, again.pose, self._vertices)
+                attempts.append(again)
+                if turned <= config.converged_step and moved <= config.converged_step:
+                    return again.with_work_of(*attempts[:-1]), True
+        finally:
+            self._pose = start
+        last = attempts[-1].with_work_of(*attempts[:-1])
+        if last.lost:
+            return last, False
+        reason = (f"not converged after a lost frame: {len(attempts)} fits, each from the last one's pose; the last "
+                  f"still turned it {turned:.1f} deg and moved it {moved:.1f} mm (converged_step "
+                  f"{config.converged_step:g})")
+        return dataclasses.replace(last, lost_reason=reason, passed_image_tests=True), False
+
+    def _fit(self, observations, counter, *, range_factor: float = 1.0, local: bool = False):
         """The frame's pose from the current one (GA first at frame 0, then the shape fit); ``(pose, refinement)``."""
         config = self._config
-        first_frame = self._frame_index == 0
+        first_frame = self._frame_index == 0 and not local
         pose, refinement = self._optimise_pose(observations, self._pose, counter, global_search=first_frame,
                                                range_factor=range_factor)
         if first_frame and not self._shape_fixed:
@@ -320,3 +360,12 @@ _NOT_JUDGED = PoseCheck("pose not judged by the loss tests", (float("nan"), floa
 def support_rank(check: PoseCheck) -> tuple:
     """Which of two fits of a frame is better: a trusted one, then the one with the better-supported view."""
     return (not check.lost, float(np.nan_to_num(min(check.support), nan=0.0)))
+
+
+def pose_step(before: SimilarityTransform, after: SimilarityTransform, vertices) -> tuple[float, float]:
+    """How far ``after`` is from ``before``: ``(rotation angle deg, displacement of the vertices' centroid mm)``."""
+    centroid = np.mean(vertices, axis=0)
+    turned = np.degrees((before.rotation.inv() * after.rotation).magnitude())
+    moved = np.linalg.norm(after.apply(centroid[None])[0] - before.apply(centroid[None])[0])
+    return float(turned), float(moved)
+

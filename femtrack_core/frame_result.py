@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -99,6 +99,13 @@ class FrameResult:
         return cls(frame_index, pose, np.array(shape_weights, dtype=float), np.inf, np.inf, np.inf, reason, 0, 0,
                    tuple(contours), (), np.zeros((6, 6)), elapsed, {"matching": 0.0, "optimiser": elapsed},
                    tuple(support), tuple(region_agreement))
+
+    def with_work_of(self, *earlier: "FrameResult") -> "FrameResult":
+        """This attempt at a frame, with the work of the ``earlier`` ones added (generations, evaluations, times)."""
+        attempts = (*earlier, self)
+        return replace(self, generations=sum(a.generations for a in attempts),
+                       evaluations=sum(a.evaluations for a in attempts), elapsed=sum(a.elapsed for a in attempts),
+                       timings={stage: sum(a.timings.get(stage, 0.0) for a in attempts) for stage in self.timings})
 
     @property
     def lost(self) -> bool:

@@ -26,7 +26,10 @@ Two modes share every step but the optimiser:
   (the landmark pose can be several mm and degrees off) and, wider, when a
   frame is lost (:attr:`FrameResult.lost_reason`). The converged pose is
   refined once more on the edges within ``fine_band_px`` of its own outline,
-  where the edges of neighbouring structures no longer pull. A bone does not change
+  where the edges of neighbouring structures no longer pull. After a lost
+  frame the recovered pose is fitted again from itself until it stops moving
+  (``recovery_fits``): a fit from a wrong start can stop half-way where the
+  image tests pass. A bone does not change
   size: the scale is fitted with the shape at t = 0 and then fixed (a known
   shape keeps scale 1), so frames are tracked with the 6 rigid degrees of
   freedom. Each pose comes with a covariance (:class:`Refinement`).
@@ -108,6 +111,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._scale = 1.0
         # Why the frame 0 the shape was fitted at was lost ("": it was not, or no shape was fitted).
         self._untrusted_shape = ""
+        # Whether the current pose is a start the last frame did not trust (default mode: recovery_fits).
+        self._start_untrusted = False
 
     @property
     def config(self) -> TrackerConfig:
@@ -160,6 +165,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._frame_index = 0
         self._lost_in_row = 0
         self._started = False
+        self._start_untrusted = False
         self._rng = np.random.default_rng(self._config.seed)
         self._imaging.reset()
         if not self._shape_known:
@@ -303,7 +309,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         result = self._solve(views, edges, images, prepared, assess=not fine)
         if fine and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
+        recovering = fine and self._start_untrusted
         if result.lost and fine:
+            recovering = True
             started = time.perf_counter()
             wider = self._edges(views, images, prepared, band_px=self._config.recovery_band_px)
             retry = self._solve(views, wider, images, prepared)
@@ -313,7 +321,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             edges = self._edges(views, images, prepared)
             self._pose = last_good
             extracted += time.perf_counter() - started - retry.elapsed
-            confirmed = _combined(result, retry, self._solve(views, edges, images, prepared))
+            confirmed = self._solve(views, edges, images, prepared).with_work_of(result, retry)
             if not confirmed.lost:
                 confirmed = self._refine_in_fine_band(views, images, prepared, confirmed)
             # Still lost: keep the first attempt (near the prediction), flagged
@@ -323,7 +331,15 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                                                                       "timings")})
         elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
+            # A known shape at a lost frame 0: the pose may have stopped half-way from clicks far off (an SSM
+            # shape fitted there is not trusted anyway, see _judge_track).
+            recovering = result.lost and self._shape_known
+        converged = True
+        if recovering and self._config.recovery_fits > 0 and (not result.lost or self._frame_index == 0):
+            result, converged = self._fit_to_fixed_point(views, images, prepared, result)
         result = self._commit(self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed))
+        # The next frame starts from a pose the image tests refused, or from one still moving: it is recovering.
+        self._start_untrusted = (result.lost and not result.passed_image_tests) or not converged
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
         timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
@@ -379,14 +395,6 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             self._pose = result.pose
         self._frame_index += 1
         return result
-
-def _combined(*attempts: FrameResult) -> FrameResult:
-    """The last attempt at a frame, with the work of all of them (generations, evaluations, times)."""
-    return dataclasses.replace(
-        attempts[-1], generations=sum(a.generations for a in attempts),
-        evaluations=sum(a.evaluations for a in attempts), elapsed=sum(a.elapsed for a in attempts),
-        timings={stage: sum(a.timings[stage] for a in attempts) for stage in attempts[-1].timings})
-
 
 def _check_views(views) -> tuple[XRayView, XRayView]:
     views = tuple(views)

@@ -137,6 +137,19 @@ class TrackerConfig:
     recovery_band_px : float, px
         Default mode, :meth:`FemurTracker.track_images`: the band of the
         second attempt at a lost frame.
+    recovery_fits : int
+        Default mode, :meth:`FemurTracker.track_images`: a pose recovered
+        from an untrusted start (the frame after one lost by the image tests,
+        or found by the second attempt; and a known shape's lost frame 0) is
+        fitted again from itself, up to this many times, until a fit moves
+        it by at most ``converged_step``; one still moving is LOST ("not
+        converged": a fit that stopped on its way from a wrong start can pass
+        the image tests as well as the right pose) and the next frame starts
+        from it. 0: no such fits.
+    converged_step : float, deg and mm
+        ``recovery_fits``: a pose has converged when a fit from it turns it by
+        at most this many degrees and moves the model's centroid by at most
+        this many millimetres.
     edge_polarity_min_cosine : float or None
         Default mode, :meth:`FemurTracker.track_images`: keep only edges whose
         image gradient agrees in direction and sign (cosine above this) with
@@ -200,6 +213,8 @@ class TrackerConfig:
     band_px: float = 25.0
     recovery_band_px: float = 100.0
     fine_band_px: float = 8.0
+    recovery_fits: int = 4
+    converged_step: float = 0.5
     edge_polarity_min_cosine: float | None = 0.5
     initialisation: str = "landmarks"
     auto_orientations: int = 1000
@@ -252,6 +267,9 @@ class TrackerConfig:
         positive("band_px", self.band_px)
         positive("recovery_band_px", self.recovery_band_px)
         positive("fine_band_px", self.fine_band_px)
+        if isinstance(self.recovery_fits, bool) or int(self.recovery_fits) != self.recovery_fits or self.recovery_fits < 0:
+            raise ValueError(f"recovery_fits: expected an integer >= 0, got {self.recovery_fits!r}")
+        positive("converged_step", self.converged_step)
         if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:
             raise ValueError(f"edge_polarity_min_cosine: expected None or a number in (-1, 1), "
                              f"got {self.edge_polarity_min_cosine!r}")

@@ -40,14 +40,18 @@ def test_the_committed_implant_landmarks_are_the_rule_s(tmp_path):
 
 
 @needs_data
-def test_landmarks_file_loads_and_its_rays_meet(data):
+def test_clicks_file_loads_and_its_rays_meet(data):
+    """The committed hand clicks: in the images, and rays of a landmark clicked in both views nearly meet."""
     views = data[0]
-    pixels_a, pixels_b = read_landmarks(DOCS / "landmarks_frame000.yaml", jtml_implant.IMPLANT_LANDMARK_NAMES)
+    pixels_a, pixels_b = read_landmarks(DOCS / "clicks_frame000.yaml", jtml_implant.IMPLANT_LANDMARK_NAMES)
     assert pixels_a.shape == pixels_b.shape == (len(jtml_implant.IMPLANT_LANDMARK_NAMES), 2)
+    both = ~np.isnan(pixels_a).any(axis=1) & ~np.isnan(pixels_b).any(axis=1)
+    assert both.sum() >= 2 and (~np.isnan(pixels_a).any(axis=1) | ~np.isnan(pixels_b).any(axis=1)).sum() >= 4
     for view, pixels in zip(views, (pixels_a, pixels_b)):
-        assert np.all(view.contains(pixels))
-    _, gaps = triangulate(views[0].back_project(pixels_a), views[1].back_project(pixels_b))
-    assert gaps.max() < 0.2  # projections of one pose, rounded to 0.1 px
+        clicked = pixels[~np.isnan(pixels).any(axis=1)]
+        assert np.all(view.contains(clicked))
+    _, gaps = triangulate(views[0].back_project(pixels_a[both]), views[1].back_project(pixels_b[both]))
+    assert gaps.max() < 3.0  # mm: clicked by eye with the epipolar lines as a guide
 
 
 @needs_data
@@ -55,7 +59,7 @@ def test_three_frames_through_import_and_track_reproduce_the_committed_track(dat
     """The product path: every frame OK, on the committed poses (0.3 mm, 0.3 deg), fitting the outline."""
     from femtrack_ros.benchmarks.jtml import read_states, run_tracks
 
-    _, bags = run_tracks(jtml_dir(), 3, ["default"], DOCS / "landmarks_frame000.yaml", DOCS / "femur0_landmarks.yaml",
+    _, bags = run_tracks(jtml_dir(), 3, ["default"], DOCS / "clicks_frame000.yaml", DOCS / "femur0_landmarks.yaml",
                          tmp_path)
     track = read_states(bags["default"])
     assert track["statuses"] == ["INITIALISING", "OK", "OK"], track["messages"]

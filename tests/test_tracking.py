@@ -240,3 +240,28 @@ def test_a_shape_fitted_at_a_lost_frame_0_is_not_trusted_later(model, sequence):
     assert result.lost and result.passed_image_tests, result.lost_reason
     assert result.lost_reason.startswith("the shape fitted at frame 0 is not trusted: that frame was lost (median")
     assert tracker.pose is result.pose  # the track goes on from it
+
+
+def test_after_a_lost_frame_the_pose_is_fitted_until_it_stops_moving(model, sequence):
+    """A pose recovered after a lost frame must be a fixed point of the fit; one still moving is LOST."""
+    first, second = sequence.frames[:2]
+    empty = tuple(np.zeros_like(image) for image in second.images)
+
+    def after_a_lost_frame(config):
+        tracker = FemurTracker(model, config, shape_weights=sequence.true_weights)
+        tracker.initialise_from_pose(first.true_pose.perturbed(np.array([3.0, 0, 0, 0, 2.0, 0, 0])))
+        assert not tracker.track_images(first.views, first.images).lost
+        assert tracker.track_images(second.views, empty).lost
+        return tracker, tracker.track_images(second.views, second.images)
+
+    _, result = after_a_lost_frame(TrackerConfig(seed=3))
+    assert not result.lost, result.lost_reason
+    assert np.abs(pose_error(result.pose, second.true_pose)).max() < 0.5
+    # A step no fit can meet: the pose still moves after every fit, so it is not trusted, and the next
+    # frame starts from it (it passed the image tests).
+    tracker, result = after_a_lost_frame(TrackerConfig(seed=3, recovery_fits=1, converged_step=1e-9))
+    assert result.lost and result.passed_image_tests
+    assert result.lost_reason.startswith("not converged after a lost frame: 2 fits"), result.lost_reason
+    assert tracker.pose is result.pose
+    with pytest.raises(ValueError, match="recovery_fits: expected an integer >= 0, got -1"):
+        TrackerConfig(recovery_fits=-1)

@@ -37,10 +37,14 @@ MODES = ("default", "paper")
 DEFAULT_WORK = Path("out") / "jtml"
 DEFAULT_OUTPUT = DEFAULT_WORK / "report"
 #: Provenance of the committed frame-0 clicks, stated in the report.
-CLICKS_PROVENANCE = (
-    "They are not a human's clicks: the implant's landmarks projected with a pose our tracker found at frame 0 "
-    "in an earlier version (issue 6), where an image-only orientation search had been placed at JTML's frame-0 "
-    "position; so they still carry JTML's frame-0 position. The tracking itself uses nothing of JTML's.")
+def clicks_provenance(path) -> str:
+    """Where the frame-0 clicks come from: the clicks file's leading comment lines, joined."""
+    lines = []
+    for line in Path(path).read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        lines.append(line.lstrip("#").strip())
+    return " ".join(lines) or f"{path} says nothing about where its clicks come from."
 
 
 def run_tracks(root, frames: int, modes, clicks, model_landmarks, work: Path) -> tuple[list, dict]:
@@ -67,7 +71,9 @@ def run_tracks(root, frames: int, modes, clicks, model_landmarks, work: Path) ->
                         "--model", str(stl), "--model-landmarks", str(model_landmarks), "--landmarks", str(clicks),
                         "-o", str(bag)]
     commands = ["femtrack import " + " ".join(import_arguments)]
-    if not bag.exists() and import_command.main(import_arguments) != 0:
+    if bag.exists():
+        shutil.rmtree(bag)  # imported again: the clicks or the model may have changed since
+    if import_command.main(import_arguments) != 0:
         raise RuntimeError("femtrack import failed (see above)")
     outputs = {}
     for mode in modes:
@@ -158,7 +164,8 @@ def main(argv=None) -> int:
     initial = {mode: track["messages"][0] for mode, track in tracks.items()}
     results = {
         "commands": commands, "frames": frames, "n_rows": jts.shape[1], "tracks": tracks,
-        "initial_message": initial, "clicks_provenance": CLICKS_PROVENANCE, "fits": fits,
+        "initial_message": initial, "clicks_file": str(arguments.landmarks),
+        "clicks_provenance": clicks_provenance(arguments.landmarks), "fits": fits,
         "positions": positions,
         "position_3d": {mode: (float(np.linalg.norm(d["world"], axis=1).mean()),
                                float(np.linalg.norm(d["world"], axis=1).max())) for mode, d in positions.items()},

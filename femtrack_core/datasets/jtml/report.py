@@ -118,7 +118,7 @@ def report(results: dict) -> str:
     lines += [f"* {mode}: `{text}`" for mode, text in results["initial_message"].items()]
     lines += [
         "",
-        "Frame-0 clicks: `docs/jtml/landmarks_frame000.yaml` (`name, view, u, v`; view a = Cam1). "
+        f"Frame-0 clicks: `{results['clicks_file']}` (`name, view, u, v`; view a = Cam1). "
         + results["clicks_provenance"],
         "",
         "## Tracking (the tracker's own verdicts)",
