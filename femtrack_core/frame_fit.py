@@ -30,7 +30,7 @@ from femtrack_core.cost import ContourObservation, match_views
 from femtrack_core.frame_result import FrameResult, WorkCounter
 from femtrack_core.local_optimiser import Refinement, refine_pose
 from femtrack_core.loss_detection import (NOT_MEASURED, Determinacy, PoseCheck, ViewEvidence, check_determinacy,
-                                          check_pose, polarity_hint, pose_determinacy)
+                                          check_pose, check_shape, polarity_hint, pose_determinacy)
 from femtrack_core.pose_search import search_pose_ga
 from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import contour_outline, outer_contour_edges, outer_outline
@@ -268,6 +268,11 @@ class FrameFitting:
             return pose, refinement, matches, _NOT_JUDGED
         check = check_pose(pose.apply(self._vertices), self._topology, views, observations, matches, median_distance,
                            self._config, evidence, first_frame=self._frame_index == 0)
+        if not check.lost and self._frame_index == 0 and not self._shape_known:
+            # The shape fitted in this frame 0 (an SSM's): pose and shape can absorb each other's error.
+            reason = check_shape(self._weights, self._model.variances, self._config)
+            if reason:
+                check = dataclasses.replace(check, reason=reason)
         return pose, refinement, matches, check
 
     def _determinacy(self, refinement) -> Determinacy:

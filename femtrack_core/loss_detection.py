@@ -38,6 +38,11 @@ direction (the other degrees of freedom re-fitted); if that is below
 ``min_determinacy_mm`` (RMS over the contour pixels), the frame is lost,
 "pose not determined by the views", though the tracker goes on from it (the
 fit is not known to be wrong, only not known to be right).
+
+At frame 0 an SSM's shape is fitted with the pose, and the two can absorb
+each other's error (a femur turned about its long axis and condyles reshaped
+to match): :func:`check_shape` refuses a fitted shape the model's own prior
+calls implausible, and the tracker then trusts no later frame fitted with it.
 """
 
 from __future__ import annotations
@@ -45,6 +50,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.stats import chi2
 
 from femtrack_core.imaging import bright_fraction, outline_contrast
 from femtrack_core.kernels import nearest_neighbours
@@ -270,6 +276,42 @@ def check_determinacy(determinacy: Determinacy, views, centre, config) -> str:
             f"model's outline by only {determinacy.rise_mm:.2f} mm RMS (min_determinacy_mm "
             f"{config.min_determinacy_mm:g}), so edge or calibration errors of that size could hide an error that "
             f"large")
+
+
+def check_shape(weights, variances, config) -> str:
+    """Why a fitted SSM shape is not trusted (``""``: it is): farther from the mean than nearly every shape.
+
+    Under the model's Gaussian prior the squared Mahalanobis distance
+    ``sum(w_m^2 / variance_m)`` of its shapes follows a chi-squared law of
+    ``M`` degrees of freedom; a shape beyond all but ``min_shape_probability``
+    of them is implausible. Fitted at frame 0 with the pose, it is what a pose
+    and shape that absorbed each other's error look like (clicks far off
+    turned the femur about its long axis and the shape followed), while the
+    LLP26 subjects held out of the SSM measure 3.9-4.9 with 19-21 modes.
+
+    Parameters
+    ----------
+    weights : (M,) float, mm
+        The fitted shape's weights.
+    variances : (M,) float, mm^2
+        The model's mode variances.
+    config : TrackerConfig
+        ``min_shape_probability`` (0: no test).
+    """
+    weights = np.asarray(weights, dtype=float)
+    variances = np.asarray(variances, dtype=float)
+    if weights.shape != variances.shape:
+        raise ValueError(f"weights: expected shape {variances.shape} (one per mode), got {weights.shape}")
+    if config.min_shape_probability <= 0.0 or len(weights) == 0:
+        return ""
+    distance = float(np.sqrt(np.sum(weights ** 2 / variances)))
+    limit = float(np.sqrt(chi2.isf(config.min_shape_probability, len(weights))))
+    if distance <= limit:
+        return ""
+    return (f"the fitted shape is implausible for the shape model: Mahalanobis distance {distance:.2f} from the mean "
+            f"shape, beyond all but {100 * config.min_shape_probability:g} % of its shapes ({limit:.2f}, "
+            f"{len(weights)} modes; min_shape_probability); pose and shape may have absorbed each other's error "
+            f"(clicks off?)")
 
 
 def polarity_hint(world_vertices, topology, views, evidence) -> str:

@@ -87,6 +87,12 @@ class TrackerConfig:
         distances by less than this RMS
         (:func:`~femtrack_core.loss_detection.check_determinacy`); the
         tracker goes on from it. 0: no test.
+    min_shape_probability : float
+        Frame 0 of an SSM: the fitted shape is not trusted (the frame is
+        lost, and so are the later frames fitted with it) if its squared
+        Mahalanobis distance from the mean shape is beyond all but this
+        fraction of the model's shapes (chi-squared, one degree of freedom
+        per mode; :func:`~femtrack_core.loss_detection.check_shape`). 0: no test.
     ok_max_error_mm, ok_max_error_deg : float, mm and deg
         The pose error status OK promises not to exceed (the determinacy test's move).
     image_polarity : {"auto", "bright", "dark"}
@@ -193,11 +199,12 @@ class TrackerConfig:
     recovery_range_factor: float = 2.0
     min_inside_fraction: float = 0.5
     min_contour_pixels: int = 20
-    min_support: float = 0.4
+    min_support: float = 0.5
     support_px: float = 4.0
     min_region_agreement: float = 0.6
     frame0_retry_support: float = 0.6
     min_determinacy_mm: float = 0.25
+    min_shape_probability: float = 0.001
     ok_max_error_mm: float = 3.0
     ok_max_error_deg: float = 3.0
     image_polarity: str = "auto"
@@ -236,6 +243,8 @@ class TrackerConfig:
         positive_int("refine_iterations", self.refine_iterations)
         positive("robust_scale_mm", self.robust_scale_mm)
         positive("lost_residual_mm", self.lost_residual_mm)
+        if not 0.0 <= self.min_shape_probability < 1.0:
+            raise ValueError(f"min_shape_probability: expected a number in [0, 1), got {self.min_shape_probability!r}")
         if not self.min_determinacy_mm >= 0.0:
             raise ValueError(f"min_determinacy_mm: expected a number >= 0, got {self.min_determinacy_mm!r}")
         positive("ok_max_error_mm", self.ok_max_error_mm)

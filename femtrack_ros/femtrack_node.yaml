@@ -34,7 +34,7 @@
     # A frame is lost if the median silhouette-to-contour distance stays above this after the global search; a number in [0.01, 100] (mm)
     lost_residual_mm: 1.5
     # A frame is lost if less than this fraction of the model's outer outline has an image edge of the model's polarity within 4 px; a number in [0, 1]
-    min_support: 0.4
+    min_support: 0.5
     # Default mode: a frame is lost ('pose not determined by the views') if moving the pose 3 mm or turning it 3 deg along its weakest direction changes the outline's point-to-ray distances by less than this RMS (views a few degrees apart barely see depth); 0: no test; a number in [0, 10] (mm)
     min_determinacy_mm: 0.25
     # How the images show bone: 'auto' (decided per view at initialisation), 'bright' (bone bright, as DRRs) or 'dark' (bone dark, the usual fluoroscopy display); one of 'auto', 'bright', 'dark'; read-only

@@ -221,7 +221,7 @@ SPECS = (
          ">= edge_low_threshold", low=0.0, high=1.0, live=True, tracker=True),
     Spec("lost_residual_mm", 1.5, "A frame is lost if the median silhouette-to-contour distance stays above this "
          "after the global search", low=0.01, high=100.0, unit="mm", live=True, tracker=True),
-    Spec("min_support", 0.4, "A frame is lost if less than this fraction of the model's outer outline has an "
+    Spec("min_support", 0.5, "A frame is lost if less than this fraction of the model's outer outline has an "
          "image edge of the model's polarity within 4 px", low=0.0, high=1.0, live=True, tracker=True),
     Spec("min_determinacy_mm", 0.25, "Default mode: a frame is lost ('pose not determined by the views') if moving "
          "the pose 3 mm or turning it 3 deg along its weakest direction changes the outline's point-to-ray distances "

@@ -265,3 +265,40 @@ def test_after_a_lost_frame_the_pose_is_fitted_until_it_stops_moving(model, sequ
     assert tracker.pose is result.pose
     with pytest.raises(ValueError, match="recovery_fits: expected an integer >= 0, got -1"):
         TrackerConfig(recovery_fits=-1)
+
+
+def test_a_shape_beyond_the_model_s_prior_is_not_trusted():
+    """Mahalanobis distance against the chi-squared quantile of M degrees of freedom."""
+    from scipy.stats import chi2
+
+    from femtrack_core.loss_detection import check_shape
+
+    variances = np.array([400.0, 100.0, 25.0, 4.0])
+    config = TrackerConfig()  # min_shape_probability 0.001
+    limit = np.sqrt(chi2.isf(0.001, 4))  # 4.24
+    assert check_shape(np.sqrt(variances), variances, config) == ""  # 1 SD in every mode: distance 2
+    far = np.sqrt(variances) * 1.1 * limit / 2.0  # distance 1.1 x the limit
+    reason = check_shape(far, variances, config)
+    assert reason.startswith(f"the fitted shape is implausible for the shape model: Mahalanobis distance "
+                             f"{1.1 * limit:.2f} from the mean shape, beyond all but 0.1 % of its shapes "
+                             f"({limit:.2f}, 4 modes"), reason
+    assert check_shape(far, variances, TrackerConfig(min_shape_probability=0.0)) == ""  # no test
+    with pytest.raises(ValueError, match=r"weights: expected shape \(4,\)"):
+        check_shape(far[:3], variances, config)
+    with pytest.raises(ValueError, match="min_shape_probability: expected a number in"):
+        TrackerConfig(min_shape_probability=1.0)
+
+
+def test_an_implausible_frame_0_shape_loses_frame_0_and_the_frames_fitted_with_it(model, sequence):
+    from scipy.stats import chi2
+
+    first, second = sequence.frames[:2]
+    # A limit of 1.5 (the shape fitted here is about 2 from the mean): the fitted shape is refused.
+    probability = float(chi2.sf(1.5 ** 2, len(model.variances)))
+    tracker = FemurTracker(model, TrackerConfig(seed=3, min_shape_probability=probability))
+    tracker.initialise_from_pose(first.true_pose)
+    result = tracker.track_images(first.views, first.images)
+    assert result.lost and "the fitted shape is implausible for the shape model" in result.lost_reason
+    result = tracker.track_images(second.views, second.images)
+    assert result.lost and result.lost_reason.startswith("the shape fitted at frame 0 is not trusted"), \
+        result.lost_reason

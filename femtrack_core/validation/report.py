@@ -30,6 +30,7 @@ import numpy as np
 
 from femtrack_core.validation.evaluation import AXES, UNITS, kruskal_between, remeaned, summarise_errors
 from femtrack_core.validation.protocol import SETUPS
+from femtrack_core.tracker_config import TrackerConfig
 
 SHAPES = ("CT", "SSM")
 
@@ -304,7 +305,8 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict, des
             evidence = [row for row in rows if row["status"]["support"]["false_ok"]]
             if evidence:
                 lines += ["", "The loss test's support (the weaker view's share of the outline with a polarity-consistent "
-                          "edge; `min_support` 0.4) of the true and the false OKs, min / median / max:", "",
+                          f"edge; `min_support` {TrackerConfig().min_support:g}) of the true and the false OKs, min / median / "
+                          "max:", "",
                           "| condition | true OK | false OK |", "|---|---|---|"]
                 for row in evidence:
                     cells = [" / ".join(f"{v:.2f}" for v in row["status"]["support"][kind])
