@@ -97,7 +97,8 @@ class FrameResult:
                  support=(float("nan"), float("nan")), region_agreement=(float("nan"), float("nan"))) -> "FrameResult":
         """A lost frame without a fit (nothing to match): infinite costs, no work but ``elapsed``."""
         return cls(frame_index, pose, np.array(shape_weights, dtype=float), np.inf, np.inf, np.inf, reason, 0, 0,
-                   tuple(contours), (), np.zeros((6, 6)), elapsed, {"matching": 0.0, "optimiser": elapsed},
+                   tuple(contours), (), np.zeros((6, 6)), elapsed,
+                   {"contours": 0.0, "matching": 0.0, "optimiser": elapsed},
                    tuple(support), tuple(region_agreement))
 
     def with_work_of(self, *earlier: "FrameResult") -> "FrameResult":

@@ -302,3 +302,12 @@ def test_an_implausible_frame_0_shape_loses_frame_0_and_the_frames_fitted_with_i
     result = tracker.track_images(second.views, second.images)
     assert result.lost and result.lost_reason.startswith("the shape fitted at frame 0 is not trusted"), \
         result.lost_reason
+
+
+def test_a_frame_lost_without_a_fit_reports_every_stage():
+    from femtrack_core.frame_result import FrameResult
+    from femtrack_core.transform import SimilarityTransform
+
+    result = FrameResult.unfitted(0, SimilarityTransform.identity(), np.zeros(2), "no bone", elapsed=0.5)
+    assert result.timings == {"contours": 0.0, "matching": 0.0, "optimiser": 0.5}
+    assert result.lost and result.lost_reason == "no bone"
