@@ -140,10 +140,11 @@ class AutomaticInitialisation:
         return float(np.sqrt(np.mean(np.sum((posed[0] - posed[1]) ** 2, axis=1))))
 
     def _snapshot(self) -> dict:
-        """What a fit changes: pose, frame index, shape, model, random state, the images' polarity decisions."""
+        """What a fit changes: pose, frame index, shape, trust of the start, model, random state, polarity decisions."""
         return {"pose": self._pose,
                 "frame_index": self._frame_index, "weights": self._weights.copy(), "vertices": self._vertices,
-                "shape_fixed": self._shape_fixed, "untrusted_shape": self._untrusted_shape, "side": self._side,
+                "shape_fixed": self._shape_fixed, "untrusted_shape": self._untrusted_shape,
+                "start_untrusted": self._start_untrusted, "side": self._side,
                 "model": self._model,
                 "topology": self._topology, "rng": copy.deepcopy(self._rng.bit_generator.state),
                 "imaging": copy.deepcopy(self._imaging)}
@@ -152,7 +153,7 @@ class AutomaticInitialisation:
         self._pose, self._frame_index = state["pose"], state["frame_index"]
         self._weights, self._vertices, self._shape_fixed = state["weights"].copy(), state["vertices"], \
             state["shape_fixed"]
-        self._untrusted_shape = state["untrusted_shape"]
+        self._untrusted_shape, self._start_untrusted = state["untrusted_shape"], state["start_untrusted"]
         self._side, self._model, self._topology = state["side"], state["model"], state["topology"]
         self._rng.bit_generator.state = copy.deepcopy(state["rng"])
         self._imaging = copy.deepcopy(state["imaging"])
