@@ -205,36 +205,40 @@ class FrameFitting:
             covariance=refinement.covariance, elapsed=result.elapsed + elapsed, timings=timings,
             support=check.support, region_agreement=check.region_agreement, determinacy=self._determinacy(refinement))
 
-    def _fit_to_fixed_point(self, views, images, prepared, result: FrameResult) -> tuple[FrameResult, bool]:
-        """A pose recovered from an untrusted start, fitted again from itself until it stops moving.
+    def _fit_to_fixed_point(self, views, images, prepared, result: FrameResult, *, band_px: float | None = None,
+                            start: SimilarityTransform | None = None) -> tuple[FrameResult, bool]:
+        """A pose fitted again and again from its own last fit until it stops moving.
 
         A local fit from a wrong start can stop on its way to the right pose
         (the edge band it started with held only part of the outline), where
         the image tests may pass as well as at the right pose; the next fit
         from there moves on. So up to ``recovery_fits`` times: the edges
-        around the pose, the local fit, the fine band, the loss tests.
-        Returns ``(result, converged)``: the last fit, judged by the loss
-        tests; if it still moved the pose by more than ``converged_step`` and
-        passed them, LOST "not converged" (the image tests passed: the next
-        frame starts from it).
+        within ``band_px`` (default ``band_px``) of the pose, the local fit,
+        the fine band, the loss tests; from ``start`` (default
+        ``result.pose``). Returns ``(result, converged)``: the last fit,
+        judged by the loss tests; if it still moved the pose by more than
+        ``converged_step`` and passed them, LOST "not converged" (the image
+        tests passed: the next frame starts from it).
         """
         config = self._config
-        start, attempts = self._pose, [result]
+        saved, attempts = self._pose, [result]
+        previous = result.pose if start is None else start
         try:
             for _ in range(config.recovery_fits):
-                self._pose = attempts[-1].pose
-                edges = self._edges(views, images, prepared)
+                self._pose = previous
+                edges = self._edges(views, images, prepared, band_px=band_px)
                 again = self._solve(views, edges, images, prepared, assess=False, local=True)
                 if np.isfinite(again.median_distance):
                     again = self._refine_in_fine_band(views, images, prepared, again)
-                turned, moved = pose_step(attempts[-1].pose, again.pose, self._vertices)
+                turned, moved = pose_step(previous, again.pose, self._vertices)
                 attempts.append(again)
+                previous = again.pose
                 if turned <= config.converged_step and moved <= config.converged_step:
                     return again.with_work_of(*attempts[:-1]), True
         finally:
-            self._pose = start
+            self._pose = saved
         last = attempts[-1].with_work_of(*attempts[:-1])
-        if last.lost:
+        if last.lost or len(attempts) == 1:
             return last, False
         reason = (f"not converged after a lost frame: {len(attempts)} fits, each from the last one's pose; the last "
                   f"still turned it {turned:.1f} deg and moved it {moved:.1f} mm (converged_step "

@@ -312,23 +312,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         recovering = fine and self._start_untrusted
         if result.lost and fine:
             recovering = True
-            started = time.perf_counter()
-            wider = self._edges(views, images, prepared, band_px=self._config.recovery_band_px)
-            retry = self._solve(views, wider, images, prepared)
-            # Confirm in the normal band around the recovered pose: the wide band
-            # around the last good pose need not cover the whole outline.
-            last_good, self._pose = self._pose, retry.pose
-            edges = self._edges(views, images, prepared)
-            self._pose = last_good
-            extracted += time.perf_counter() - started - retry.elapsed
-            confirmed = self._solve(views, edges, images, prepared).with_work_of(result, retry)
-            if not confirmed.lost:
-                confirmed = self._refine_in_fine_band(views, images, prepared, confirmed)
-            # Still lost: keep the first attempt (near the prediction), flagged
-            # lost, rather than a far pose the wider search settled on.
-            result = confirmed if not confirmed.lost else dataclasses.replace(
-                result, **{name: getattr(confirmed, name) for name in ("generations", "evaluations", "elapsed",
-                                                                      "timings")})
+            result, searched = self._recover(views, images, prepared, result)
+            extracted += searched
         elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
             # A known shape at a lost frame 0: the pose may have stopped half-way from clicks far off (an SSM
@@ -344,6 +329,35 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
         timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
         return dataclasses.replace(result, timings=timings, image_notes=notes)
+
+    def _recover(self, views, images, prepared, result: FrameResult) -> tuple[FrameResult, float]:
+        """Default mode, a frame lost in the search band: ``(the recovered or still lost result, edge time s)``.
+
+        First a walk from the last good pose in the narrower ``walk_band_px``
+        (the search band's clutter, another bone's edges, can pull a fit away
+        where the bone moved a normal step); then the wide search: the GA on
+        the edges of ``recovery_band_px``, confirmed in the normal band. Still
+        lost: the first attempt (near the prediction), flagged lost, rather
+        than a far pose the wider search settled on.
+        """
+        walked, _ = self._fit_to_fixed_point(views, images, prepared, result, band_px=self._config.walk_band_px,
+                                             start=self._pose)
+        if not walked.lost:
+            return walked, 0.0
+        started = time.perf_counter()
+        wider = self._edges(views, images, prepared, band_px=self._config.recovery_band_px)
+        retry = self._solve(views, wider, images, prepared)
+        # Confirm in the normal band around the recovered pose: the wide band
+        # around the last good pose need not cover the whole outline.
+        last_good, self._pose = self._pose, retry.pose
+        edges = self._edges(views, images, prepared)
+        self._pose = last_good
+        extracted = time.perf_counter() - started - retry.elapsed
+        confirmed = self._solve(views, edges, images, prepared).with_work_of(walked, retry)
+        if not confirmed.lost:
+            return self._refine_in_fine_band(views, images, prepared, confirmed), extracted
+        return dataclasses.replace(result, **{name: getattr(confirmed, name) for name in (
+            "generations", "evaluations", "elapsed", "timings")}), extracted
 
     def track(self, views, contours) -> FrameResult:
         """Track one frame from its two views' contour pixels (no images: the loss tests use the contours only).

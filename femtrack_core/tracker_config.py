@@ -143,6 +143,14 @@ class TrackerConfig:
     recovery_band_px : float, px
         Default mode, :meth:`FemurTracker.track_images`: the band of the
         second attempt at a lost frame.
+    walk_band_px : float, px
+        Default mode, :meth:`FemurTracker.track_images`: a frame lost in the
+        search band is first fitted from the last good pose with the edges
+        within this narrower band, again and again around each new pose
+        (``recovery_fits`` times, until it stops moving): the search band's
+        clutter (another bone's edges) can pull a fit away where the bone
+        moved a normal step; then, if still lost, the wide search
+        (``recovery_band_px``, the GA).
     recovery_fits : int
         Default mode, :meth:`FemurTracker.track_images`: a pose recovered
         from an untrusted start (the frame after one lost by the image tests,
@@ -220,6 +228,7 @@ class TrackerConfig:
     band_px: float = 25.0
     recovery_band_px: float = 100.0
     fine_band_px: float = 8.0
+    walk_band_px: float = 16.0
     recovery_fits: int = 4
     converged_step: float = 0.5
     edge_polarity_min_cosine: float | None = 0.5
@@ -276,6 +285,7 @@ class TrackerConfig:
         positive("band_px", self.band_px)
         positive("recovery_band_px", self.recovery_band_px)
         positive("fine_band_px", self.fine_band_px)
+        positive("walk_band_px", self.walk_band_px)
         if isinstance(self.recovery_fits, bool) or int(self.recovery_fits) != self.recovery_fits or self.recovery_fits < 0:
             raise ValueError(f"recovery_fits: expected an integer >= 0, got {self.recovery_fits!r}")
         positive("converged_step", self.converged_step)
