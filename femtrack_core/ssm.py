@@ -274,7 +274,10 @@ class ShapeModel:
         The mesh's duplicate vertices are merged and, if it has more than
         ``max_faces`` triangles, it is reduced by trimesh's quadric decimation
         (``fast-simplification``): the tracker's cost grows with the outline's
-        length, not with the detail of a CAD surface. The model is centred on
+        length, not with the detail of a CAD surface. Triangles on edges
+        shared by more than two (segmentations and decimation leave a few),
+        repeated and zero-area ones are then dropped (``metadata["repair"]``
+        says how many): the silhouette needs a manifold. The model is centred on
         its vertex centroid (:attr:`source_frame` maps back to the file's
         coordinates, in which poses are reported).
 
@@ -307,6 +310,10 @@ class ShapeModel:
         original_faces = len(mesh.faces)
         if original_faces > max_faces:
             mesh = mesh.simplify_quadric_decimation(face_count=max_faces)
+        mesh, dropped = _manifold(mesh)
+        if len(mesh.faces) == 0:
+            raise ValueError(f"path: expected a manifold triangle mesh in {str(path)!r}, got none left after "
+                             f"dropping {dropped} triangles on edges shared by more than two")
         vertices, faces = np.asarray(mesh.vertices, dtype=float), np.asarray(mesh.faces, dtype=np.int64)
         names, ids = [], []
         for name, point in dict(landmarks).items():
@@ -322,8 +329,11 @@ class ShapeModel:
         metadata = {"description": f"known shape from the surface mesh {path.name}",
                     "source": str(path), "source_offset_mm": centroid.tolist(),
                     "model_frame": "the mesh file's axes, origin at the vertex centroid (source_offset_mm in the file)",
-                    "decimation": (f"trimesh quadric decimation from {original_faces} to {len(faces)} triangles"
-                                   if original_faces > max_faces else f"{original_faces} triangles, not decimated"),
+                    "decimation": (f"trimesh quadric decimation from {original_faces} to {len(faces) + dropped} "
+                                   "triangles" if original_faces > max_faces
+                                   else f"{original_faces} triangles, not decimated"),
+                    "repair": (f"{dropped} triangles on edges shared by more than two dropped (leaving holes)"
+                               if dropped else "none needed (every edge shared by at most two triangles)"),
                     "units": "mm"}
         return cls(vertices - centroid, np.zeros((0, len(vertices), 3)), np.zeros(0), faces, tuple(names),
                    np.asarray(ids, dtype=np.int64), (path.stem,), metadata)
@@ -489,6 +499,36 @@ def load_model(path, landmarks_path=None, *, max_faces: int = 12000) -> ShapeMod
                              "got none")
         return ShapeModel.from_mesh(path, read_model_landmarks(landmarks_path), max_faces=max_faces)
     raise ValueError(f"path: expected a .npz shape model or a {'/'.join(MESH_SUFFIXES)} mesh, got {str(path)!r}")
+
+
+def _manifold(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, int]:
+    """``(mesh, dropped)``: ``mesh`` without duplicate, degenerate and non-manifold triangles.
+
+    The silhouette needs every edge shared by at most two triangles (a front-
+    and a back-facing one); segmentation surfaces and quadric decimation can
+    leave a few edges shared by more. Every triangle on such an edge is
+    dropped (a small hole, which the silhouette treats as a boundary), as are
+    repeated and zero-area triangles; ``dropped`` counts them all.
+    """
+    faces = np.asarray(mesh.faces, dtype=np.int64)
+    keep = np.ones(len(faces), dtype=bool)
+    # Repeated triangles (in any vertex order) and triangles with a repeated vertex.
+    _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    keep[:] = False
+    keep[first] = True
+    keep &= (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
+    # Triangles on an edge shared by more than two (dropping them cannot make another such edge).
+    kept = np.flatnonzero(keep)
+    edges = np.sort(np.concatenate([faces[kept][:, [0, 1]], faces[kept][:, [1, 2]], faces[kept][:, [2, 0]]]), axis=1)
+    _, inverse, counts = np.unique(edges, axis=0, return_inverse=True, return_counts=True)
+    crowded = (counts[inverse.ravel()] > 2).reshape(3, len(kept)).any(axis=0)
+    keep[kept[crowded]] = False
+    dropped = int(len(faces) - keep.sum())
+    if dropped == 0:
+        return mesh, 0
+    repaired = trimesh.Trimesh(np.asarray(mesh.vertices), faces[keep], process=False)
+    repaired.remove_unreferenced_vertices()
+    return repaired, dropped
 
 
 def read_model_landmarks(path) -> dict:

@@ -164,3 +164,19 @@ def test_outer_contour_edges_leave_out_the_folds_inside_the_projection():
     single = MeshTopology.from_faces(front.faces, len(front.vertices))
     convex = outer_contour_edges(np.asarray(front.vertices, float), single, view)
     assert np.array_equal(convex, contour_edge_mask(np.asarray(front.vertices, float), single, view.source))
+
+
+def test_a_mesh_with_edges_shared_by_more_than_two_triangles_is_repaired_on_loading(model, mesh_files, tmp_path):
+    path, landmarks_path, offset = mesh_files
+    # A fin: one extra triangle on an edge of the surface (as segmentations and decimation leave), and a copy of
+    # another triangle.
+    a, b = model.faces[0, 0], model.faces[0, 1]
+    apex = len(model.mean)
+    vertices = np.vstack([model.mean + offset, (model.mean[a] + model.mean[b]) / 2 + offset + [0.0, 0.0, 5.0]])
+    faces = np.vstack([model.faces, [[a, b, apex]], model.faces[10:11, [1, 2, 0]]])
+    finned = tmp_path / "finned.stl"
+    trimesh.Trimesh(vertices, faces, process=False).export(finned)
+    known = load_model(finned, landmarks_path)
+    MeshTopology.from_faces(known.faces, known.n_vertices)  # manifold now (raises otherwise)
+    # The three triangles on the fin's edge (the fin and the surface's two there) and the copy.
+    assert known.metadata["repair"].startswith("4 triangles") and len(known.faces) == len(faces) - 4
