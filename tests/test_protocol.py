@@ -102,3 +102,49 @@ def test_flexion_variant_moves_the_knee_in_a_static_rig(patient, config, cache):
     moved = np.linalg.norm(poses[1].translation - poses[0].translation)
     assert 0.0 < moved < 15.0
     assert not np.array_equal(sequence.frames[0].images[0], sequence.frames[1].images[0])
+
+
+def test_a_ct_shape_segmented_from_the_voxels_lies_just_outside_the_true_femur(patient, tmp_path):
+    from femtrack_core.silhouette import MeshTopology
+    from femtrack_core.ssm import load_model
+    from femtrack_core.validation.evaluation import signed_surface_distances
+    from femtrack_core.validation.shapes import ct_shape_from_voxels, mesh_model_anatomical_frame
+    mesh_path, landmarks_path = ct_shape_from_voxels(patient, (1.0, 1.0, 1.0), tmp_path)
+    model = load_model(mesh_path, landmarks_path)  # as the node loads -p model_path / model_landmarks
+    MeshTopology.from_faces(model.faces, model.n_vertices)
+    in_world = model.source_frame.apply(model.mean)
+    distances = signed_surface_distances(in_world, patient.whole_femur)
+    # The bone threshold is below the middle of the soft tissue-to-cortex step: a few tenths of a mm outside.
+    assert 0.1 < np.mean(distances) < 0.8 and np.percentile(np.abs(distances), 95) < 1.5
+    # Cropped as the CT shape: no higher along the long axis.
+    long_axis = np.asarray(patient.ct_model.metadata["anatomy"]["long_axis"])
+    top = (patient.rest_pose.apply(patient.ct_model.mean) @ long_axis).max()
+    assert (in_world @ long_axis).max() <= top + 1e-6
+    # Its landmarks are the nearest vertices to the true ones (of a 12000-triangle reduction: edges of ~2 mm,
+    # longer where the surface is flat); the evaluation frame is the CT shape's.
+    true_landmarks = patient.rest_pose.apply(patient.ct_model.landmarks())
+    assert np.linalg.norm(model.source_frame.apply(model.landmarks()) - true_landmarks, axis=1).max() < 3.5
+    frame = mesh_model_anatomical_frame(model, patient)
+    np.testing.assert_allclose(model.source_frame.apply(frame.apply(np.eye(3))),
+                               patient.rest_pose.apply(patient.anatomical_frame.apply(np.eye(3))), atol=1e-9)
+
+
+def test_a_deformed_femur_moves_by_the_asked_rms_and_leaves_the_ssm_s_span(ssm, patient):
+    from femtrack_core.validation.shapes import deformed_patient, displacement_summary
+
+    def residual(shape):
+        weights, pose = ssm.fit(shape)
+        return np.sqrt(np.mean(np.sum((pose.apply(ssm.instance(weights)) - shape) ** 2, axis=1)))
+
+    deformed = deformed_patient(patient, 1.5, seed=0)
+    summary = displacement_summary(patient, deformed)
+    assert summary["rms_mm"] == pytest.approx(1.5) and summary["max_mm"] < 6.0
+    assert deformed.whole_femur.is_watertight and deformed.whole_femur.volume > 0
+    kept = np.asarray(ssm.metadata["crop"]["kept_vertex_ids"])
+    np.testing.assert_allclose(deformed.rest_pose.apply(deformed.ct_model.mean),
+                               np.asarray(deformed.whole_femur.vertices)[kept], atol=1e-9)
+    # Much of the displacement is outside what the SSM can represent.
+    assert residual(deformed.ct_model.mean) > residual(patient.ct_model.mean) + 0.2
+    np.testing.assert_allclose(deformed_patient(patient, 1.5, seed=0).ct_model.mean, deformed.ct_model.mean)
+    with pytest.raises(ValueError, match="rms_mm"):
+        deformed_patient(patient, 0.0)

@@ -18,7 +18,10 @@ the tracker under it, with the truth unchanged or moved along:
   offset from the truth (a start 10 mm or 15 deg away);
 * a view whose bone leaves the field (the detector panned by 60 % of its
   width from the middle frame on);
-* node parameters (``image_polarity``, ``side``): the negative set's wrong settings.
+* node parameters (``image_polarity``, ``side``): the negative set's wrong settings;
+* the tracked shape (:mod:`~femtrack_core.validation.shapes`): a CT shape
+  segmented from the phantom's voxels instead of its mesh, or a femur deformed
+  out of the SSM's span (a recording of its own).
 
 *Negative* conditions are those where a correct pose cannot be expected on
 every frame (wrong settings, wrong clicks, the bone out of a view): what is
@@ -87,6 +90,14 @@ class Condition:
         View b's bone leaves the field from the middle frame on.
     parameters : dict
         Node parameters set for the run (name -> value).
+    ct_shape : {"mesh", "voxels"}
+        The CT shape tracked: the phantom's own mesh, or its surface segmented
+        from its voxels (:func:`~femtrack_core.validation.shapes.ct_shape_from_voxels`).
+    deformation_rms_mm : float, mm
+        The femur deformed out of the SSM's span by this much before it is
+        rendered (:func:`~femtrack_core.validation.shapes.deformed_patient`; 0: not).
+    shapes : tuple of str
+        The shapes (``"CT"``, ``"SSM"``) the condition is measured with.
     """
 
     name: str
@@ -106,10 +117,19 @@ class Condition:
     start_offset_deg: float = 0.0
     pan_view_b: bool = False
     parameters: dict = field(default_factory=dict)
+    ct_shape: str = "mesh"
+    deformation_rms_mm: float = 0.0
+    shapes: tuple = ("CT", "SSM")
 
     def __post_init__(self):
         if self.bits not in (8, 16):
             raise ValueError(f"bits: expected 8 or 16, got {self.bits!r}")
+        if self.ct_shape not in ("mesh", "voxels"):
+            raise ValueError(f"ct_shape: expected 'mesh' or 'voxels', got {self.ct_shape!r}")
+        if not (np.isfinite(self.deformation_rms_mm) and self.deformation_rms_mm >= 0):
+            raise ValueError(f"deformation_rms_mm: expected a finite number >= 0, got {self.deformation_rms_mm!r}")
+        if not self.shapes or not set(self.shapes) <= {"CT", "SSM"}:
+            raise ValueError(f"shapes: expected a non-empty subset of ('CT', 'SSM'), got {self.shapes!r}")
         if self.swap_clicks and len(self.swap_clicks) != 2:
             raise ValueError(f"swap_clicks: expected two landmark names, got {self.swap_clicks!r}")
 
@@ -132,6 +152,14 @@ CONDITIONS = (
     Condition("calibration_error", "the tracker's calibration off by 2 mm (source) and 0.3 deg (detector) per view",
               source_error_mm=2.0, detector_error_deg=0.3),
     Condition("clicks_5px", "clicks with 5 px noise", click_noise_px=5.0),
+    Condition("ct_from_voxels", "the CT shape segmented from the phantom's voxels (0.7 mm CT blur, 200 HU "
+              "threshold, cropped), given as an STL + landmarks YAML", ct_shape="voxels", shapes=("CT",)),
+    Condition("outside_ssm_span_0.75mm", "the femur deformed along its normals by smooth random bumps (RMS 0.75 mm, "
+              "up to about 2 mm) before rendering: a femur outside the SSM's span", deformation_rms_mm=0.75,
+              shapes=("SSM",)),
+    Condition("outside_ssm_span_1.5mm", "the femur deformed along its normals by smooth random bumps (RMS 1.5 mm, "
+              "up to about 4.5 mm) before rendering: further outside the SSM's span", deformation_rms_mm=1.5,
+              shapes=("SSM",)),
     Condition("wrong_polarity", "bone-dark images, -p image_polarity:=bright", negative=True, bones_bright=False,
               parameters={"image_polarity": "bright"}),
     Condition("other_knee_model", "a right knee, -p side:=left (the other knee's model)", negative=True,

@@ -39,7 +39,8 @@ STATUS_NAMES = {getattr(TrackerState, name): name[len("STATUS_"):] for name in d
 _FIRST_STAMP_NS = 1_000_000_000
 
 
-def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: bool = True, progress=None) -> dict:
+def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: bool = True, anatomical_frame=None,
+                 progress=None) -> dict:
     """Feed one sequence through the node's processing path; per-frame timings, errors and statuses.
 
     Parameters
@@ -53,6 +54,10 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: boo
     clicks : bool
         Send the sequence's frame-0 clicks (``False``: none, the tracker finds the femur itself, with
         ``initialisation: auto``).
+    anatomical_frame : SimilarityTransform, optional
+        Anatomical frame -> model frame of a model that carries no anatomy
+        (a mesh, tracked as it is): the errors are measured in it. Default:
+        :func:`~femtrack_core.anatomy.model_anatomical_frame` of the tracked instance.
     progress : callable, optional
         Called after every frame.
 
@@ -132,7 +137,8 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: boo
         run["reasons"].append(result.lost_reason if result.lost else outputs.state.message)
         # The model tracked: the given one or, for the other knee, its mirror image.
         tracked = processor.tracker.model
-        frame_of = model_anatomical_frame(tracked, result.shape_weights)
+        frame_of = (model_anatomical_frame(tracked, result.shape_weights) if anatomical_frame is None
+                    else anatomical_frame)
         if run["initial_error"] is None and processor.last_initialisation is not None:
             initial = processor.last_initialisation
             run["initial_error"] = pose_error(initial.pose, frame.true_pose, estimate_frame=frame_of,

@@ -12,7 +12,7 @@ squat, a femur moving relative to the rig, is the headline; the static one
 is the published protocol, whose femur does not move) x modes; on the squat
 variant (``--condition-variant``) also every condition of
 :mod:`femtrack_core.validation.conditions` (images, the other knee,
-calibration and click errors, the negative set), in the node's default mode. Each sequence is fed through the node's
+calibration and click errors, shapes that are not the phantom's mesh, the negative set), in the node's default mode. Each sequence is fed through the node's
 processing path with the node's default parameters plus the condition's
 (:func:`femtrack_ros.benchmarks.driver.run_sequence`), and the report
 (:mod:`femtrack_core.validation.report`) goes to ``--output``.
@@ -41,11 +41,13 @@ import time
 from pathlib import Path
 
 from femtrack_core.datasets.shared_data import lower_limb_dir
+from femtrack_core.ssm import load_model
 from femtrack_core.tracker import MODES
 from femtrack_core.validation.conditions import BY_NAME as CONDITIONS, apply_condition, needs_mirror
 from femtrack_core.validation.protocol import (DEFAULT_PATIENTS, SETUPS, VARIANTS, ProtocolConfig, benchmark_ssm,
                                                load_patient, record)
 from femtrack_core.validation.report import SHAPES, write_report
+from femtrack_core.validation.shapes import ct_shape_from_voxels, deformed_patient, mesh_model_anatomical_frame
 from femtrack_ros.benchmarks.driver import run_sequence
 from femtrack_ros.benchmarks.provenance import config_digest, revision
 from femtrack_ros.parameters import default_config
@@ -103,7 +105,7 @@ def main(argv=None) -> int:
             for condition in conditions:
                 modes = arguments.modes if condition == "nominal" else ["default"]
                 jobs += [(patient, variant, condition, setup, shape, mode) for setup in arguments.setups
-                         for shape in arguments.shapes for mode in modes]
+                         for shape in arguments.shapes if shape in CONDITIONS[condition].shapes for mode in modes]
 
     def node_config(job):
         condition, mode = CONDITIONS[job[2]], job[5]
@@ -120,25 +122,42 @@ def main(argv=None) -> int:
         for job in todo:
             patient_id, variant, condition_name, setup, shape, mode = job
             condition = CONDITIONS[condition_name]
-            key = (patient_id, variant, needs_mirror(condition))
+            deformation = condition.deformation_rms_mm
+            key = (patient_id, variant, deformation, needs_mirror(condition))
             if key not in recordings:
                 if (patient_id, variant) not in {k[:2] for k in recordings}:
                     recordings.clear()  # one patient variant's images in memory at a time
                 bar.set_postfix_str(f"{patient_id} {variant}: images")
-                left = recordings.get((patient_id, variant, False))
+                left = recordings.get(key[:3] + (False,))
                 if left is None:
-                    left = recordings[(patient_id, variant, False)] = record(
-                        load_patient(patient_id, ssm), variant, configs[variant], cache_dir=arguments.work / "images")
-                recordings[key] = left.mirrored() if key[2] else left
+                    patient, images = load_patient(patient_id, ssm), arguments.work / "images"
+                    if deformation:
+                        # A femur of its own: its images are cached apart (the renderer's key is the subject's).
+                        patient = deformed_patient(patient, deformation, seed=arguments.seed)
+                        images = images / f"deformed_{deformation:g}mm_seed{arguments.seed}"
+                    left = recordings[key[:3] + (False,)] = record(patient, variant, configs[variant],
+                                                                     cache_dir=images)
+                recordings[key] = left.mirrored() if key[3] else left
             bar.set_postfix_str(" ".join(job))
             started = time.perf_counter()
             recording = recordings[key]
             sequence = apply_condition(recording.sequence(setup), condition, recording.patient.ct_model.landmark_names,
                                        click_noise_px=configs[variant].click_noise_px, seed=arguments.seed)
             # The left knee's model in every case: a right knee is the tracker's to detect (side auto) or not.
-            model = recordings[(patient_id, variant, False)].patient.ct_model if shape == "CT" else ssm
+            left_patient = recordings[key[:3] + (False,)].patient
+            anatomical_frame = None
+            if shape == "SSM":
+                model = ssm
+            elif condition.ct_shape == "voxels":
+                # The files a lab would give the node (-p model_path / model_landmarks), loaded as it loads them.
+                model = load_model(*ct_shape_from_voxels(left_patient, arguments.voxel_mm,
+                                                         arguments.work / "ct_from_voxels"))
+                anatomical_frame = mesh_model_anatomical_frame(model, left_patient)
+            else:
+                model = left_patient.ct_model
             config = node_config(job)
-            run = run_sequence(sequence, model, config, progress=lambda: bar.update(1))
+            run = run_sequence(sequence, model, config, anatomical_frame=anatomical_frame,
+                               progress=lambda: bar.update(1))
             run.update(patient=patient_id, variant=variant, condition=condition_name,
                        negative=condition.negative, setup=setup, shape=shape, mode=mode, revision=code,
                        config_digest=config_digest(config), protocol_digest=configs[variant].digest(),
