@@ -309,18 +309,22 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         result = self._solve(views, edges, images, prepared, assess=not fine)
         if fine and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
-        recovering = fine and self._start_untrusted
+        # Whether the pose must still be shown to be a fixed point of the fit (_fit_to_fixed_point).
         if result.lost and fine:
-            recovering = True
-            result, searched = self._recover(views, images, prepared, result)
+            result, searched, settled = self._recover(views, images, prepared, result)
             extracted += searched
+            unsettled = not settled
+        elif fine:
+            unsettled = self._start_untrusted
         elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
             # A known shape at a lost frame 0: the pose may have stopped half-way from clicks far off (an SSM
             # shape fitted there is not trusted anyway, see _judge_track).
-            recovering = result.lost and self._shape_known
+            unsettled = result.lost and self._shape_known
+        else:
+            unsettled = False
         converged = True
-        if recovering and self._config.recovery_fits > 0 and (not result.lost or self._frame_index == 0):
+        if unsettled and self._config.recovery_fits > 0 and (not result.lost or self._frame_index == 0):
             result, converged = self._fit_to_fixed_point(views, images, prepared, result)
         result = self._commit(self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed))
         # The next frame starts from a pose the image tests refused, or from one still moving: it is recovering.
@@ -330,20 +334,22 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
         return dataclasses.replace(result, timings=timings, image_notes=notes)
 
-    def _recover(self, views, images, prepared, result: FrameResult) -> tuple[FrameResult, float]:
-        """Default mode, a frame lost in the search band: ``(the recovered or still lost result, edge time s)``.
+    def _recover(self, views, images, prepared, result: FrameResult) -> tuple[FrameResult, float, bool]:
+        """Default mode, a frame lost in the search band: ``(result, edge time s, settled)``.
 
         First a walk from the last good pose in the narrower ``walk_band_px``
         (the search band's clutter, another bone's edges, can pull a fit away
-        where the bone moved a normal step); then the wide search: the GA on
-        the edges of ``recovery_band_px``, confirmed in the normal band. Still
-        lost: the first attempt (near the prediction), flagged lost, rather
-        than a far pose the wider search settled on.
+        where the bone moved a normal step), fitted until it stops moving;
+        then the wide search: the GA on the edges of ``recovery_band_px``,
+        confirmed in the normal band. Still lost: the first attempt (near the
+        prediction), flagged lost, rather than a far pose the wider search
+        settled on. ``settled``: the result is already a fixed point of the
+        fit (the walk's), so it need not be fitted again from itself.
         """
         walked, _ = self._fit_to_fixed_point(views, images, prepared, result, band_px=self._config.walk_band_px,
                                              start=self._pose)
         if not walked.lost:
-            return walked, 0.0
+            return walked, 0.0, True
         started = time.perf_counter()
         wider = self._edges(views, images, prepared, band_px=self._config.recovery_band_px)
         retry = self._solve(views, wider, images, prepared)
@@ -355,9 +361,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         extracted = time.perf_counter() - started - retry.elapsed
         confirmed = self._solve(views, edges, images, prepared).with_work_of(walked, retry)
         if not confirmed.lost:
-            return self._refine_in_fine_band(views, images, prepared, confirmed), extracted
+            return self._refine_in_fine_band(views, images, prepared, confirmed), extracted, False
         return dataclasses.replace(result, **{name: getattr(confirmed, name) for name in (
-            "generations", "evaluations", "elapsed", "timings")}), extracted
+            "generations", "evaluations", "elapsed", "timings")}), extracted, False
 
     def track(self, views, contours) -> FrameResult:
         """Track one frame from its two views' contour pixels (no images: the loss tests use the contours only).
