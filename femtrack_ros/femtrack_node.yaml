@@ -14,7 +14,7 @@
     # Largest stamp difference of the two views' images in a pair; stamps going back by more than this start a new sequence; a number in [0, 10] (s); read-only
     sync_slop: 0.01
     # Unpaired images kept per view while waiting for the other view; an integer in [1, 1000]; read-only
-    sync_queue_size: 10
+    sync_queue_size: 50
     # QoS of the image subscriptions: 'auto' (reliable, best effort while an image publisher offers only best effort), 'reliable' or 'sensor_data' (best effort); one of 'auto', 'reliable', 'sensor_data'; read-only
     image_qos: "auto"
     # Calibration messages: 'xray' (femtrack/XRayCalibration) or 'camera_info' (sensor_msgs/CameraInfo, p in the world frame; see the README); one of 'xray', 'camera_info'; read-only

@@ -202,7 +202,7 @@ SPECS = (
          tracker=True),
     Spec("sync_slop", 0.01, "Largest stamp difference of the two views' images in a pair; stamps going back by "
          "more than this start a new sequence", low=0.0, high=10.0, unit="s"),
-    Spec("sync_queue_size", 10, "Unpaired images kept per view while waiting for the other view", low=1, high=1000),
+    Spec("sync_queue_size", 50, "Unpaired images kept per view while waiting for the other view", low=1, high=1000),
     Spec("image_qos", "auto", "QoS of the image subscriptions: 'auto' (reliable, best effort while an image "
          "publisher offers only best effort), 'reliable' or 'sensor_data' (best effort)",
          choices=tuple(IMAGE_QOS_CHOICES)),
