@@ -511,10 +511,9 @@ def _manifold(mesh: trimesh.Trimesh) -> tuple[trimesh.Trimesh, int]:
     repeated and zero-area triangles; ``dropped`` counts them all.
     """
     faces = np.asarray(mesh.faces, dtype=np.int64)
-    keep = np.ones(len(faces), dtype=bool)
-    # Repeated triangles (in any vertex order) and triangles with a repeated vertex.
+    # Repeated triangles (in any vertex order: the first is kept) and triangles with a repeated vertex.
     _, first = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
-    keep[:] = False
+    keep = np.zeros(len(faces), dtype=bool)
     keep[first] = True
     keep &= (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 2] != faces[:, 0])
     # Triangles on an edge shared by more than two (dropping them cannot make another such edge).
