@@ -53,7 +53,7 @@ benchmark-speed: $(STAMP)
 # 3 minutes; prints one `live: ...` line, writes docs/benchmark/live.json. E.g.
 # make benchmark-live LIVE_ARGS="--seconds 60 -p queue_policy:=all"
 benchmark-live: $(STAMP)
-	$(PY) -m femtrack_ros.benchmarks.live --output docs/benchmark $(LIVE_ARGS)
+	$(PY) -m femtrack_ros.benchmarks.live --image-publisher-profile femtrack_ros/fastdds_image_publisher.xml --output docs/benchmark $(LIVE_ARGS)
 
 # The real JTML biplane example (../shared/data/jtml-biplane-tka): tracks the
 # femoral implant through its 40 frames in both modes, checks JTML's pose

@@ -6,6 +6,7 @@ state publishing) is soaked while the CPU stays moderate. The 10-minute run with
 tracking is ``python -m femtrack_ros.benchmarks.soak --minutes 10``.
 """
 
+import pytest
 from _ros_env import domain_for
 
 from femtrack_ros.benchmarks.soak import run_soak
@@ -27,3 +28,26 @@ def test_short_soak_loses_nothing_and_keeps_memory_flat(monkeypatch):
     # Loose bound: 600 frames of 2 x 16 KiB must not leave more than 50 MiB behind.
     assert result.rss_start_kib and result.rss_end_kib, result.summary()
     assert result.rss_end_kib - result.rss_start_kib < 50 * 1024, result.summary()
+
+
+def test_the_shipped_image_publisher_profile_sets_a_50_ms_heartbeat_and_a_soak_takes_it(monkeypatch):
+    import os
+    import xml.etree.ElementTree as ElementTree
+    from pathlib import Path
+
+    import femtrack_ros
+
+    profile = Path(femtrack_ros.__file__).parent / "fastdds_image_publisher.xml"
+    namespace = {"dds": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
+    period = ElementTree.parse(profile).getroot().find("dds:data_writer/dds:times/dds:heartbeatPeriod", namespace)
+    assert (int(period.find("dds:sec", namespace).text), int(period.find("dds:nanosec", namespace).text)) == (0, 50_000_000)
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", domain_for("test_soak"))
+    monkeypatch.delenv("FASTRTPS_DEFAULT_PROFILES_FILE", raising=False)
+    result = run_soak(10.0, rate_hz=30.0, landmarks=False, image_publisher_profile=profile)
+    assert result.frames_out == result.frames_in and result.never_paired == 0, result.summary()
+    # Set for this process's participants only, and unset after (Fast DDS reads it with the process's first
+    # participant: here that of the test above, so this checks the plumbing, not the heartbeat's effect).
+    assert "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ
+    with pytest.raises(ValueError, match="image_publisher_profile: expected an existing XML file"):
+        run_soak(1.0, image_publisher_profile=profile.with_name("missing.xml"))

@@ -1,6 +1,7 @@
 """Live benchmark (issue 15): a 1024^2 femur sequence at 30 Hz into the node over DDS (loopback).
 
-``python -m femtrack_ros.benchmarks.live [--seconds 180] [--output DIR] [-p NAME:=VALUE]``
+``python -m femtrack_ros.benchmarks.live [--seconds 180] [--output DIR] [-p NAME:=VALUE]
+[--image-publisher-profile XML]``
 (``make benchmark-live``, ``LIVE_ARGS="--seconds 60"``) is the soak
 (:func:`femtrack_ros.benchmarks.soak.run_soak`) as a live session sees it: the
 node in a process of its own with its default parameters (``queue_policy:
@@ -25,7 +26,10 @@ memory, the load average before and after, the targets) to ``--output``.
 
 Targets (issue 15): >= 90 % tracked, p99 <= 100 ms, count in = count out, node
 RSS < 1 GiB. The machine's load (other processes on the same cores) changes
-the result: the JSON records the load average beside it.
+the result: the JSON records the load average beside it. So does the images'
+publisher: ``--image-publisher-profile femtrack_ros/fastdds_image_publisher.xml``
+gives this process (standing in for the rig's publisher) the shipped Fast DDS
+profile, a 50 ms heartbeat, the node keeping Fast DDS's defaults.
 """
 
 from __future__ import annotations
@@ -99,6 +103,9 @@ def main(argv=None) -> int:
     parser.add_argument("--image-size", type=int, default=1024, metavar="PX", help="detector side (default 1024)")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="node parameter (repeatable), e.g. queue_policy:=all")
+    parser.add_argument("--image-publisher-profile", type=Path, default=None, metavar="XML",
+                        help="Fast DDS profile of the images' publisher only (e.g. femtrack_ros/"
+                             "fastdds_image_publisher.xml; default: Fast DDS's defaults)")
     parser.add_argument("--output", type=Path, default=DEFAULT_OUTPUT, help=f"folder of live.json ({DEFAULT_OUTPUT})")
     arguments = parser.parse_args(argv)
     if arguments.seconds <= 0 or arguments.rate <= 0 or arguments.frames < 2 or arguments.image_size < 64:
@@ -107,8 +114,9 @@ def main(argv=None) -> int:
     load_before = os.getloadavg()
     try:
         result = run_soak(arguments.seconds, rate_hz=arguments.rate, n_frames=arguments.frames, flexion_step_deg=1.0,
-                          image_size=(arguments.image_size,) * 2, drain_s=60.0, node_parameters=arguments.param)
-    except RuntimeError as error:
+                          image_size=(arguments.image_size,) * 2, drain_s=60.0, node_parameters=arguments.param,
+                          image_publisher_profile=arguments.image_publisher_profile)
+    except (RuntimeError, ValueError) as error:
         print(f"live: {error}", file=sys.stderr)
         return 1
     summary = report(result, rate_hz=arguments.rate, load_before=load_before, load_after=os.getloadavg(),

@@ -31,6 +31,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -151,8 +152,16 @@ def _mib(kib) -> str:
 def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True, n_frames: int = 4,
              flexion_step_deg: float = 8.0, image_size=(128, 128), drain_s: float = 900.0, stall_s: float = 15.0,
              report_every_s: float | None = None, node_parameters=(), startup_timeout_s: float = 60.0,
-             out=None) -> SoakResult:
-    """Run the soak (see the module docstring); returns the counts, latencies and memory."""
+             image_publisher_profile=None, out=None) -> SoakResult:
+    """Run the soak (see the module docstring); returns the counts, latencies and memory.
+
+    ``image_publisher_profile``: a Fast DDS XML profile file (e.g.
+    ``femtrack_ros/fastdds_image_publisher.xml``) for this process, the
+    images' publisher, and not for the node (``None``: Fast DDS's defaults, or
+    whatever ``FASTRTPS_DEFAULT_PROFILES_FILE`` already says for both). Fast
+    DDS reads it when the process creates its first participant: give it to
+    the first soak of a process.
+    """
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
@@ -185,6 +194,14 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         arguments += ["-p", "initialisation:=landmarks"]
     for parameter in node_parameters:
         arguments += ["-p", parameter]
+    profile_before = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+    if image_publisher_profile is not None:
+        profile = Path(image_publisher_profile)
+        if not profile.is_file():
+            raise ValueError(f"image_publisher_profile: expected an existing XML file, got {str(profile)!r}")
+        # For this process's participant only (Fast DDS reads it when rclpy creates one), not the node's.
+        environment.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile.resolve())
     node_process = subprocess.Popen(arguments, env=environment, stdout=subprocess.DEVNULL)
     context = rclpy.Context()
     rclpy.init(context=context)
@@ -316,6 +333,10 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         except subprocess.TimeoutExpired:
             node_process.kill()
             node_process.wait()
+        if profile_before is None:
+            os.environ.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        else:
+            os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile_before
     return result
 
 
