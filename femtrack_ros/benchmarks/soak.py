@@ -18,6 +18,8 @@ interval in the progress lines, over the whole run in the final line) and the
 node's resident memory (``VmRSS`` of its process) at the start, now and at
 most (sampled every second). ``make benchmark-live``
 (:mod:`femtrack_ros.benchmarks.live`) is this run at 1024^2 with its targets.
+``--image-publisher-profile femtrack_ros/fastdds_image_publisher.xml`` gives
+the publisher (this process, not the node) the shipped Fast DDS profile.
 
 DDS stays on this machine (``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``); the
 domain is ``ROS_DOMAIN_ID`` if set, else one picked from the process id.
@@ -352,6 +354,9 @@ def main(argv=None) -> int:
     parser.add_argument("--report-every", type=float, default=60.0, metavar="S", help="progress line period, s")
     parser.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                         help="extra node parameter (repeatable)")
+    parser.add_argument("--image-publisher-profile", type=Path, default=None, metavar="XML",
+                        help="Fast DDS profile of the images' publisher only (e.g. femtrack_ros/"
+                             "fastdds_image_publisher.xml; default: Fast DDS's defaults)")
     arguments = parser.parse_args(argv)
     if arguments.minutes <= 0 or arguments.rate <= 0 or arguments.frames < 1 or arguments.image_size < 16:
         print("soak: --minutes and --rate must be > 0, --frames >= 1, --image-size >= 16", file=sys.stderr)
@@ -360,8 +365,9 @@ def main(argv=None) -> int:
         result = run_soak(arguments.minutes * 60.0, rate_hz=arguments.rate, landmarks=not arguments.no_landmarks,
                           n_frames=arguments.frames, flexion_step_deg=arguments.step,
                           image_size=(arguments.image_size,) * 2,
-                          report_every_s=arguments.report_every, node_parameters=arguments.param)
-    except RuntimeError as error:
+                          report_every_s=arguments.report_every, node_parameters=arguments.param,
+                          image_publisher_profile=arguments.image_publisher_profile)
+    except (RuntimeError, ValueError) as error:
         print(f"soak: {error}", file=sys.stderr)
         return 1
     print("final: " + result.summary())
