@@ -353,11 +353,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         started = time.perf_counter()
         wider = self._edges(views, images, prepared, band_px=self._config.recovery_band_px)
         retry = self._solve(views, wider, images, prepared)
-        # Confirm in the normal band around the recovered pose: the wide band
-        # around the last good pose need not cover the whole outline.
-        last_good, self._pose = self._pose, retry.pose
-        edges = self._edges(views, images, prepared)
-        self._pose = last_good
+        # Confirm in the normal band around the recovered pose (the fit still starts
+        # from the last good one): the wide band need not cover the whole outline.
+        edges = self._edges(views, images, prepared, pose=retry.pose)
         extracted = time.perf_counter() - started - retry.elapsed
         confirmed = self._solve(views, edges, images, prepared).with_work_of(walked, retry)
         if not confirmed.lost:

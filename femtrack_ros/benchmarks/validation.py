@@ -118,7 +118,7 @@ def main(argv=None) -> int:
     if not arguments.report_only:
         todo = [job for job in jobs if not (arguments.resume and run_path(job).is_file())]
         bar = tqdm(total=sum(configs[job[1]].n_frames for job in todo), unit="frame", desc="benchmark")
-        recordings = {}
+        recordings, voxel_models = {}, {}
         for job in todo:
             patient_id, variant, condition_name, setup, shape, mode = job
             condition = CONDITIONS[condition_name]
@@ -149,9 +149,12 @@ def main(argv=None) -> int:
             if shape == "SSM":
                 model = ssm
             elif condition.ct_shape == "voxels":
-                # The files a lab would give the node (-p model_path / model_landmarks), loaded as it loads them.
-                model = load_model(*ct_shape_from_voxels(left_patient, arguments.voxel_mm,
-                                                         arguments.work / "ct_from_voxels"))
+                # The files a lab would give the node (-p model_path / model_landmarks), loaded as it loads them;
+                # segmented once per patient (both set-ups track the same shape).
+                if patient_id not in voxel_models:
+                    voxel_models[patient_id] = load_model(*ct_shape_from_voxels(
+                        left_patient, arguments.voxel_mm, arguments.work / "ct_from_voxels"))
+                model = voxel_models[patient_id]
                 anatomical_frame = mesh_model_anatomical_frame(model, left_patient)
             else:
                 model = left_patient.ct_model
