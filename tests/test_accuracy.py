@@ -18,6 +18,8 @@ known answers (the mirrored leg, the displays, the calibration error) and
 the benchmark's provenance. Skipped without the llp26 data.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -171,6 +173,11 @@ def test_the_displays_and_the_calibration_error_are_what_they_say(patient, squat
     np.testing.assert_array_equal(swapped.clicks[1][[a, b]], sequence.clicks[1][[b, a]])
     with pytest.raises(ValueError, match="sequence: expected a right knee"):
         apply_condition(sequence, BY_NAME["right_knee"], names)
+    blanked = apply_condition(sequence, dataclasses.replace(BY_NAME["forced_losses"], blank_frames=(2,)), names)
+    assert all(np.ptp(image) == 0 for image in blanked.frames[2].images)
+    np.testing.assert_array_equal(blanked.frames[1].images[0], sequence.frames[1].images[0])
+    with pytest.raises(ValueError, match="blank_frames: expected frame indices > 0"):
+        dataclasses.replace(BY_NAME["forced_losses"], blank_frames=(0,))
 
 
 def test_runs_name_their_revision_and_configuration_and_a_report_is_of_one_revision(tmp_path):
@@ -189,3 +196,28 @@ def test_runs_name_their_revision_and_configuration_and_a_report_is_of_one_revis
     assert summary["worst_false_ok"]["frame"] == 1
     with pytest.raises(ValueError, match="runs: expected runs of one code revision"):
         write_report([run, dict(run, revision="def")], tmp_path, "command", {})
+
+
+def test_a_run_without_clicks_is_reported_beside_the_same_sequence_with_clicks(tmp_path):
+    import json
+
+    from femtrack_core.validation.report import automatic_rows, write_report
+    clicked = {"patient": PATIENT, "variant": "squat", "condition": "bone_dark", "setup": "L0-F", "shape": "CT",
+               "mode": "default", "status": ["INITIALISING", "OK"], "errors": [[0.1] * 6, [0.2] * 6],
+               "cpu_s": [7.0, 0.1], "reasons": ["", ""], "revision": "abc"}
+    near = dict(clicked, initialisation="auto", errors=[[1.6, 0.1, 0.1, 0.1, 2.0, 0.1], [0.2] * 6],
+                cpu_s=[9.0, 0.1])
+    slow = dict(near, cpu_s=[12.0, 0.1])
+    lost = dict(near, status=["LOST", "INITIALISING"], reasons=["automatic initialisation: no candidate", ""],
+                errors=[[90.0] * 6, [0.2] * 6])
+    rows = automatic_rows([near, slow, lost], [clicked])
+    assert [row["agrees"] for row in rows] == [True, False, False]
+    assert rows[0]["difference"] == pytest.approx((1.5, 1.9))
+    assert rows[2]["frame0"] == {"status": "LOST", "reason": "automatic initialisation: no candidate"}
+    assert rows[2]["reacquired"] == 1 and rows[2]["status"]["false_ok"] == 0
+    readme = write_report([clicked, near], tmp_path, "command", {})
+    text = readme.read_text()
+    assert "## Automatic initialisation" in text and "Good sequences: 1 of 1 agree" in text
+    # The run without clicks is not pooled with the others (1 finished sequence, 2 frames).
+    assert "Finished sequences: 1; frames: 2." in text
+    assert len(json.loads((tmp_path / "results.json").read_text())["runs"]) == 2

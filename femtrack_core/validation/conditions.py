@@ -17,7 +17,8 @@ the tracker under it, with the truth unchanged or moved along:
   (in both views, as a consistent mislabelling), or clicked on a femur
   offset from the truth (a start 10 mm or 15 deg away);
 * a view whose bone leaves the field (the detector panned by 60 % of its
-  width from the middle frame on);
+  width from the middle frame on), or frames with nothing in either view
+  (blank: the track is lost and must be found again);
 * node parameters (``image_polarity``, ``side``): the negative set's wrong settings;
 * the tracked shape (:mod:`~femtrack_core.validation.shapes`): a CT shape
   segmented from the phantom's voxels instead of its mesh, or a femur deformed
@@ -31,7 +32,6 @@ sequences, on which the tracker must also keep its accuracy.
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -88,6 +88,9 @@ class Condition:
         Clicks made on a femur moved by this much from the truth.
     pan_view_b : bool
         View b's bone leaves the field from the middle frame on.
+    blank_frames : tuple of int
+        Frames whose two images are blank (the display of an empty field):
+        forced losses.
     parameters : dict
         Node parameters set for the run (name -> value).
     ct_shape : {"mesh", "voxels"}
@@ -116,6 +119,7 @@ class Condition:
     start_offset_mm: float = 0.0
     start_offset_deg: float = 0.0
     pan_view_b: bool = False
+    blank_frames: tuple = ()
     parameters: dict = field(default_factory=dict)
     ct_shape: str = "mesh"
     deformation_rms_mm: float = 0.0
@@ -132,11 +136,15 @@ class Condition:
             raise ValueError(f"shapes: expected a non-empty subset of ('CT', 'SSM'), got {self.shapes!r}")
         if self.swap_clicks and len(self.swap_clicks) != 2:
             raise ValueError(f"swap_clicks: expected two landmark names, got {self.swap_clicks!r}")
+        if not all(isinstance(index, int) and index > 0 for index in self.blank_frames):
+            raise ValueError(f"blank_frames: expected frame indices > 0 (frame 0 is the clicks'), got "
+                             f"{self.blank_frames!r}")
 
     @property
-    def identity(self) -> dict:
-        """Every setting (JSON-serialisable): what a cached run of this condition is keyed by."""
-        return dataclasses.asdict(self)
+    def changes_clicks(self) -> bool:
+        """Whether the condition is about the clicks (it says nothing of a run that sends none)."""
+        return bool(self.click_noise_px is not None or self.swap_clicks or self.start_offset_mm
+                    or self.start_offset_deg)
 
 
 #: The benchmark's conditions; the first is the nominal one (the headline).
@@ -171,6 +179,8 @@ CONDITIONS = (
     Condition("start_offset_10mm", "clicks on a femur 10 mm from the truth", negative=True, start_offset_mm=10.0),
     Condition("start_offset_15deg", "clicks on a femur turned 15 deg from the truth", negative=True,
               start_offset_deg=15.0),
+    Condition("forced_losses", "frames 6, 7, 12 and 13 blank in both views (forced losses: the femur must be found "
+              "again)", negative=True, blank_frames=(6, 7, 12, 13)),
 )
 
 BY_NAME = {condition.name: condition for condition in CONDITIONS}
@@ -230,7 +240,11 @@ def apply_condition(sequence: Sequence, condition: Condition, landmark_names, *,
     # Step 3: the frames.
     frames = []
     for frame in sequence.frames:
-        images = tuple(display(projection, condition, rng) for projection in frame.line_integrals)
+        projections = frame.line_integrals
+        if frame.index in condition.blank_frames:
+            # Nothing between the sources and the detectors: the display's background, flat.
+            projections = tuple(np.zeros_like(projection) for projection in projections)
+        images = tuple(display(projection, condition, rng) for projection in projections)
         if condition.pan_view_b and frame.index >= len(sequence.frames) // 2:
             images = (images[0], _panned(images[1]))
         views = tuple(_perturbed(view, error) for view, error in zip(frame.views, errors))

@@ -10,7 +10,9 @@ squat variant (a femur moving relative to the rig) with the status columns
 paper's static protocol (tables in the paper's Table 1 layout with the
 paper's numbers beside them, per-axis medians, precision, Kruskal--Wallis
 p-values, the issue's targets), boxplots like the paper's Fig. 8--9 and the
-raw numbers as JSON. ``python -m femtrack_ros.benchmarks.validation``
+raw numbers as JSON. Runs made without clicks (``initialisation`` ``"auto"``)
+are kept out of all that and set beside the same sequence's run with clicks
+in a section of their own (:func:`automatic_rows`). ``python -m femtrack_ros.benchmarks.validation``
 (``make benchmark``) runs the benchmark and calls it.
 
 A frame's pose is *published* when its status is OK or INITIALISING (the
@@ -50,6 +52,11 @@ PUBLISHED = ("OK", "INITIALISING")
 
 #: The issue's targets for the default mode: median |error| per axis (deg, mm) and SSM mean |d| (mm).
 TARGETS = {"CT": (0.5, 0.5), "SSM": (1.5, 1.0), "surface_mean_abs_mm": 1.5}
+
+#: Automatic initialisation (issue 16): within this of the clicks' frame-0 pose (deg about, mm along any axis),
+#: in at most this much CPU time (s).
+AUTO_AGREEMENT = (2.0, 2.0)
+AUTO_MAX_CPU_S = 10.0
 
 def status_summary(runs: list) -> dict:
     """Frames, published poses, false and true OK, and the median |error| of the published poses of ``runs``.
@@ -236,6 +243,72 @@ def condition_rows(runs: list) -> list:
     return rows
 
 
+def _sequence_key(run: dict) -> tuple:
+    return (run["patient"], run["variant"], run.get("condition", "nominal"), run["setup"], run["shape"], run["mode"])
+
+
+def automatic_rows(automatic: list, clicked: list) -> list:
+    """Each run without clicks beside the same sequence's run with them (issue 16), in run order.
+
+    Returns
+    -------
+    rows : list of dict
+        ``sequence`` (patient shape(set-up)), ``condition``, ``negative``,
+        ``frame0`` (the automatic run's frame-0 status and, if not published,
+        its reason), ``frame0_cpu_s`` (automatic, with clicks or ``None``),
+        ``difference`` (largest |difference| of the frame-0 errors about and
+        along the anatomical axes, deg and mm: how far the two frame-0 poses
+        are apart; ``None`` if either run has no frame-0 pose), ``agrees``
+        (frame 0 published within :data:`AUTO_AGREEMENT` of the clicks' pose
+        in at most :data:`AUTO_MAX_CPU_S`), ``reacquired`` (later frames
+        initialised again), ``status`` (:func:`status_summary` of the
+        automatic run).
+    """
+    by_key = {_sequence_key(run): run for run in clicked}
+    rows = []
+    for run in automatic:
+        partner = by_key.get(_sequence_key(run))
+        difference = None
+        if partner is not None and run["errors"][0] is not None and partner["errors"][0] is not None:
+            delta = np.abs(np.subtract(run["errors"][0], partner["errors"][0]))
+            difference = (float(delta[:3].max()), float(delta[3:].max()))
+        cpu = (run["cpu_s"][0], partner["cpu_s"][0] if partner is not None else None)
+        published = run["status"][0] in PUBLISHED
+        reason = "" if published else (run["reasons"][0] or "")
+        rows.append({"sequence": f"{run['patient']} {run['shape']}({run['setup']})",
+                     "condition": run.get("condition", "nominal"), "negative": bool(run.get("negative", False)),
+                     "frame0": {"status": run["status"][0], "reason": reason}, "frame0_cpu_s": cpu,
+                     "difference": difference,
+                     "agrees": bool(published and difference is not None and difference[0] <= AUTO_AGREEMENT[0]
+                                    and difference[1] <= AUTO_AGREEMENT[1] and cpu[0] <= AUTO_MAX_CPU_S),
+                     "reacquired": sum(status == "INITIALISING" for status in run["status"][1:]),
+                     "status": status_summary([run])})
+    return rows
+
+
+def _automatic_lines(rows: list) -> list:
+    lines = ["## Automatic initialisation (issue 16): no clicks, `-p initialisation:=auto`", "",
+             "The same sequences, the clicks not sent: the tracker finds the femur in the images at frame 0 and "
+             "again after a loss. *Apart*: the largest |difference| between this run's frame-0 errors and the run "
+             "with clicks' (deg about, mm along an anatomical axis: how far the two frame-0 poses are apart). "
+             f"*Agrees*: frame 0 published within {AUTO_AGREEMENT[0]:g} deg / {AUTO_AGREEMENT[1]:g} mm of the clicks' "
+             f"pose in <= {AUTO_MAX_CPU_S:g} s CPU. *Re-acquired*: later frames initialised from the images again.",
+             "", "| condition | sequence | frame 0 | apart (deg / mm) | frame-0 CPU s: auto / clicks | agrees | "
+             "re-acquired | not published | false OK | true OK |", "|---" * 10 + "|"]
+    for row in rows:
+        status, (auto_cpu, click_cpu) = row["status"], row["frame0_cpu_s"]
+        apart = "-" if row["difference"] is None else f"{row['difference'][0]:.2f} / {row['difference'][1]:.2f}"
+        frame0 = row["frame0"]["status"] + (f": {row['frame0']['reason'][:120]}" if row["frame0"]["reason"] else "")
+        lines.append(f"| {row['condition']}{' (negative)' * row['negative']} | {row['sequence']} | {frame0} | {apart} | "
+                     f"{auto_cpu:.1f} / {'-' if click_cpu is None else f'{click_cpu:.1f}'} | "
+                     f"{'yes' if row['agrees'] else '**no**'} | {row['reacquired']} | {status['not_published']} | "
+                     f"**{status['false_ok']}** | {100 * status['true_ok_rate']:.1f} % |")
+    good = [row for row in rows if not row["negative"]]
+    lines += ["", f"Good sequences: {sum(row['agrees'] for row in good)} of {len(good)} agree; false OK in all "
+              f"{len(rows)} runs without clicks: **{sum(row['status']['false_ok'] for row in rows)}**.", ""]
+    return lines
+
+
 def write_report(runs: list, output_dir: Path, command: str, settings: dict, descriptions: dict | None = None) -> Path:
     """README.md, results.json and the boxplots in ``output_dir``; the README path.
 
@@ -249,18 +322,22 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict, des
         raise ValueError(f"runs: expected runs of one code revision, got {revisions}")
     descriptions = descriptions or {}
     output_dir.mkdir(parents=True, exist_ok=True)
+    commands = list(dict.fromkeys(r.get("command", command) for r in runs))
+    every = runs
+    runs = [r for r in every if r.get("initialisation", "landmarks") != "auto"]
+    automatic = automatic_rows([r for r in every if r.get("initialisation") == "auto"], runs)
     summary = aggregate(runs)
     targets = check_targets(summary)
     conditions = condition_rows(runs)
     boxplots(runs, output_dir)
     (output_dir / "results.json").write_text(json.dumps(
         {"command": command, "revision": revisions[0], "settings": settings, "summary": summary,
-         "conditions": conditions, "targets": targets, "runs": runs}, indent=1) + "\n")
+         "conditions": conditions, "automatic_initialisation": automatic, "targets": targets, "runs": every},
+        indent=1) + "\n")
     lines = ["# DRR benchmark of the femur tracker (issues 3, 12, 13)", "",
              "Generated by `femtrack_core.validation.report`; do not edit by hand. "
              f"Every run is of code revision **`{revisions[0]}`** (`git describe --always --dirty`). The runs were "
              "made by:", ""]
-    commands = list(dict.fromkeys(r.get("command", command) for r in runs))
     lines += [f"    {line}" for line in commands] + ["", f"and the report by `{command}`.", "",
               "Sequences: " + "; ".join(
                   f"{variant} {size} px x {frames} frames" for variant, size, frames in sorted(
@@ -320,6 +397,8 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict, des
                              f"frame {case['frame']} ({case['status']}), errors "
                              + ", ".join(f"{e:.2f}" for e in case["errors"]) + ".")
             lines.append("")
+    if automatic:
+        lines += _automatic_lines(automatic)
     lines += ["## The paper's protocol and the other nominal sequences", ""]
     complete = {(r["patient"], r["variant"], r.get("condition", "nominal"), r["setup"], r["shape"], r["mode"])
                 for r in runs}
