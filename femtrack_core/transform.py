@@ -44,6 +44,14 @@ def euler_quaternions(angles) -> np.ndarray:
                      cx * cy * sz - sx * sy * cz, cx * cy * cz + sx * sy * sz], axis=-1)
 
 
+def _quaternion_matrix(quaternion) -> np.ndarray:
+    """(3, 3) rotation matrix of a unit quaternion ``(x, y, z, w)`` (as ``Rotation.from_quat(q).as_matrix()``)."""
+    x, y, z, w = (float(component) for component in quaternion)
+    return np.array([[x * x - y * y - z * z + w * w, 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)],
+                     [2.0 * (x * y + z * w), -x * x + y * y - z * z + w * w, 2.0 * (y * z - x * w)],
+                     [2.0 * (x * z - y * w), 2.0 * (y * z + x * w), -x * x - y * y + z * z + w * w]])
+
+
 def rotate(matrix, points) -> np.ndarray:
     """``points @ matrix.T`` for (3, 3) ``matrix``, (N, 3) ``points``; no BLAS (:mod:`~femtrack_core.reproducible`)."""
     return np.einsum("ij,nj->ni", matrix, points)
@@ -202,8 +210,8 @@ def refine_similarity_l1(source, target, initial: SimilarityTransform, *, with_s
     """Refine a similarity on the paper's Eq. 3: the *sum of distances* (not squared).
 
     Starting from ``initial`` (usually :func:`register_similarity`), minimises
-    ``sum_i || s R source_i + t - target_i ||`` with Nelder--Mead over the local
-    increment of :meth:`SimilarityTransform.perturbed`. The sum of distances is
+    ``sum_i || s R source_i + t - target_i ||`` with Nelder--Mead over a local
+    increment (a rotation after ``initial``'s, a translation and a scale step). The sum of distances is
     less sensitive than least squares to one badly clicked landmark.
     ``with_scale=False`` keeps ``initial``'s scale.
 
@@ -222,17 +230,24 @@ def refine_similarity_l1(source, target, initial: SimilarityTransform, *, with_s
                                                                                (len(ray_source), 3))
 
     n_parameters = 7 if with_scale else 6
+    initial_matrix = initial.rotation.as_matrix()
 
     def increment(delta):
-        return np.append(delta, [0.0] * (7 - n_parameters))
+        # The rotation as the vector part of an unnormalised quaternion (w = 1; ~half-angle radians per
+        # degree): no trigonometry, so ~1500 evaluations per fit cost ~0.1 s, with the same bits on every machine.
+        delta = np.append(delta, [0.0] * (7 - n_parameters))
+        vector = delta[:3] * (np.pi / 360.0)
+        quaternion = np.append(vector, 1.0) / np.sqrt(1.0 + vector @ vector)
+        return quaternion, initial.translation + delta[3:6], initial.scale + delta[6]
 
     def cost(delta):
-        if initial.scale + increment(delta)[6] <= 0:
+        quaternion, translation, scale = increment(delta)
+        if scale <= 0:
             return np.inf
-        moved = initial.perturbed(increment(delta))
-        total = float(np.sum(np.linalg.norm(moved.apply(source) - target, axis=1)))
+        matrix = np.einsum("ij,jk->ik", initial_matrix, _quaternion_matrix(quaternion))
+        total = float(np.sum(np.linalg.norm(scale * rotate(matrix, source) + translation - target, axis=1)))
         if len(ray_source):
-            offset = moved.apply(ray_source) - ray_origins
+            offset = scale * rotate(matrix, ray_source) + translation - ray_origins
             along = np.einsum("ij,ij->i", offset, ray_directions)
             total += float(np.sum(np.linalg.norm(offset - along[:, None] * ray_directions, axis=1)))
         return total
@@ -240,4 +255,5 @@ def refine_similarity_l1(source, target, initial: SimilarityTransform, *, with_s
     simplex = np.vstack([np.zeros(n_parameters), np.diag([1, 1, 1, 1, 1, 1, 0.01][:n_parameters])])
     result = minimize(cost, np.zeros(n_parameters), method="Nelder-Mead",
                       options={"xatol": 1e-6, "fatol": 1e-9, "maxiter": 4000, "initial_simplex": simplex})
-    return initial.perturbed(increment(result.x))
+    quaternion, translation, scale = increment(result.x)
+    return SimilarityTransform(initial.rotation * Rotation.from_quat(quaternion), translation, scale)
