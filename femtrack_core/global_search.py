@@ -217,31 +217,43 @@ def unit_edges(image, mask, factor: int, window: IntensityWindow | None = None, 
     mask = np.asarray(mask, dtype=bool)
     window = IntensityWindow.from_image(image, mask) if window is None else window.with_polarity("bright")
     small = _block_mean(window.apply(image).astype(np.float64), factor)
-    inside = _block_mean(mask.astype(np.float64), factor) > 0.999
-    # Not across the field of view's border: it would be the strongest edge.
-    inside = ndimage.binary_erosion(inside, iterations=2)
-    edges = feature.canny(small, sigma=2.0 if fine else 1.0, low_threshold=_EDGE_QUANTILES[0],
-                          high_threshold=_EDGE_QUANTILES[1], use_quantiles=True, mask=inside)
+    exposed = _block_mean(mask.astype(np.float64), factor) > 0.999
+    if not np.any(exposed):
+        return np.zeros(small.shape, dtype=complex)
+    # Not across the field of view's border: it would be the strongest edge. Outside the field every
+    # cell takes its nearest exposed one's value, so that no gradient is there either: Canny's
+    # quantiles are of the whole grid's gradients (scikit-image's, mask or not), and a disc's rim
+    # would set them above every bone edge on a coarse grid.
+    nearest = ndimage.distance_transform_edt(~exposed, return_distances=False, return_indices=True)
+    small = small[tuple(nearest)]
+    inside = ndimage.binary_erosion(exposed, iterations=2)
+    edges = inside & feature.canny(small, sigma=2.0 if fine else 1.0, low_threshold=_EDGE_QUANTILES[0],
+                                   high_threshold=_EDGE_QUANTILES[1], use_quantiles=True)
     smooth = ndimage.gaussian_filter(small, 1.0)
     gradient = ndimage.sobel(smooth, axis=1) + 1j * ndimage.sobel(smooth, axis=0)
     unit = np.where(edges, gradient / np.maximum(np.abs(gradient), 1e-12), 0.0)
-    unit[_skin_edges(small, unit, 8.0 if fine else 2.0)] = 0.0
+    unit[_skin_edges(small, unit, 8.0 if fine else 2.0, exposed)] = 0.0
     return unit
 
 
-def _skin_edges(small, unit, reach_cells: float = 2.0) -> np.ndarray:
+def _skin_edges(small, unit, reach_cells: float = 2.0, exposed=None) -> np.ndarray:
     """Edges between the air around the limb and soft tissue: the strongest of a radiograph, never a bone's.
 
-    The air is the larger of the regions at either end of the window that touch the border (dark on a
-    bone-bright image, bright on a bone-dark one). An edge with air on one side and anything but the
-    other end of the window on the other is skin; one with the other end there (a bone against air, as
-    on a silhouette image) is kept.
+    The air is the larger of the regions at either end of the window, inside the field of view
+    (``exposed``, default: everywhere), that touch its border (dark on a bone-bright image, bright on a
+    bone-dark one): the border of an image intensifier's disc, not the image's, when the disc is all
+    that is exposed (the unexposed corners read as the other end of the window). An edge with air on
+    one side and anything but the other end of the window on the other is skin; one with the other end
+    there (a bone against air, as on a silhouette image) is kept.
     """
+    exposed = np.ones(small.shape, dtype=bool) if exposed is None else exposed
+    # The field's rim: its cells next to an unexposed one or to the image border.
+    rim = exposed & ~ndimage.binary_erosion(exposed, border_value=0)
     ends = (small <= _BACKGROUND_LEVEL, small >= 1.0 - _BACKGROUND_LEVEL)
     regions = []
     for extreme in ends:
-        labels, _ = ndimage.label(extreme)
-        border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+        labels, _ = ndimage.label(extreme & exposed)
+        border = np.unique(labels[rim])
         regions.append(np.isin(labels, border[border > 0]))
     air_end = int(np.argmax([np.count_nonzero(region) for region in regions]))
     air, other = regions[air_end], ends[1 - air_end]

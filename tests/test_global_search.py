@@ -10,6 +10,7 @@ import pytest
 from _sequences import uint8_images
 
 from femtrack_core.global_search import _Outline, edge_field, orientation_grid, outline_scores, unit_edges
+from femtrack_core.imaging import IntensityWindow
 from femtrack_core.shaft_axis import ShaftLine, shaft_directions, shaft_lines
 from femtrack_core.silhouette import MeshTopology
 from femtrack_core.ssm import default_model
@@ -63,6 +64,23 @@ def test_a_shaft_is_the_midline_of_two_facing_edges_and_its_direction_comes_from
         lines.append([ShaftLine(ends[0], along, 100.0, 30.0)])
     (found,) = shaft_directions(views, *lines)
     assert abs(abs(found @ direction) - 1.0) < 1e-9
+
+
+def test_the_skin_inside_an_image_intensifiers_disc_is_not_taken_for_bone():
+    # Bone dark: black outside the disc (radius 110), bright air inside it, a soft-tissue limb
+    # (radius 60) and a dark bone bar 30 px wide across it.
+    rows, cols = np.mgrid[:256, :256]
+    radius = np.hypot(rows - 128.0, cols - 128.0)
+    disc = radius < 110.0
+    image = np.where(radius < 60.0, 150, 240)
+    image = np.where((radius < 60.0) & (np.abs(cols - 128.0) < 15.0), 60, image)
+    image = np.where(disc, image, 0).astype(np.uint8)
+    image += np.random.default_rng(0).integers(0, 3, image.shape, dtype=np.uint8)
+    window = IntensityWindow.from_image(image, disc).with_polarity("dark")
+    edges = unit_edges(image, disc, 1, window, fine=True) != 0
+    skin = edges & (np.abs(radius - 60.0) < 4.0) & (np.abs(cols - 128.0) > 25.0)
+    bone = edges & (np.abs(np.abs(cols - 128.0) - 15.0) < 3.0) & (radius < 50.0)
+    assert np.count_nonzero(skin) == 0 and np.count_nonzero(bone) > 100, (np.count_nonzero(skin), np.count_nonzero(bone))
 
 
 def test_the_outline_score_is_highest_at_the_true_pose(model, sequence):
