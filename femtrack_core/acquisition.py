@@ -10,6 +10,15 @@ Steps of :meth:`AutomaticInitialisation._acquire`:
 3. **Choice**: the best-supported candidate is fitted as any frame 0 (GA,
    shape fit, refinement, loss tests); it is kept only if it passes them and
    no distinct candidate is supported nearly as well (``auto_max_ambiguity``).
+
+A shape model's fit that was refused as implausible
+(:func:`~femtrack_core.loss_detection.check_shape`) is not tried again on
+the next frames: a femur at the edge of the model's span fits it
+implausibly on one frame and just plausibly on the next, and the poses then
+carry the model's bias (measured: a femur deformed out of the span, refused
+on frames 0 and 1, accepted on frame 2, drifted to 3.6 deg off). As after
+clicks, whose frame 0 has one chance, only landmarks, an initial pose or a
+reset start again.
 """
 
 from __future__ import annotations
@@ -24,7 +33,7 @@ from femtrack_core.cost import ContourObservation
 from femtrack_core.frame_fit import support_rank
 from femtrack_core.frame_result import FrameResult, WorkCounter
 from femtrack_core.global_search import search_poses
-from femtrack_core.loss_detection import PoseCheck, ViewEvidence
+from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_shape
 from femtrack_core.transform import SimilarityTransform
 
 #: Two candidates closer than this (RMS over the model's vertices, mm) are the same pose.
@@ -54,6 +63,11 @@ class AutomaticInitialisation:
         """
         config = self._config
         started = time.perf_counter()
+        if self._implausible_shape:
+            return FrameResult.unfitted(0, SimilarityTransform.identity(), self._weights, (
+                f"automatic initialisation: not tried again: an earlier one fitted a shape the model finds implausible "
+                f"({self._implausible_shape}); a femur the model fits only at times is not trusted (landmarks, an "
+                f"initial pose or a reset start again)"), elapsed=time.perf_counter() - started)
         fields = [self._imaging.field_of_view(index, image, mask)
                   for index, (image, mask) in enumerate(zip(images, masks))]
         polarities = [self._imaging.polarity(index) for index in range(2)]
@@ -96,7 +110,9 @@ class AutomaticInitialisation:
                      and min(rival[2].support) >= config.auto_max_ambiguity * min(check.support))
         self._use_model(side)
         self._pose, self._frame_index = pose, 0
+        shape_open = not self._shape_fixed
         result = self._track_frame(views, images, masks)
+        implausible = check_shape(self._weights, self._model.variances, config) if shape_open else ""
         elapsed = time.perf_counter() - started
         work = {"elapsed": elapsed, "timings": {**result.timings,
                                                 "optimiser": result.timings["optimiser"] + elapsed - result.elapsed}}
@@ -111,6 +127,7 @@ class AutomaticInitialisation:
                       f"{config.auto_max_ambiguity:g}); give landmarks, an initial pose or the side")
         if reason:
             self._restore(before)
+            self._implausible_shape = implausible
             return dataclasses.replace(result, lost_reason=reason, **work)
         self._started = True
         return dataclasses.replace(result, initialisation=note, **work)

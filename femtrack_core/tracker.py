@@ -111,6 +111,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._scale = 1.0
         # Why the frame 0 the shape was fitted at was lost ("": it was not, or no shape was fitted).
         self._untrusted_shape = ""
+        # initialisation "auto": why a refused search's shape fit was implausible (then not searched again).
+        self._implausible_shape = ""
         # Whether the current pose is a start the last frame did not trust (default mode: recovery_fits).
         self._start_untrusted = False
 
@@ -166,6 +168,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._lost_in_row = 0
         self._started = False
         self._start_untrusted = False
+        self._implausible_shape = ""
         self._rng = np.random.default_rng(self._config.seed)
         self._imaging.reset()
         if not self._shape_known:

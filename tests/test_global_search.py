@@ -131,6 +131,21 @@ def test_a_frame_without_the_bone_is_lost_and_searched_again(model, sequence):
         assert tracker.pose is None  # nothing trusted: the next frame searches again
 
 
+def test_a_search_whose_shape_fit_was_implausible_is_not_tried_again_until_a_reset(model, sequence):
+    # Every fitted shape is implausible at this probability (the scene's shape is a draw from the prior).
+    frames = sequence.frames
+    tracker = FemurTracker(model, TrackerConfig(initialisation="auto", min_shape_probability=0.999))
+    first = tracker.track_images(frames[0].views, uint8_images(frames[0]))
+    assert first.lost and "the fitted shape is implausible" in first.lost_reason, first.lost_reason
+    again = tracker.track_images(frames[1].views, uint8_images(frames[1]))
+    assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier one fitted a shape "
+                                        "the model finds implausible"), again.lost_reason
+    assert tracker.pose is None
+    tracker.reset()
+    searched = tracker.track_images(frames[1].views, uint8_images(frames[1]))
+    assert "the fitted shape is implausible" in searched.lost_reason, searched.lost_reason
+
+
 def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):
     frame = sequence.frames[0]
     with pytest.raises(RuntimeError, match="not initialised"):
