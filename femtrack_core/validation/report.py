@@ -54,9 +54,9 @@ PUBLISHED = ("OK", "INITIALISING")
 TARGETS = {"CT": (0.5, 0.5), "SSM": (1.5, 1.0), "surface_mean_abs_mm": 1.5}
 
 #: Automatic initialisation (issue 16): within this of the clicks' frame-0 pose (deg about, mm along any axis),
-#: in at most this much CPU time (s).
+#: in at most this much time (s, wall clock: the tracker uses both cores of the benchmark machine).
 AUTO_AGREEMENT = (2.0, 2.0)
-AUTO_MAX_CPU_S = 10.0
+AUTO_MAX_S = 10.0
 
 def status_summary(runs: list) -> dict:
     """Frames, published poses, false and true OK, and the median |error| of the published poses of ``runs``.
@@ -255,12 +255,13 @@ def automatic_rows(automatic: list, clicked: list) -> list:
     rows : list of dict
         ``sequence`` (patient shape(set-up)), ``condition``, ``negative``,
         ``frame0`` (the automatic run's frame-0 status and, if not published,
-        its reason), ``frame0_cpu_s`` (automatic, with clicks or ``None``),
+        its reason), ``frame0_s`` (the automatic run's frame 0: wall-clock and
+        CPU time; the run with clicks' wall-clock time or ``None``),
         ``difference`` (largest |difference| of the frame-0 errors about and
         along the anatomical axes, deg and mm: how far the two frame-0 poses
         are apart; ``None`` if either run has no frame-0 pose), ``agrees``
         (frame 0 published within :data:`AUTO_AGREEMENT` of the clicks' pose
-        in at most :data:`AUTO_MAX_CPU_S`), ``reacquired`` (later frames
+        in at most :data:`AUTO_MAX_S`), ``reacquired`` (later frames
         initialised again), ``status`` (:func:`status_summary` of the
         automatic run).
     """
@@ -272,15 +273,15 @@ def automatic_rows(automatic: list, clicked: list) -> list:
         if partner is not None and run["errors"][0] is not None and partner["errors"][0] is not None:
             delta = np.abs(np.subtract(run["errors"][0], partner["errors"][0]))
             difference = (float(delta[:3].max()), float(delta[3:].max()))
-        cpu = (run["cpu_s"][0], partner["cpu_s"][0] if partner is not None else None)
+        times = (run["end_to_end_s"][0], run["cpu_s"][0], partner["end_to_end_s"][0] if partner is not None else None)
         published = run["status"][0] in PUBLISHED
         reason = "" if published else (run["reasons"][0] or "")
         rows.append({"sequence": f"{run['patient']} {run['shape']}({run['setup']})",
                      "condition": run.get("condition", "nominal"), "negative": bool(run.get("negative", False)),
-                     "frame0": {"status": run["status"][0], "reason": reason}, "frame0_cpu_s": cpu,
+                     "frame0": {"status": run["status"][0], "reason": reason}, "frame0_s": times,
                      "difference": difference,
                      "agrees": bool(published and difference is not None and difference[0] <= AUTO_AGREEMENT[0]
-                                    and difference[1] <= AUTO_AGREEMENT[1] and cpu[0] <= AUTO_MAX_CPU_S),
+                                    and difference[1] <= AUTO_AGREEMENT[1] and times[0] <= AUTO_MAX_S),
                      "reacquired": sum(status == "INITIALISING" for status in run["status"][1:]),
                      "status": status_summary([run])})
     return rows
@@ -292,15 +293,16 @@ def _automatic_lines(rows: list) -> list:
              "again after a loss. *Apart*: the largest |difference| between this run's frame-0 errors and the run "
              "with clicks' (deg about, mm along an anatomical axis: how far the two frame-0 poses are apart). "
              f"*Agrees*: frame 0 published within {AUTO_AGREEMENT[0]:g} deg / {AUTO_AGREEMENT[1]:g} mm of the clicks' "
-             f"pose in <= {AUTO_MAX_CPU_S:g} s CPU. *Re-acquired*: later frames initialised from the images again.",
-             "", "| condition | sequence | frame 0 | apart (deg / mm) | frame-0 CPU s: auto / clicks | agrees | "
+             f"pose in <= {AUTO_MAX_S:g} s (wall clock, the tracker on both cores). *Re-acquired*: later frames "
+             "initialised from the images again.",
+             "", "| condition | sequence | frame 0 | apart (deg / mm) | frame 0 s: auto (CPU) / clicks | agrees | "
              "re-acquired | not published | false OK | true OK |", "|---" * 10 + "|"]
     for row in rows:
-        status, (auto_cpu, click_cpu) = row["status"], row["frame0_cpu_s"]
+        status, (auto_s, auto_cpu, click_s) = row["status"], row["frame0_s"]
         apart = "-" if row["difference"] is None else f"{row['difference'][0]:.2f} / {row['difference'][1]:.2f}"
         frame0 = row["frame0"]["status"] + (f": {row['frame0']['reason'][:120]}" if row["frame0"]["reason"] else "")
         lines.append(f"| {row['condition']}{' (negative)' * row['negative']} | {row['sequence']} | {frame0} | {apart} | "
-                     f"{auto_cpu:.1f} / {'-' if click_cpu is None else f'{click_cpu:.1f}'} | "
+                     f"{auto_s:.1f} ({auto_cpu:.1f}) / {'-' if click_s is None else f'{click_s:.1f}'} | "
                      f"{'yes' if row['agrees'] else '**no**'} | {row['reacquired']} | {status['not_published']} | "
                      f"**{status['false_ok']}** | {100 * status['true_ok_rate']:.1f} % |")
     good = [row for row in rows if not row["negative"]]
