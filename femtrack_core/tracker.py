@@ -22,9 +22,10 @@ Two modes share every step but the optimiser:
   frame a robust Gauss--Newton refinement of the same point-to-ray distances
   (their component normal to the silhouette, analytic Jacobian, one compiled
   matching round per view), warm-started from the previous pose, with
-  correspondences re-matched ICP-style. The paper's GA runs only at t = 0
-  (the landmark pose can be several mm and degrees off) and, wider, when a
-  frame is lost (:attr:`FrameResult.lost_reason`). The converged pose is
+  correspondences re-matched ICP-style. The paper's GA (on the paper's
+  silhouette points: it only has to reach the refinement's basin) runs only
+  at t = 0 (the landmark pose can be several mm and degrees off) and, wider,
+  when a frame is lost (:attr:`FrameResult.lost_reason`). The converged pose is
   refined once more on the edges within ``fine_band_px`` of its own outline,
   where the edges of neighbouring structures no longer pull. After a lost
   frame the recovered pose is fitted again from itself until it stops moving
