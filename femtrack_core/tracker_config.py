@@ -172,16 +172,16 @@ class TrackerConfig:
         outside, bright inside (bones-bright images); drops the inner cortical edge and
         crossing edges of other bones. ``None``: no test (paper mode never
         tests: the published pipeline takes every Canny edge in the band).
-    initialisation : {"landmarks", "auto", "pose"}
-        How a track starts. ``"landmarks"`` (the default): clicks (or a known pose), as the paper;
-        ``"auto"``: :meth:`FemurTracker.track_images` finds the femur from the two
-        images itself (:mod:`femtrack_core.global_search`) before the first frame and after
+    initialisation : {"auto", "landmarks", "pose"}
+        How a track starts. ``"auto"`` (the default): :meth:`FemurTracker.track_images` finds the femur
+        from the two images itself (:mod:`femtrack_core.acquisition`) before the first frame and after
         ``reacquire_after_lost`` lost frames in a row; clicks or a pose given to
         :meth:`FemurTracker.initialise` / :meth:`FemurTracker.initialise_from_pose` are used whenever
-        they come (it finds the femur on clean silhouette scenes, not yet on the validation DRRs or the
-        JTML radiographs: it reports those frames lost, and each search takes 10-100 s there, so it is
-        not the default). ``"pose"``: only a known pose (the ROS layer refuses clicks). Without them a
-        frame cannot be tracked.
+        they come (measured on the validation DRRs with views 90 deg apart: within 0.6 deg / 0.6 mm of
+        the clicks' frame 0 in 5-7 s; with views 10 deg apart, L0-L10, and on the JTML radiographs'
+        implant it finds nothing and reports the frames lost). ``"landmarks"``: only clicks (or a known
+        pose), as the paper; frames without them cannot be tracked. ``"pose"``: only a known pose (the
+        ROS layer refuses clicks).
     auto_orientations : int
         ``"auto"``: orientations of the coarse search per model (both knees for a model of known side).
     auto_max_ambiguity : float
@@ -232,7 +232,7 @@ class TrackerConfig:
     recovery_fits: int = 4
     converged_step: float = 0.5
     edge_polarity_min_cosine: float | None = 0.5
-    initialisation: str = "landmarks"
+    initialisation: str = "auto"
     auto_orientations: int = 1000
     auto_max_ambiguity: float = 0.9
     reacquire_after_lost: int = 2

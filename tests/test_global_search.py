@@ -149,6 +149,6 @@ def test_a_search_whose_shape_fit_was_implausible_is_not_tried_again_until_a_res
 def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):
     frame = sequence.frames[0]
     with pytest.raises(RuntimeError, match="not initialised"):
-        FemurTracker(model, TrackerConfig()).track_images(frame.views, uint8_images(frame))
+        FemurTracker(model, TrackerConfig(initialisation="landmarks")).track_images(frame.views, uint8_images(frame))
     with pytest.raises(ValueError, match="initialisation: expected one of"):
         TrackerConfig(initialisation="clicks")

@@ -4,7 +4,8 @@ The node runs in this process with its own rclpy context; images are handed
 to its image callback directly (with the message info rclpy would pass), and
 its frame processing is held at frame 0, as a slow frame (the GA at t = 0)
 holds it live. A listener receives the states over DDS (loopback). No
-landmarks: a frame the tracker takes is answered WAITING_FOR_LANDMARKS.
+landmarks and ``initialisation: landmarks``: a frame the tracker takes is
+answered WAITING_FOR_LANDMARKS (at once: no search of the blank images).
 """
 
 import threading
@@ -42,7 +43,8 @@ def context():
 def run(context, monkeypatch, policy, *, lose_b=()):
     """Pairs 0..N-1 while frame 0 is held in the tracker; the states the listener gets and the node."""
     node = FemtrackNode(context=context, parameter_overrides=[Parameter("autostart", value=False),
-                                                              Parameter("queue_policy", value=policy)])
+                                                              Parameter("queue_policy", value=policy),
+                                                              Parameter("initialisation", value="landmarks")])
     listener = rclpy.create_node("test_queue_listener", namespace=topics.DEFAULT_NAMESPACE, context=context)
     states = []
     listener.create_subscription(TrackerState, topics.STATE, states.append, topics.OUTPUT_QOS)
