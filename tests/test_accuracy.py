@@ -205,7 +205,7 @@ def test_a_run_without_clicks_is_reported_beside_the_same_sequence_with_clicks(t
     clicked = {"patient": PATIENT, "variant": "squat", "condition": "bone_dark", "setup": "L0-F", "shape": "CT",
                "mode": "default", "status": ["INITIALISING", "OK"], "errors": [[0.1] * 6, [0.2] * 6],
                "cpu_s": [7.0, 0.1], "end_to_end_s": [5.0, 0.1], "reasons": ["", ""], "revision": "abc"}
-    near = dict(clicked, initialisation="auto", errors=[[1.6, 0.1, 0.1, 0.1, 2.0, 0.1], [0.2] * 6],
+    near = dict(clicked, clicks=False, errors=[[1.6, 0.1, 0.1, 0.1, 2.0, 0.1], [0.2] * 6],
                 end_to_end_s=[9.0, 0.1], cpu_s=[12.0, 0.1])
     slow = dict(near, end_to_end_s=[12.0, 0.1])
     lost = dict(near, status=["LOST", "INITIALISING"], reasons=["automatic initialisation: no candidate", ""],

@@ -10,9 +10,10 @@ squat variant (a femur moving relative to the rig) with the status columns
 paper's static protocol (tables in the paper's Table 1 layout with the
 paper's numbers beside them, per-axis medians, precision, Kruskal--Wallis
 p-values, the issue's targets), boxplots like the paper's Fig. 8--9 and the
-raw numbers as JSON. Runs made without clicks (``initialisation`` ``"auto"``)
-are kept out of all that and set beside the same sequence's run with clicks
-in a section of their own (:func:`automatic_rows`). ``python -m femtrack_ros.benchmarks.validation``
+raw numbers as JSON. Runs made without clicks (``clicks`` false: the
+tracker's automatic initialisation) are kept out of all that and set beside
+the same sequence's run with clicks in a section of their own
+(:func:`automatic_rows`). ``python -m femtrack_ros.benchmarks.validation``
 (``make benchmark``) runs the benchmark and calls it.
 
 A frame's pose is *published* when its status is OK or INITIALISING (the
@@ -288,8 +289,9 @@ def automatic_rows(automatic: list, clicked: list) -> list:
 
 
 def _automatic_lines(rows: list) -> list:
-    lines = ["## Automatic initialisation (issue 16): no clicks, `-p initialisation:=auto`", "",
-             "The same sequences, the clicks not sent: the tracker finds the femur in the images at frame 0 and "
+    lines = ["## Automatic initialisation (issue 16): the same sequences without clicks", "",
+             "The clicks not sent: the tracker (`initialisation: auto`, the default) finds the femur in the "
+             "images at frame 0 and "
              "again after a loss. *Apart*: the largest |difference| between this run's frame-0 errors and the run "
              "with clicks' (deg about, mm along an anatomical axis: how far the two frame-0 poses are apart). "
              f"*Agrees*: frame 0 published within {AUTO_AGREEMENT[0]:g} deg / {AUTO_AGREEMENT[1]:g} mm of the clicks' "
@@ -326,8 +328,8 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict, des
     output_dir.mkdir(parents=True, exist_ok=True)
     commands = list(dict.fromkeys(r.get("command", command) for r in runs))
     every = runs
-    runs = [r for r in every if r.get("initialisation", "landmarks") != "auto"]
-    automatic = automatic_rows([r for r in every if r.get("initialisation") == "auto"], runs)
+    runs = [r for r in every if r.get("clicks", True)]
+    automatic = automatic_rows([r for r in every if not r.get("clicks", True)], runs)
     summary = aggregate(runs)
     targets = check_targets(summary)
     conditions = condition_rows(runs)

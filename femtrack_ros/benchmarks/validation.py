@@ -2,7 +2,7 @@
 
 ``python -m femtrack_ros.benchmarks.validation [--patients S05 S13 S21] [--frames 11]
 [--squat-frames 20] [--modes paper default] [--variants squat static flexion]
-[--conditions nominal bone_dark ...] [--initialisation landmarks|auto] [--image-size 1024] [--resume]
+[--conditions nominal bone_dark ...] [--no-clicks] [--image-size 1024] [--resume]
 [--report-only] [--output DIR] [--work DIR]`` (``make benchmark`` runs it all and writes the report to
 ``docs/benchmark``).
 
@@ -16,9 +16,9 @@ calibration and click errors, shapes that are not the phantom's mesh, the negati
 processing path with the node's default parameters plus the condition's
 (:func:`femtrack_ros.benchmarks.driver.run_sequence`), and the report
 (:mod:`femtrack_core.validation.report`) goes to ``--output``.
-``--initialisation auto`` runs the same sequences without their clicks, with
-``-p initialisation:=auto`` (the tracker finds the femur in the images; the
-conditions about the clicks are left out): the report sets each such run
+``--no-clicks`` runs the same sequences without their frame-0 clicks (the
+node's default ``initialisation: auto`` then finds the femur in the images;
+the conditions about the clicks are left out): the report sets each such run
 beside the same sequence's run with clicks (issue 16).
 
 Provenance: every run records the code revision and a hash of the node's
@@ -77,9 +77,9 @@ def main(argv=None) -> int:
                         help="conditions measured on --condition-variant (default: all)")
     parser.add_argument("--condition-variant", default=CONDITION_VARIANT, choices=VARIANTS,
                         help=f"the variant the conditions are measured on (default {CONDITION_VARIANT})")
-    parser.add_argument("--initialisation", default="landmarks", choices=("landmarks", "auto"),
-                        help="landmarks: the frame-0 clicks are sent (default); auto: none, -p "
-                        "initialisation:=auto (conditions about the clicks are skipped)")
+    parser.add_argument("--no-clicks", action="store_true",
+                        help="do not send the frame-0 clicks: the node's default initialisation (auto) finds the "
+                        "femur itself (conditions about the clicks are skipped)")
     parser.add_argument("--setups", nargs="+", default=list(SETUPS), choices=list(SETUPS))
     parser.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=SHAPES)
     parser.add_argument("--image-size", type=int, default=1024, help="detector side, px")
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
     for patient in arguments.patients:
         for variant in arguments.variants:
             conditions = arguments.conditions if variant == arguments.condition_variant else ["nominal"]
-            if arguments.initialisation == "auto":
+            if arguments.no_clicks:
                 conditions = [name for name in conditions if not CONDITIONS[name].changes_clicks]
             for condition in conditions:
                 modes = arguments.modes if condition == "nominal" else ["default"]
@@ -118,11 +118,11 @@ def main(argv=None) -> int:
 
     def node_config(job):
         condition, mode = CONDITIONS[job[2]], job[5]
-        return default_config(mode=mode, seed=arguments.seed, initialisation=arguments.initialisation,
-                              **condition.parameters)
+        return default_config(mode=mode, seed=arguments.seed, **condition.parameters)
 
     def run_path(job):
-        return runs_dir / ("_".join(job) + f"_{config_digest(node_config(job))}_{configs[job[1]].digest()}.json")
+        clicks = "_noclicks" if arguments.no_clicks else ""
+        return runs_dir / ("_".join(job) + f"{clicks}_{config_digest(node_config(job))}_{configs[job[1]].digest()}.json")
 
     command = "python -m femtrack_ros.benchmarks.validation " + " ".join(argv if argv is not None else sys.argv[1:])
     if not arguments.report_only:
@@ -169,10 +169,10 @@ def main(argv=None) -> int:
             else:
                 model = left_patient.ct_model
             config = node_config(job)
-            run = run_sequence(sequence, model, config, clicks=arguments.initialisation == "landmarks",
+            run = run_sequence(sequence, model, config, clicks=not arguments.no_clicks,
                                anatomical_frame=anatomical_frame, progress=lambda: bar.update(1))
             run.update(patient=patient_id, variant=variant, condition=condition_name,
-                       initialisation=arguments.initialisation,
+                       clicks=not arguments.no_clicks,
                        negative=condition.negative, setup=setup, shape=shape, mode=mode, revision=code,
                        config_digest=config_digest(config), protocol_digest=configs[variant].digest(),
                        parameters=condition.parameters, command=command, image_size=arguments.image_size,
