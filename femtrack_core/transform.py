@@ -237,7 +237,7 @@ def refine_similarity_l1(source, target, initial: SimilarityTransform, *, with_s
         # degree): no trigonometry, so ~1500 evaluations per fit cost ~0.1 s, with the same bits on every machine.
         delta = np.append(delta, [0.0] * (7 - n_parameters))
         vector = delta[:3] * (np.pi / 360.0)
-        quaternion = np.append(vector, 1.0) / np.sqrt(1.0 + vector @ vector)
+        quaternion = np.append(vector, 1.0) / np.sqrt(1.0 + np.einsum("i,i->", vector, vector))  # einsum: no BLAS
         return quaternion, initial.translation + delta[3:6], initial.scale + delta[6]
 
     def cost(delta):
