@@ -8,7 +8,9 @@ Steps of :meth:`AutomaticInitialisation._acquire`:
 2. **Screening**: each candidate refined locally on the edges around it and
    judged by the loss tests of a frame 0.
 3. **Choice**: the best-supported candidate is fitted as any frame 0 (GA,
-   shape fit, refinement, loss tests); it is kept only if it passes them and
+   shape fit, refinement, loss tests), then again from its own fit until it
+   stops moving (as a recovered frame: a fit from a candidate can stop
+   half-way and pass the tests there); it is kept only if it passes them and
    no distinct candidate is supported nearly as well (``auto_max_ambiguity``).
 
 A shape model's fit that was refused as implausible
@@ -111,7 +113,11 @@ class AutomaticInitialisation:
         self._use_model(side)
         self._pose, self._frame_index = pose, 0
         shape_open = not self._shape_fixed
-        result = self._track_frame(views, images, masks)
+        self._acquiring = True
+        try:
+            result = self._track_frame(views, images, masks)
+        finally:
+            self._acquiring = False
         implausible = check_shape(self._weights, self._model.variances, config) if shape_open else ""
         elapsed = time.perf_counter() - started
         work = {"elapsed": elapsed, "timings": {**result.timings,

@@ -52,7 +52,7 @@ import numpy as np
 
 from femtrack_core._checks import as_array
 from femtrack_core.acquisition import AutomaticInitialisation
-from femtrack_core.frame_fit import FrameFitting
+from femtrack_core.frame_fit import FrameFitting, pose_step
 from femtrack_core.frame_result import FrameResult
 from femtrack_core.geometry import XRayView
 from femtrack_core.imaging import ImagePreparation
@@ -61,6 +61,9 @@ from femtrack_core.local_optimiser import Refinement
 from femtrack_core.silhouette import MeshTopology
 from femtrack_core.tracker_config import MODES, PAPER_HALF_RANGE, TrackerConfig
 from femtrack_core.transform import SimilarityTransform
+
+#: Two fits of a frame agree within this (deg, mm): see ``TrackerConfig.confirm_step``.
+STEP_AGREEMENT = 2.0
 
 __all__ = ["MODES", "PAPER_HALF_RANGE", "FemurTracker", "FrameResult", "Refinement", "TrackerConfig"]
 
@@ -112,8 +115,10 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._scale = 1.0
         # Why the frame 0 the shape was fitted at was lost ("": it was not, or no shape was fitted).
         self._untrusted_shape = ""
-        # initialisation "auto": why a refused search's shape fit was implausible (then not searched again).
+        # initialisation "auto": why a refused search's shape fit was implausible (then not searched again);
+        # whether the frame being fitted is the search's candidate.
         self._implausible_shape = ""
+        self._acquiring = False
         # Whether the current pose is a start the last frame did not trust (default mode: recovery_fits).
         self._start_untrusted = False
 
@@ -320,11 +325,14 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             unsettled = not settled
         elif fine:
             unsettled = self._start_untrusted
+            result = self._confirm_large_step(views, images, prepared, result)
         elif self._config.mode == "default" and self._frame_index == 0 and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
             # A known shape at a lost frame 0: the pose may have stopped half-way from clicks far off (an SSM
-            # shape fitted there is not trusted anyway, see _judge_track).
-            unsettled = result.lost and self._shape_known
+            # shape fitted there is not trusted anyway, see _judge_track). A frame 0 from the automatic
+            # initialisation's candidate, lost or not: it can stop half-way and pass the tests there (measured:
+            # 5.4 deg off about the long axis, support 0.71; the next frame's fit from it moved to 0.1 deg).
+            unsettled = (result.lost and self._shape_known) or self._acquiring
         else:
             unsettled = False
         converged = True
@@ -337,6 +345,25 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
         timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
         return dataclasses.replace(result, timings=timings, image_notes=notes)
+
+    def _confirm_large_step(self, views, images, prepared, result: FrameResult) -> FrameResult:
+        """A frame that passed but moved more than ``confirm_step``: LOST if the walk from the last pose disagrees."""
+        config = self._config
+        turned, moved = pose_step(self._pose, result.pose, self._vertices)
+        if result.lost or (turned <= config.confirm_step and moved <= config.confirm_step):
+            return result
+        walked, _ = self._fit_to_fixed_point(views, images, prepared, result, band_px=config.walk_band_px,
+                                             start=self._pose)
+        if walked.lost:
+            # The walk cannot follow (or fit) this step: the wide band's fit stands.
+            return result.with_work_of(walked)
+        apart_turned, apart_moved = pose_step(walked.pose, result.pose, self._vertices)
+        if apart_turned <= STEP_AGREEMENT and apart_moved <= STEP_AGREEMENT:
+            return result.with_work_of(walked)
+        return dataclasses.replace(result.with_work_of(walked), lost_reason=(
+            f"two fits of this frame disagree: the search band's turned the pose {turned:.1f} deg and moved it "
+            f"{moved:.1f} mm from the last one (confirm_step {config.confirm_step:g}), the walk from the last pose "
+            f"ends {apart_turned:.1f} deg / {apart_moved:.1f} mm away; both pass the image tests"))
 
     def _recover(self, views, images, prepared, result: FrameResult) -> tuple[FrameResult, float, bool]:
         """Default mode, a frame lost in the search band: ``(result, edge time s, settled)``.

@@ -164,6 +164,16 @@ class TrackerConfig:
         ``recovery_fits``: a pose has converged when a fit from it turns it by
         at most this many degrees and moves the model's centroid by at most
         this many millimetres.
+    confirm_step : float, deg and mm
+        Default mode: a tracked frame whose pose turned by more than this many
+        degrees or moved the centroid by more than this many millimetres from
+        the last one is fitted again by the walk (from the last pose, in the
+        ``walk_band_px`` band, until it stops moving); if the walk also passes
+        the loss tests but ends more than 2 deg / 2 mm away, the frame is LOST
+        (two fits of it disagree). The wide band can slide on another bone's
+        edges and pass the tests at their margin (measured: 14.7 deg off,
+        support 0.51); a femur does not turn that far between frames at
+        fluoroscopy rates unless the walk can follow it or cannot fit at all.
     edge_polarity_min_cosine : float or None
         Default mode, :meth:`FemurTracker.track_images`: keep only edges whose
         image gradient agrees in direction and sign (cosine above this) with
@@ -233,6 +243,7 @@ class TrackerConfig:
     walk_band_px: float = 16.0
     recovery_fits: int = 4
     converged_step: float = 0.5
+    confirm_step: float = 8.0
     edge_polarity_min_cosine: float | None = 0.5
     initialisation: str = "landmarks"
     auto_orientations: int = 1000
@@ -291,6 +302,7 @@ class TrackerConfig:
         if isinstance(self.recovery_fits, bool) or int(self.recovery_fits) != self.recovery_fits or self.recovery_fits < 0:
             raise ValueError(f"recovery_fits: expected an integer >= 0, got {self.recovery_fits!r}")
         positive("converged_step", self.converged_step)
+        positive("confirm_step", self.confirm_step)
         if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:
             raise ValueError(f"edge_polarity_min_cosine: expected None or a number in (-1, 1), "
                              f"got {self.edge_polarity_min_cosine!r}")
