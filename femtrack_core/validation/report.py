@@ -254,7 +254,7 @@ def automatic_rows(automatic: list, clicked: list) -> list:
     Returns
     -------
     rows : list of dict
-        ``sequence`` (patient shape(set-up)), ``condition``, ``negative``,
+        ``sequence`` (patient shape(set-up), and the variant if not the squat), ``condition``, ``negative``,
         ``frame0`` (the automatic run's frame-0 status and, if not published,
         its reason), ``frame0_s`` (the automatic run's frame 0: wall-clock and
         CPU time; the run with clicks' wall-clock time or ``None``),
@@ -277,7 +277,8 @@ def automatic_rows(automatic: list, clicked: list) -> list:
         times = (run["end_to_end_s"][0], run["cpu_s"][0], partner["end_to_end_s"][0] if partner is not None else None)
         published = run["status"][0] in PUBLISHED
         reason = "" if published else (run["reasons"][0] or "")
-        rows.append({"sequence": f"{run['patient']} {run['shape']}({run['setup']})",
+        variant = "" if run["variant"] == "squat" else f", {run['variant']}"
+        rows.append({"sequence": f"{run['patient']} {run['shape']}({run['setup']}){variant}",
                      "condition": run.get("condition", "nominal"), "negative": bool(run.get("negative", False)),
                      "frame0": {"status": run["status"][0], "reason": reason}, "frame0_s": times,
                      "difference": difference,
