@@ -192,8 +192,8 @@ class TrackerConfig:
         the clicks' frame 0 in 5-7 s; with views 10 deg apart, L0-L10, and on the JTML radiographs'
         implant it finds nothing and reports the frames lost; not the default: as the default its
         benchmark had 2 wrong OK poses, a search after refused clicks that stopped 5 deg off and a track
-        re-acquired after blank frames that slid 15 deg later). ``"pose"``: only a known pose (the ROS
-        layer refuses clicks).
+        re-acquired after blank frames that slid 15 deg later; both since fixed, not yet re-run as the
+        default). ``"pose"``: only a known pose (the ROS layer refuses clicks).
     auto_orientations : int
         ``"auto"``: orientations of the coarse search per model (both knees for a model of known side).
     auto_max_ambiguity : float
