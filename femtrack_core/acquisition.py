@@ -113,11 +113,7 @@ class AutomaticInitialisation:
         self._use_model(side)
         self._pose, self._frame_index = pose, 0
         shape_open = not self._shape_fixed
-        self._acquiring = True
-        try:
-            result = self._track_frame(views, images, masks)
-        finally:
-            self._acquiring = False
+        result = self._track_frame(views, images, masks, searched=True)
         implausible = check_shape(self._weights, self._model.variances, config) if shape_open else ""
         elapsed = time.perf_counter() - started
         work = {"elapsed": elapsed, "timings": {**result.timings,

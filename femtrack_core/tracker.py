@@ -115,10 +115,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._scale = 1.0
         # Why the frame 0 the shape was fitted at was lost ("": it was not, or no shape was fitted).
         self._untrusted_shape = ""
-        # initialisation "auto": why a refused search's shape fit was implausible (then not searched again);
-        # whether the frame being fitted is the search's candidate.
+        # initialisation "auto": why a refused search's shape fit was implausible (then not searched again).
         self._implausible_shape = ""
-        self._acquiring = False
         # Whether the current pose is a start the last frame did not trust (default mode: recovery_fits).
         self._start_untrusted = False
 
@@ -302,8 +300,12 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                 self._pose, self._frame_index, self._lost_in_row = None, 0, 0
         return result
 
-    def _track_frame(self, views, images, masks) -> FrameResult:
-        """:meth:`track_images` from the current pose (the frame's pose is committed)."""
+    def _track_frame(self, views, images, masks, *, searched: bool = False) -> FrameResult:
+        """:meth:`track_images` from the current pose (the frame's pose is committed).
+
+        ``searched``: the current pose is the automatic initialisation's candidate (frame 0 is then
+        fitted until it stops moving).
+        """
         started = time.perf_counter()
         shape_open = not self._shape_fixed  # the shape is fitted in this frame if it gets fixed
         if self._frame_index == 0:
@@ -332,7 +334,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             # shape fitted there is not trusted anyway, see _judge_track). A frame 0 from the automatic
             # initialisation's candidate, lost or not: it can stop half-way and pass the tests there (measured:
             # 5.4 deg off about the long axis, support 0.71; the next frame's fit from it moved to 0.1 deg).
-            unsettled = (result.lost and self._shape_known) or self._acquiring
+            unsettled = (result.lost and self._shape_known) or searched
         else:
             unsettled = False
         converged = True
