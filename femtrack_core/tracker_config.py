@@ -183,17 +183,15 @@ class TrackerConfig:
         crossing edges of other bones. ``None``: no test (paper mode never
         tests: the published pipeline takes every Canny edge in the band).
     initialisation : {"auto", "landmarks", "pose"}
-        How a track starts. ``"landmarks"`` (the default): only clicks (or a known pose), as the
-        paper; frames without them cannot be tracked. ``"auto"``: :meth:`FemurTracker.track_images`
-        finds the femur from the two images itself (:mod:`femtrack_core.acquisition`) before the first
-        frame and after ``reacquire_after_lost`` lost frames in a row; clicks or a pose given to
+        How a track starts. ``"auto"`` (the default): :meth:`FemurTracker.track_images` finds the femur
+        from the two images itself (:mod:`femtrack_core.acquisition`) before the first frame and after
+        ``reacquire_after_lost`` lost frames in a row; clicks or a pose given to
         :meth:`FemurTracker.initialise` / :meth:`FemurTracker.initialise_from_pose` are used whenever
         they come (measured on the validation DRRs with views 90 deg apart: within 0.6 deg / 0.6 mm of
         the clicks' frame 0 in 5-7 s; with views 10 deg apart, L0-L10, and on the JTML radiographs'
-        implant it finds nothing and reports the frames lost; not the default: as the default its
-        benchmark had 2 wrong OK poses, a search after refused clicks that stopped 5 deg off and a track
-        re-acquired after blank frames that slid 15 deg later; both since fixed, not yet re-run as the
-        default). ``"pose"``: only a known pose (the ROS layer refuses clicks).
+        implant it finds nothing and reports the frames lost). ``"landmarks"``: only clicks (or a known
+        pose), as the paper; frames without them cannot be tracked. ``"pose"``: only a known pose (the
+        ROS layer refuses clicks).
     auto_orientations : int
         ``"auto"``: orientations of the coarse search per model (both knees for a model of known side).
     auto_max_ambiguity : float
@@ -245,7 +243,7 @@ class TrackerConfig:
     converged_step: float = 0.5
     confirm_step: float = 8.0
     edge_polarity_min_cosine: float | None = 0.5
-    initialisation: str = "landmarks"
+    initialisation: str = "auto"
     auto_orientations: int = 1000
     auto_max_ambiguity: float = 0.9
     reacquire_after_lost: int = 2

@@ -7,8 +7,8 @@
     model_path: ""
     # For a mesh model_path: YAML of its landmarks, name: [x, y, z] mm in the mesh's coordinates; an existing YAML file, or '' (an .npz model has its own); read-only
     model_landmarks: ""
-    # How a track starts: 'landmarks' (landmarks or an initial pose, as the paper; frames wait for them), 'auto' (those when they arrive; until then, and after 2 lost frames in a row, the femur is searched for in the images, a few seconds per search; not the default: as the default its benchmark had 2 wrong OK poses, since fixed, not yet re-run) or 'pose' (only an initial pose; landmarks are refused); one of 'auto', 'landmarks', 'pose'; read-only
-    initialisation: "landmarks"
+    # How a track starts: 'auto' (landmarks or an initial pose when they arrive; until then, and after 2 lost frames in a row, the femur is searched for in the images, a few seconds per search), 'landmarks' (only landmarks or an initial pose, as the paper; frames wait for them) or 'pose' (only an initial pose; landmarks are refused); one of 'auto', 'landmarks', 'pose'; read-only
+    initialisation: "auto"
     # Seed of the GA's random generator (same seed, same input: same poses); an integer in [0, 2147483647]; read-only
     seed: 0
     # Largest stamp difference of the two views' images in a pair; stamps going back by more than this start a new sequence; a number in [0, 10] (s); read-only

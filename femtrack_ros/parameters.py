@@ -194,12 +194,10 @@ SPECS = (
          expects="an existing shape model (.npz) or mesh (.stl, .ply, .obj) file, or '' for the embedded default"),
     Spec("model_landmarks", "", "For a mesh model_path: YAML of its landmarks, name: [x, y, z] mm in the mesh's "
          "coordinates", check=_landmarks_file, expects="an existing YAML file, or '' (an .npz model has its own)"),
-    Spec("initialisation", "landmarks", "How a track starts: 'landmarks' (landmarks or an initial pose, as the "
-         "paper; frames wait for them), 'auto' (those when they arrive; until then, and after 2 lost frames in a "
-         "row, the femur is searched for in the images, a few seconds per search; not the default: as the default "
-         "its benchmark had 2 wrong OK poses, since fixed, not yet re-run) or 'pose' (only an initial pose; "
-         "landmarks are refused)",
-         choices=INITIALISATION_RULES, tracker=True),
+    Spec("initialisation", "auto", "How a track starts: 'auto' (landmarks or an initial pose when they arrive; "
+         "until then, and after 2 lost frames in a row, the femur is searched for in the images, a few seconds "
+         "per search), 'landmarks' (only landmarks or an initial pose, as the paper; frames wait for them) or "
+         "'pose' (only an initial pose; landmarks are refused)", choices=INITIALISATION_RULES, tracker=True),
     Spec("seed", 0, "Seed of the GA's random generator (same seed, same input: same poses)", low=0, high=2 ** 31 - 1,
          tracker=True),
     Spec("sync_slop", 0.01, "Largest stamp difference of the two views' images in a pair; stamps going back by "

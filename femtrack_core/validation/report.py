@@ -291,7 +291,7 @@ def automatic_rows(automatic: list, clicked: list) -> list:
 
 def _automatic_lines(rows: list) -> list:
     lines = ["## Automatic initialisation (issue 16): the same sequences without clicks", "",
-             "The clicks not sent, `-p initialisation:=auto`: the tracker finds the femur in the "
+             "The clicks not sent: the tracker (`initialisation: auto`, the default) finds the femur in the "
              "images at frame 0 and "
              "again after a loss. *Apart*: the largest |difference| between this run's frame-0 errors and the run "
              "with clicks' (deg about, mm along an anatomical axis: how far the two frame-0 poses are apart). "

@@ -16,9 +16,9 @@ calibration and click errors, shapes that are not the phantom's mesh, the negati
 processing path with the node's default parameters plus the condition's
 (:func:`femtrack_ros.benchmarks.driver.run_sequence`), and the report
 (:mod:`femtrack_core.validation.report`) goes to ``--output``.
-``--no-clicks`` runs the same sequences without their frame-0 clicks and with
-``-p initialisation:=auto`` (the tracker finds the femur in the images; the
-conditions about the clicks are left out): the report sets each such run
+``--no-clicks`` runs the same sequences without their frame-0 clicks (the
+node's default ``initialisation: auto`` then finds the femur in the images;
+the conditions about the clicks are left out): the report sets each such run
 beside the same sequence's run with clicks (issue 16).
 
 Provenance: every run records the code revision and a hash of the node's
@@ -78,8 +78,8 @@ def main(argv=None) -> int:
     parser.add_argument("--condition-variant", default=CONDITION_VARIANT, choices=VARIANTS,
                         help=f"the variant the conditions are measured on (default {CONDITION_VARIANT})")
     parser.add_argument("--no-clicks", action="store_true",
-                        help="do not send the frame-0 clicks; -p initialisation:=auto finds the femur (conditions "
-                        "about the clicks are skipped)")
+                        help="do not send the frame-0 clicks: the node's default initialisation (auto) finds the "
+                        "femur itself (conditions about the clicks are skipped)")
     parser.add_argument("--setups", nargs="+", default=list(SETUPS), choices=list(SETUPS))
     parser.add_argument("--shapes", nargs="+", default=list(SHAPES), choices=SHAPES)
     parser.add_argument("--image-size", type=int, default=1024, help="detector side, px")
@@ -118,11 +118,11 @@ def main(argv=None) -> int:
 
     def node_config(job):
         condition, mode = CONDITIONS[job[2]], job[5]
-        automatic = {"initialisation": "auto"} if arguments.no_clicks else {}
-        return default_config(mode=mode, seed=arguments.seed, **automatic, **condition.parameters)
+        return default_config(mode=mode, seed=arguments.seed, **condition.parameters)
 
     def run_path(job):
-        return runs_dir / ("_".join(job) + f"_{config_digest(node_config(job))}_{configs[job[1]].digest()}.json")
+        clicks = "_noclicks" if arguments.no_clicks else ""
+        return runs_dir / ("_".join(job) + f"{clicks}_{config_digest(node_config(job))}_{configs[job[1]].digest()}.json")
 
     command = "python -m femtrack_ros.benchmarks.validation " + " ".join(argv if argv is not None else sys.argv[1:])
     if not arguments.report_only:
