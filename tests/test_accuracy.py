@@ -171,6 +171,17 @@ def test_the_displays_and_the_calibration_error_are_what_they_say(patient, squat
     swapped = apply_condition(sequence, BY_NAME["swapped_clicks"], names)
     a, b = names.index("lateral_epicondyle"), names.index("medial_epicondyle")
     np.testing.assert_array_equal(swapped.clicks[1][[a, b]], sequence.clicks[1][[b, a]])
+    misclicked = apply_condition(sequence, BY_NAME["misclick_10px"], names)
+    moved = np.linalg.norm(misclicked.clicks[0] - sequence.clicks[0], axis=1)
+    np.testing.assert_allclose(moved, np.where(np.array(names) == "medial_epicondyle", 10.0, 0.0), atol=1e-9)
+    np.testing.assert_array_equal(misclicked.clicks[1], sequence.clicks[1])
+    four = apply_condition(sequence, BY_NAME["four_landmarks"], names)
+    for clicks, true in zip(four.clicks, sequence.clicks):
+        kept = np.isin(names, BY_NAME["four_landmarks"].clicked_landmarks)
+        assert kept.sum() == 4 and np.isnan(clicks[~kept]).all()
+        np.testing.assert_array_equal(clicks[kept], true[kept])
+    with pytest.raises(ValueError, match="clicked_landmarks: expected 4 or more"):
+        dataclasses.replace(BY_NAME["four_landmarks"], clicked_landmarks=("lateral_epicondyle",))
     with pytest.raises(ValueError, match="sequence: expected a right knee"):
         apply_condition(sequence, BY_NAME["right_knee"], names)
     blanked = apply_condition(sequence, dataclasses.replace(BY_NAME["forced_losses"], blank_frames=(2,)), names)

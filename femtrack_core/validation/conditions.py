@@ -14,7 +14,8 @@ the tracker under it, with the truth unchanged or moved along:
   tracker is given a calibration whose source is 2 mm and whose detector is
   0.3 deg (about an axis through its centre) from it, per view, seeded;
 * the clicks: Gaussian noise of another SD, one medial/lateral pair swapped
-  (in both views, as a consistent mislabelling), or clicked on a femur
+  (in both views, as a consistent mislabelling), one landmark mis-clicked by
+  10 px in one view, only 4 of the 7 landmarks clicked, or clicked on a femur
   offset from the truth (a start 10 mm or 15 deg away);
 * a view whose bone leaves the field (the detector panned by 60 % of its
   width from the middle frame on), or frames with nothing in either view
@@ -52,6 +53,9 @@ DISC_RADIUS = 0.48
 #: Fraction of the width a view is panned by when its bone leaves the field.
 PAN_FRACTION = 0.6
 
+#: The landmark a mis-click condition moves (in view a).
+MISCLICKED_LANDMARK = "medial_epicondyle"
+
 
 @dataclass(frozen=True)
 class Condition:
@@ -84,6 +88,11 @@ class Condition:
         Re-draw the clicks with this noise SD (``None``: the protocol's clicks).
     swap_clicks : tuple of str
         Two landmark names whose clicks are exchanged in both views.
+    clicked_landmarks : tuple of str
+        Only these landmarks are clicked (in both views; ``()``: all of them).
+    misclick_px : float, px
+        :data:`MISCLICKED_LANDMARK`'s click in view a moved this far in a
+        random direction (0: not).
     start_offset_mm, start_offset_deg : float
         Clicks made on a femur moved by this much from the truth.
     pan_view_b : bool
@@ -116,6 +125,8 @@ class Condition:
     detector_error_deg: float = 0.0
     click_noise_px: float | None = None
     swap_clicks: tuple = ()
+    clicked_landmarks: tuple = ()
+    misclick_px: float = 0.0
     start_offset_mm: float = 0.0
     start_offset_deg: float = 0.0
     pan_view_b: bool = False
@@ -136,6 +147,11 @@ class Condition:
             raise ValueError(f"shapes: expected a non-empty subset of ('CT', 'SSM'), got {self.shapes!r}")
         if self.swap_clicks and len(self.swap_clicks) != 2:
             raise ValueError(f"swap_clicks: expected two landmark names, got {self.swap_clicks!r}")
+        if not (np.isfinite(self.misclick_px) and self.misclick_px >= 0):
+            raise ValueError(f"misclick_px: expected a finite number >= 0, got {self.misclick_px!r}")
+        if self.clicked_landmarks and len(self.clicked_landmarks) < 4:
+            raise ValueError(f"clicked_landmarks: expected 4 or more landmark names (or none: all), got "
+                             f"{self.clicked_landmarks!r}")
         if not all(isinstance(index, int) and index > 0 for index in self.blank_frames):
             raise ValueError(f"blank_frames: expected frame indices > 0 (frame 0 is the clicks'), got "
                              f"{self.blank_frames!r}")
@@ -143,8 +159,8 @@ class Condition:
     @property
     def changes_clicks(self) -> bool:
         """Whether the condition is about the clicks (it says nothing of a run that sends none)."""
-        return bool(self.click_noise_px is not None or self.swap_clicks or self.start_offset_mm
-                    or self.start_offset_deg)
+        return bool(self.click_noise_px is not None or self.swap_clicks or self.clicked_landmarks
+                    or self.misclick_px or self.start_offset_mm or self.start_offset_deg)
 
 
 #: The benchmark's conditions; the first is the nominal one (the headline).
@@ -160,6 +176,11 @@ CONDITIONS = (
     Condition("calibration_error", "the tracker's calibration off by 2 mm (source) and 0.3 deg (detector) per view",
               source_error_mm=2.0, detector_error_deg=0.3),
     Condition("clicks_5px", "clicks with 5 px noise", click_noise_px=5.0),
+    Condition("misclick_10px", f"the {MISCLICKED_LANDMARK.replace('_', ' ')} clicked 10 px off in view a (a "
+              "mis-click the ray gap cannot see: it must not cost the track)", misclick_px=10.0),
+    Condition("four_landmarks", "only 4 of the 7 landmarks clicked: the epicondyles, the medial distal condyle and "
+              "the trochlear groove", clicked_landmarks=("lateral_epicondyle", "medial_epicondyle",
+                                                          "medial_condyle_distal", "trochlear_groove")),
     Condition("ct_from_voxels", "the CT shape segmented from the phantom's voxels (0.7 mm CT blur, 200 HU "
               "threshold, cropped), given as an STL + landmarks YAML", ct_shape="voxels", shapes=("CT",)),
     Condition("outside_ssm_span_0.75mm", "the femur deformed along its normals by smooth random bumps (RMS 0.75 mm, "
@@ -237,6 +258,16 @@ def apply_condition(sequence: Sequence, condition: Condition, landmark_names, *,
         a, b = (names.index(name) for name in condition.swap_clicks)
         for pixels in clicks:
             pixels[[a, b]] = pixels[[b, a]]
+    if condition.misclick_px:
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        clicks[0][names.index(MISCLICKED_LANDMARK)] += condition.misclick_px * np.array([np.cos(angle), np.sin(angle)])
+    if condition.clicked_landmarks:
+        unknown = sorted(set(condition.clicked_landmarks) - set(names))
+        if unknown:
+            raise ValueError(f"condition: clicked_landmarks {unknown} are not among landmark_names {names}")
+        left_out = [index for index, name in enumerate(names) if name not in condition.clicked_landmarks]
+        for pixels in clicks:
+            pixels[left_out] = np.nan
     # Step 3: the frames.
     frames = []
     for frame in sequence.frames:
