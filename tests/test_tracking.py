@@ -5,6 +5,8 @@ L0--F rig (:func:`femtrack_core.validation.simulate.simulate_sequence`), so the 
 answer is known and the contour has no edge-detection error.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -150,6 +152,42 @@ def test_default_mode_recovers_from_a_jump_beyond_the_band(model, sequence):
     assert not result.lost, result.lost_reason
     # Canny edges of a 512^2 image with 0.6 mm pixels: within 0.5 deg and 0.5 mm.
     assert np.abs(rotation).max() < 0.5 and np.abs(translation).max() < 0.5
+
+
+def test_a_step_beyond_confirm_step_must_agree_with_the_walk_from_the_last_pose(model, sequence):
+    """A frame that moved more than confirm_step is fitted again from the last pose; two different ends: LOST."""
+    frame = sequence.frames[1]
+    stepped = frame.true_pose.perturbed(np.array([0, 0, 0, 10.0, 0, 0, 0]))  # 10 mm > confirm_step 8
+    images = tuple(render_mask(stepped.apply(sequence.true_vertices), model.faces, view) for view in frame.views)
+
+    def tracked(tracker):
+        tracker.track_images(sequence.frames[0].views, sequence.frames[0].images)
+        return tracker.track_images(frame.views, images)
+
+    # The walk from the last pose follows a 10 mm step to the same pose: the search band's fit stands.
+    result = tracked(known_shape_tracker(model, sequence, "default", np.zeros(7)))
+    assert not result.lost, result.lost_reason
+    assert np.abs(pose_error(result.pose, stepped)).max() < 0.5
+    # A walk that ends elsewhere (two local minima that both pass the image tests): neither is trusted.
+    tracker = known_shape_tracker(model, sequence, "default", np.zeros(7))
+    walk = tracker._fit_to_fixed_point
+
+    def walk_elsewhere(*args, **kwargs):
+        walked, converged = walk(*args, **kwargs)
+        return dataclasses.replace(walked, pose=walked.pose.perturbed(np.array([3.0, 0, 0, 0, 0, 0, 0]))), converged
+
+    tracker._fit_to_fixed_point = walk_elsewhere
+    result = tracked(tracker)
+    assert result.lost and result.lost_reason.startswith("two fits of this frame disagree: the search band's turned "
+                                                         "the pose"), result.lost_reason
+    assert "ends 3.0 deg" in result.lost_reason
+    # Steps up to confirm_step are not fitted twice.
+    tracker = FemurTracker(model, TrackerConfig(seed=3, confirm_step=20.0), shape_weights=sequence.true_weights)
+    tracker.initialise_from_pose(sequence.frames[0].true_pose)
+    tracker._fit_to_fixed_point = walk_elsewhere
+    assert not tracked(tracker).lost
+    with pytest.raises(ValueError, match="confirm_step"):
+        TrackerConfig(confirm_step=0.0)
 
 
 def test_a_frame_without_the_bone_is_lost_and_the_last_good_pose_kept(model, sequence):
