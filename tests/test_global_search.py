@@ -15,6 +15,7 @@ from femtrack_core.shaft_axis import ShaftLine, shaft_directions, shaft_lines
 from femtrack_core.silhouette import MeshTopology
 from femtrack_core.ssm import default_model
 from femtrack_core.tracker import FemurTracker, TrackerConfig
+from femtrack_core.validation.evaluation import pose_error
 from femtrack_core.validation.simulate import simulate_sequence
 
 
@@ -144,6 +145,28 @@ def test_a_search_whose_shape_fit_was_implausible_is_not_tried_again_until_a_res
     tracker.reset()
     searched = tracker.track_images(frames[1].views, uint8_images(frames[1]))
     assert "the fitted shape is implausible" in searched.lost_reason, searched.lost_reason
+
+
+def test_a_clicked_frame_0_lost_with_its_fitted_shape_is_searched_again(model, sequence):
+    """Clicks whose frame 0 is lost leave a shape no later frame can be OK with: auto starts again without them."""
+    frames = sequence.frames
+
+    def after_a_lost_clicked_frame_0(initialisation):
+        # Frame 0 made to fail its last test (its fit and shape are done), then the normal tests.
+        tracker = FemurTracker(model, TrackerConfig(initialisation=initialisation, lost_residual_mm=1e-3))
+        tracker.initialise(frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
+        assert "lost_residual_mm" in tracker.track_images(frames[0].views, uint8_images(frames[0])).lost_reason
+        tracker.reconfigure(TrackerConfig(initialisation=initialisation))
+        return tracker, tracker.track_images(frames[1].views, uint8_images(frames[1]))
+
+    _, searched = after_a_lost_clicked_frame_0("auto")
+    assert not searched.lost and searched.initialisation.startswith("global search"), searched.lost_reason
+    rotation, translation = np.split(np.abs(pose_error(searched.pose, frames[1].true_pose)), 2)
+    assert rotation.max() < 1.0 and translation.max() < 3.6  # deg; mm: 3 of this scene's 1.2 mm pixels
+    # With landmarks only, the track goes on with the untrusted shape: every frame LOST, saying why.
+    tracker, kept = after_a_lost_clicked_frame_0("landmarks")
+    assert kept.lost and kept.lost_reason.startswith("the shape fitted at frame 0 is not trusted"), kept.lost_reason
+    assert tracker.pose is kept.pose
 
 
 def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):

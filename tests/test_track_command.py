@@ -41,7 +41,7 @@ def test_no_frame_with_a_pose_is_a_failure_that_says_why(bags, tmp_path):
 def test_a_bag_without_landmarks_is_tracked_from_the_images(bags, tmp_path):
     # initialisation "auto": the femur is found in frame 0's images (a silhouette scene), then tracked.
     _, without_landmarks = bags
-    result = track(without_landmarks, "-o", tmp_path / "out", "-p", "initialisation:=auto")
+    result = track(without_landmarks, "-o", tmp_path / "out")  # the default initialisation, auto
     assert result.returncode == 0, result.stderr
     assert "initialising 1" in result.stdout and "ok 1" in result.stdout, result.stdout
     reader = BagReader(tmp_path / "out")
