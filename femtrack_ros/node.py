@@ -64,7 +64,7 @@ from femtrack_ros.sync import PublicationGaps
 
 NODE_NAME = topics.NODE_NAME
 IMAGE_QOS_CHECK_PERIOD_S = 0.5  # how soon `image_qos: auto` follows a new image publisher's QoS
-#: The state message of a frame ``queue_policy: latest`` did not track.
+#: The state message of a frame ``queue_policy: latest`` did not track (followed by what the tracker is busy with).
 SKIPPED = "skipped: tracker busy"
 
 
@@ -108,6 +108,8 @@ class FemtrackNode(LifecycleNode):
         self._input_errors = 0
         self._frames_out = 0
         self._skipped = 0
+        # The frame the worker is tracking and since when (monotonic s), for the skipped frames' states.
+        self._busy_with: tuple[int, float] | None = None
         self._refused = 0
         self._dds_lost = (PublicationGaps(), PublicationGaps())
         self._last_error = ""
@@ -323,8 +325,11 @@ class FemtrackNode(LifecycleNode):
                                                            frame.index)))
                 else:
                     self._work.put(("frame", frame))
-        for frame in skipped:  # answered now, while the worker tracks a newer one
-            self._publish(self._processor.not_tracked(frame, SKIPPED))
+            busy = self._busy_with
+        # Answered now, while the worker tracks another (a search for the femur takes seconds: say so).
+        reason = SKIPPED if busy is None else f"{SKIPPED} (with frame {busy[0]} for {received - busy[1]:.1f} s)"
+        for frame in skipped:
+            self._publish(self._processor.not_tracked(frame, reason))
 
     def _on_calibration(self, view: int, message) -> None:
         try:
@@ -387,7 +392,13 @@ class FemtrackNode(LifecycleNode):
             else:
                 frame = item[1]
             sequences = processor.counters.sequences
-            outputs = processor.process(frame)
+            with self._lock:
+                self._busy_with = (frame.index, time.monotonic())
+            try:
+                outputs = processor.process(frame)
+            finally:
+                with self._lock:
+                    self._busy_with = None
             if processor.counters.sequences != sequences:
                 self.get_logger().info(f"new sequence ({sequences + 1} so far): image stamps went back by more than "
                                        "sync_slop (a replay started again); tracking it from its landmarks or "

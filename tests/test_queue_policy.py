@@ -8,6 +8,7 @@ landmarks and ``initialisation: landmarks``: a frame the tracker takes is
 answered WAITING_FOR_LANDMARKS (at once: no search of the blank images).
 """
 
+import re
 import threading
 import time
 
@@ -101,7 +102,10 @@ def test_latest_answers_every_frame_and_tracks_the_newest(context, monkeypatch):
     assert sorted(by_index) == list(range(N_PAIRS))
     # Frame 0 was in the tracker; 1, 2, 3 were each replaced by a newer pair; 4 was tracked after 0.
     for index in (1, 2, 3):
-        assert by_index[index].status == TrackerState.STATUS_LOST and by_index[index].message == SKIPPED
+        assert by_index[index].status == TrackerState.STATUS_LOST
+        # ... saying what the tracker was busy with (frame 0, held by the test).
+        assert re.fullmatch(re.escape(SKIPPED) + r" \(with frame 0 for \d+\.\d s\)", by_index[index].message), \
+            by_index[index].message
     for index in (0, 4):
         assert by_index[index].status == TrackerState.STATUS_WAITING_FOR_LANDMARKS
     # Each state says which pair it belongs to: the pair's own stamp.
