@@ -270,7 +270,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         -------
         FrameResult
 
-        With ``initialisation="auto"`` a tracker without a pose (before the
+        With ``initialisation="auto"`` in default mode a tracker without a pose (before the
         first frame, after :meth:`reset`, after ``reacquire_after_lost``
         lost frames in a row, or after a frame 0 of landmarks or a pose lost
         with the shape it fitted) finds the femur itself (:mod:`femtrack_core.acquisition`): the
@@ -289,17 +289,17 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                 raise ValueError(f"images: expected shape {(view.image_size[1], view.image_size[0])} "
                                  f"(the calibration's height x width), got {np.shape(image)}")
         if self._pose is None:
-            if self._config.initialisation != "auto":
+            if not self._config.searches_images:
                 raise RuntimeError("track_images: the tracker is not initialised; call initialise() first")
             return self._acquire(views, images, masks)
         result = self._track_frame(views, images, masks)
-        if self._config.initialisation == "auto" and self._frame_index == 1 and self._untrusted_shape \
+        if self._config.searches_images and self._frame_index == 1 and self._untrusted_shape \
                 and not self._shape_known:
             # Frame 0 of landmarks or a pose was lost with the shape it fitted (e.g. clicks off by 5 px, the
             # shape absorbing the error): no later frame could be OK with that shape. Start again as without
             # them: the next frame is searched for, the shape fitted again from the mean.
             self.reset()
-        elif self._config.initialisation == "auto" and self._frame_index > 1:
+        elif self._config.searches_images and self._frame_index > 1:
             self._lost_in_row = self._lost_in_row + 1 if result.lost and not result.passed_image_tests else 0
             if self._lost_in_row >= self._config.reacquire_after_lost:
                 # Re-acquire at the next frame: the knee, the shape, its scale and the polarity stay.

@@ -189,9 +189,10 @@ class TrackerConfig:
         :meth:`FemurTracker.initialise` / :meth:`FemurTracker.initialise_from_pose` are used whenever
         they come (measured on the validation DRRs with views 90 deg apart: within 0.6 deg / 0.6 mm of
         the clicks' frame 0 in 5-7 s; with views 10 deg apart, L0-L10, and on the JTML radiographs'
-        implant it finds nothing and reports the frames lost). ``"landmarks"``: only clicks (or a known
-        pose), as the paper; frames without them cannot be tracked. ``"pose"``: only a known pose (the
-        ROS layer refuses clicks).
+        implant it finds nothing and reports the frames lost). Default mode only: paper mode, the
+        published method, starts from clicks or a pose alone (``"auto"`` is ``"landmarks"`` there, see
+        :attr:`searches_images`). ``"landmarks"``: only clicks (or a known pose), as the paper; frames
+        without them cannot be tracked. ``"pose"``: only a known pose (the ROS layer refuses clicks).
     auto_orientations : int
         ``"auto"``: orientations of the coarse search per model (both knees for a model of known side).
     auto_max_ambiguity : float
@@ -304,6 +305,15 @@ class TrackerConfig:
         if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:
             raise ValueError(f"edge_polarity_min_cosine: expected None or a number in (-1, 1), "
                              f"got {self.edge_polarity_min_cosine!r}")
+
+    @property
+    def searches_images(self) -> bool:
+        """Whether a tracker without a pose finds the femur in the images: ``initialisation="auto"`` in default mode.
+
+        Paper mode (the published pipeline) never searches: its tracks start from landmarks or a pose,
+        as the paper's; its frames without one wait for them.
+        """
+        return self.initialisation == "auto" and self.mode == "default"
 
     @property
     def silhouette_points(self) -> str:

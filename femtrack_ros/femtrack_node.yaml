@@ -7,7 +7,7 @@
     model_path: ""
     # For a mesh model_path: YAML of its landmarks, name: [x, y, z] mm in the mesh's coordinates; an existing YAML file, or '' (an .npz model has its own); read-only
     model_landmarks: ""
-    # How a track starts: 'auto' (landmarks or an initial pose when they arrive; until then, and after 2 lost frames in a row, the femur is searched for in the images, a few seconds per search), 'landmarks' (only landmarks or an initial pose, as the paper; frames wait for them) or 'pose' (only an initial pose; landmarks are refused); one of 'auto', 'landmarks', 'pose'; read-only
+    # How a track starts: 'auto' (landmarks or an initial pose when they arrive; until then, and after 2 lost frames in a row, the femur is searched for in the images, a few seconds per search; default mode only: paper mode starts from landmarks or a pose alone, as the paper), 'landmarks' (only landmarks or an initial pose, as the paper; frames wait for them) or 'pose' (only an initial pose; landmarks are refused); one of 'auto', 'landmarks', 'pose'; read-only
     initialisation: "auto"
     # Seed of the GA's random generator (same seed, same input: same poses); an integer in [0, 2147483647]; read-only
     seed: 0

@@ -196,7 +196,8 @@ SPECS = (
          "coordinates", check=_landmarks_file, expects="an existing YAML file, or '' (an .npz model has its own)"),
     Spec("initialisation", "auto", "How a track starts: 'auto' (landmarks or an initial pose when they arrive; "
          "until then, and after 2 lost frames in a row, the femur is searched for in the images, a few seconds "
-         "per search), 'landmarks' (only landmarks or an initial pose, as the paper; frames wait for them) or "
+         "per search; default mode only: paper mode starts from landmarks or a pose alone, as the paper), "
+         "'landmarks' (only landmarks or an initial pose, as the paper; frames wait for them) or "
          "'pose' (only an initial pose; landmarks are refused)", choices=INITIALISATION_RULES, tracker=True),
     Spec("seed", 0, "Seed of the GA's random generator (same seed, same input: same poses)", low=0, high=2 ** 31 - 1,
          tracker=True),

@@ -256,11 +256,13 @@ class FrameProcessor:
         try:
             arrays = self._check_inputs(images, views)
             initialising = self._maybe_initialise(stamp_ns, views, arrays)
-            rule = self._tracker.config.initialisation
-            if self._tracker.pose is None and rule != "auto":
+            config = self._tracker.config
+            if self._tracker.pose is None and not config.searches_images:
                 self.counters.waiting += 1
-                text = ("waiting for landmarks on the landmarks topic (or an initial pose)" if rule == "landmarks"
-                        else "waiting for an initial pose on the initial_pose topic")
+                text = ("waiting for an initial pose on the initial_pose topic" if config.initialisation == "pose"
+                        else "waiting for landmarks on the landmarks topic (or an initial pose)")
+                if config.initialisation == "auto":
+                    text += " (paper mode does not search the images: initialisation auto is landmarks there)"
                 return FrameOutputs(self._state(header, index, TrackerState.STATUS_WAITING_FOR_LANDMARKS, text,
                                                 received))
             result = self.last_result = self._tracker.track_images(views, arrays, self._masks)

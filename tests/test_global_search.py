@@ -173,5 +173,10 @@ def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):
     frame = sequence.frames[0]
     with pytest.raises(RuntimeError, match="not initialised"):
         FemurTracker(model, TrackerConfig(initialisation="landmarks")).track_images(frame.views, uint8_images(frame))
+    # Paper mode is the published method: it never searches the images, whatever initialisation says.
+    assert TrackerConfig().searches_images and not TrackerConfig(mode="paper").searches_images
+    with pytest.raises(RuntimeError, match="not initialised"):
+        FemurTracker(model, TrackerConfig(mode="paper", initialisation="auto")).track_images(frame.views,
+                                                                                            uint8_images(frame))
     with pytest.raises(ValueError, match="initialisation: expected one of"):
         TrackerConfig(initialisation="clicks")
