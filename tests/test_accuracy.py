@@ -232,3 +232,15 @@ def test_a_run_without_clicks_is_reported_beside_the_same_sequence_with_clicks(t
     # The run without clicks is not pooled with the others (1 finished sequence, 2 frames).
     assert "Finished sequences: 1; frames: 2." in text
     assert len(json.loads((tmp_path / "results.json").read_text())["runs"]) == 2
+
+
+def test_the_pooled_errors_leave_out_frames_where_the_search_found_no_pose():
+    from femtrack_core.validation.report import aggregate
+    searched = {"patient": PATIENT, "variant": "squat", "condition": "nominal", "setup": "L0-L10", "shape": "SSM",
+                "mode": "default", "status": ["LOST", "LOST", "LOST"], "errors": [[0.5] * 6, [60.0] * 6, [0.7] * 6],
+                "reasons": ["pose not determined by the views", "automatic initialisation: no candidate pose is "
+                            "supported by the images", "pose not determined by the views"], "revision": "abc",
+                "surface": None, "elapsed_s": [0.1] * 3, "lost": [True] * 3, "initial_error": [0.5] * 6}
+    errors = aggregate([searched])["squat/default"]["groups"]["SSM(L0-L10)"]["errors"]
+    # Frames 0 and 2 only: the refused candidate of frame 1 is not a pose the tracker fitted.
+    assert errors["n"] == 2 and errors["median_abs"]["rot_X"] == pytest.approx(0.6)  # frames 0 and 2: the refused candidate is not pooled

@@ -109,9 +109,20 @@ def status_summary(runs: list) -> dict:
                         for kind, v in supports.items()}}
 
 
+#: How a frame's reason starts when the automatic initialisation found no pose (its candidate is not a track's).
+NO_SEARCHED_POSE = "automatic initialisation"
+
+
 def _tracked(run: dict) -> tuple:
-    """(errors (N, 6), indices) of the frames of ``run`` that have a pose."""
-    indices = [i for i, errors in enumerate(run["errors"]) if errors is not None]
+    """(errors (N, 6), indices) of the frames of ``run`` that have a pose the tracker fitted.
+
+    Not the frames whose search for the femur found none (:data:`NO_SEARCHED_POSE`): their
+    pose is a refused candidate, not a track's (a tracker with clicks restarted without them
+    searches every frame of an L0-L10 sequence and finds nothing).
+    """
+    reasons = run.get("reasons") or [""] * len(run["errors"])
+    indices = [i for i, (errors, reason) in enumerate(zip(run["errors"], reasons))
+               if errors is not None and not (reason or "").startswith(NO_SEARCHED_POSE)]
     return np.array([run["errors"][i] for i in indices], dtype=float).reshape(-1, 6), indices
 
 
