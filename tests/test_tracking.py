@@ -333,7 +333,8 @@ def test_an_implausible_frame_0_shape_loses_frame_0_and_the_frames_fitted_with_i
     first, second = sequence.frames[:2]
     # A limit of 1.5 (the shape fitted here is about 2 from the mean): the fitted shape is refused.
     probability = float(chi2.sf(1.5 ** 2, len(model.variances)))
-    tracker = FemurTracker(model, TrackerConfig(seed=3, min_shape_probability=probability))
+    # With landmarks only (auto would start again without the pose: tests/test_global_search.py).
+    tracker = FemurTracker(model, TrackerConfig(seed=3, min_shape_probability=probability, initialisation="landmarks"))
     tracker.initialise_from_pose(first.true_pose)
     result = tracker.track_images(first.views, first.images)
     assert result.lost and "the fitted shape is implausible for the shape model" in result.lost_reason
