@@ -293,13 +293,14 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                 raise RuntimeError("track_images: the tracker is not initialised; call initialise() first")
             return self._acquire(views, images, masks)
         result = self._track_frame(views, images, masks)
-        if self._config.searches_images and self._frame_index == 1 and self._untrusted_shape \
-                and not self._shape_known:
+        if not self._config.searches_images:
+            return result
+        if self._frame_index == 1 and self._untrusted_shape and not self._shape_known:
             # Frame 0 of landmarks or a pose was lost with the shape it fitted (e.g. clicks off by 5 px, the
             # shape absorbing the error): no later frame could be OK with that shape. Start again as without
             # them: the next frame is searched for, the shape fitted again from the mean.
             self.reset()
-        elif self._config.searches_images and self._frame_index > 1:
+        elif self._frame_index > 1:
             self._lost_in_row = self._lost_in_row + 1 if result.lost and not result.passed_image_tests else 0
             if self._lost_in_row >= self._config.reacquire_after_lost:
                 # Re-acquire at the next frame: the knee, the shape, its scale and the polarity stay.
@@ -357,9 +358,11 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
 
     def _confirm_large_step(self, views, images, prepared, result: FrameResult) -> FrameResult:
         """A frame that passed but moved more than ``confirm_step``: LOST if the walk from the last pose disagrees."""
+        if result.lost:
+            return result
         config = self._config
         turned, moved = pose_step(self._pose, result.pose, self._vertices)
-        if result.lost or (turned <= config.confirm_step and moved <= config.confirm_step):
+        if turned <= config.confirm_step and moved <= config.confirm_step:
             return result
         walked, _ = self._fit_to_fixed_point(views, images, prepared, result, band_px=config.walk_band_px,
                                              start=self._pose)
