@@ -21,7 +21,13 @@ GA, not a tuned one:
 * **Stopping**: exactly ``generations`` generations (the paper's maximum).
 
 The whole population is evaluated in one call of the objective, so a
-vectorised objective evaluates 40 poses at once.
+vectorised objective evaluates 40 poses at once. Only individuals not seen
+before are passed to it: a third of the children of a typical tracking run
+repeat an earlier individual exactly (scattered crossover of two equal
+parents, or a coin that takes every gene from one), and their cost is taken
+from the earlier evaluation. The objective must therefore give each
+individual's cost from that individual alone (as every cost of this package
+does, to the bit); the result is then the same as evaluating every child.
 """
 
 from __future__ import annotations
@@ -70,7 +76,9 @@ class GAResult:
     generations : int
         Generations run.
     evaluations : int
-        Objective evaluations (individuals evaluated).
+        Individuals the objective evaluated (each distinct individual once).
+    repeats : int
+        Children equal to an individual evaluated before, whose cost was reused.
     population : (P, D) float
         Final population (its spread is a crude uncertainty estimate).
     population_costs : (P,) float
@@ -82,6 +90,7 @@ class GAResult:
     best_cost: float
     generations: int
     evaluations: int
+    repeats: int
     population: np.ndarray
     population_costs: np.ndarray
     history: np.ndarray
@@ -95,7 +104,8 @@ def minimise_ga(objective: Callable[[np.ndarray], np.ndarray], centre, half_rang
     ----------
     objective : callable
         ``objective(population (P, D)) -> costs (P,)``; ``inf`` marks an
-        infeasible individual.
+        infeasible individual. Each cost must depend on its individual only
+        (it is not evaluated again when the individual repeats).
     centre : (D,) float
         Start point; the initial population is uniform in ``centre +- half_range``.
     half_range : (D,) float
@@ -119,8 +129,8 @@ def minimise_ga(objective: Callable[[np.ndarray], np.ndarray], centre, half_rang
     n_mutation = size - config.elite_count - n_crossover
 
     population = centre + rng.uniform(-1.0, 1.0, (size, len(centre))) * half_range
-    costs = _evaluate(objective, population)
-    evaluations = size
+    seen: dict[bytes, float] = {}
+    costs = _evaluate(objective, population, seen)
     best_index = int(np.argmin(costs))
     best, best_cost = population[best_index].copy(), float(costs[best_index])
     history = [best_cost]
@@ -142,8 +152,7 @@ def minimise_ga(objective: Callable[[np.ndarray], np.ndarray], centre, half_rang
         mutation_children = mutants + rng.normal(0.0, 1.0, mutants.shape) * sigma * 2.0 * half_range
 
         children = np.vstack([crossover_children, mutation_children])
-        child_costs = _evaluate(objective, children)
-        evaluations += len(children)
+        child_costs = _evaluate(objective, children, seen)
         population = np.vstack([elites, children])
         costs = np.concatenate([costs[order[:config.elite_count]], child_costs])
         index = int(np.argmin(costs))
@@ -151,16 +160,27 @@ def minimise_ga(objective: Callable[[np.ndarray], np.ndarray], centre, half_rang
             best, best_cost = population[index].copy(), float(costs[index])
         history.append(best_cost)
 
-    return GAResult(best, best_cost, config.generations, evaluations, population, costs, np.array(history))
+    evaluated = size + config.generations * (size - config.elite_count)
+    return GAResult(best, best_cost, config.generations, len(seen), evaluated - len(seen), population, costs,
+                    np.array(history))
 
 
-def _evaluate(objective, population: np.ndarray) -> np.ndarray:
-    costs = np.asarray(objective(population), dtype=float).reshape(-1)
-    if costs.shape != (len(population),):
-        raise ValueError(f"objective: expected {len(population)} costs, got shape {costs.shape}")
-    if np.any(np.isnan(costs)):
-        raise ValueError("objective: returned NaN; return inf for infeasible individuals")
-    return costs
+def _evaluate(objective, population: np.ndarray, seen: dict) -> np.ndarray:
+    """Costs of ``population`` (P, D); the objective sees only the rows not in ``seen`` (cost by row bytes)."""
+    keys = [row.tobytes() for row in population]
+    new = {}
+    for index, key in enumerate(keys):
+        if key not in seen and key not in new:
+            new[key] = index
+    if new:
+        rows = population[list(new.values())]
+        costs = np.asarray(objective(rows), dtype=float).reshape(-1)
+        if costs.shape != (len(rows),):
+            raise ValueError(f"objective: expected {len(rows)} costs, got shape {costs.shape}")
+        if np.any(np.isnan(costs)):
+            raise ValueError("objective: returned NaN; return inf for infeasible individuals")
+        seen.update(zip(new, costs.tolist()))
+    return np.array([seen[key] for key in keys])
 
 
 def _stochastic_uniform(expectation: np.ndarray, count: int, rng: np.random.Generator) -> np.ndarray:

@@ -64,14 +64,20 @@ def test_match_view_pairs_every_contour_pixel(model, sequence):
 def test_ga_minimises_a_quadratic_and_is_deterministic():
     target = np.array([3.0, -2.0, 1.0, 0.5])
 
+    evaluated = []
+
     def objective(population):
+        evaluated.extend(row.tobytes() for row in population)
         return np.sum((population - target) ** 2, axis=1)
 
     results = [minimise_ga(objective, np.zeros(4), np.full(4, 5.0), np.random.default_rng(11))
                for _ in range(2)]
     assert results[0].best_cost < 0.05
     np.testing.assert_array_equal(results[0].best, results[1].best)
-    assert results[0].evaluations == 40 + 100 * 38
+    # Every child is costed (40, then 38 a generation), each distinct one by the objective once.
+    assert results[0].evaluations + results[0].repeats == 40 + 100 * 38
+    assert results[0].repeats > 0
+    assert len(evaluated) == 2 * results[0].evaluations and len(set(evaluated)) == results[0].evaluations
     assert np.all(np.diff(results[0].history) <= 0)  # elitism: the best never gets worse
 
 
@@ -103,7 +109,8 @@ def test_paper_ga_recovers_known_pose(model, sequence):
     assert np.abs(rotation).max() < 2.5
     assert np.abs(translation).max() < 1.5
     assert abs(result.pose.scale - 1.0) < 0.03
-    assert result.generations == 100 and result.evaluations == 40 + 100 * 38
+    # Every distinct individual of the 40 + 100 x 38 costed once (repeats reuse their cost).
+    assert result.generations == 100 and 0.5 * (40 + 100 * 38) < result.evaluations <= 40 + 100 * 38
 
 
 def test_default_mode_tracks_known_shape_accurately(model, sequence):
