@@ -366,9 +366,17 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             return result
         walked, _ = self._fit_to_fixed_point(views, images, prepared, result, band_px=config.walk_band_px,
                                              start=self._pose)
-        if walked.lost:
-            # The walk cannot follow (or fit) this step: the wide band's fit stands.
+        if walked.lost and walked.passed_image_tests:
+            # The walk reached a pose the images support but it is still moving, or the views do not
+            # determine it: the fixed-point fits and the track's tests that follow decide.
             return result.with_work_of(walked)
+        if walked.lost:
+            # Nothing confirms the step: the wide band's fit alone can slide onto a wrong pose that passes
+            # the image tests at their margin (measured: 16 deg off about the long axis, support 0.54).
+            return dataclasses.replace(result.with_work_of(walked), lost_reason=(
+                f"a step not confirmed: the search band's fit turned the pose {turned:.1f} deg and moved it "
+                f"{moved:.1f} mm from the last one (confirm_step {config.confirm_step:g}), and the walk from the "
+                f"last pose is lost ({walked.lost_reason})"))
         apart_turned, apart_moved = pose_step(walked.pose, result.pose, self._vertices)
         if apart_turned <= STEP_AGREEMENT and apart_moved <= STEP_AGREEMENT:
             return result.with_work_of(walked)

@@ -168,12 +168,14 @@ class TrackerConfig:
         Default mode: a tracked frame whose pose turned by more than this many
         degrees or moved the centroid by more than this many millimetres from
         the last one is fitted again by the walk (from the last pose, in the
-        ``walk_band_px`` band, until it stops moving); if the walk also passes
-        the loss tests but ends more than 2 deg / 2 mm away, the frame is LOST
-        (two fits of it disagree). The wide band can slide on another bone's
-        edges and pass the tests at their margin (measured: 14.7 deg off,
-        support 0.51); a femur does not turn that far between frames at
-        fluoroscopy rates unless the walk can follow it or cannot fit at all.
+        ``walk_band_px`` band, until it stops moving); the frame is LOST if the
+        walk is lost (nothing confirms the step) or passes the loss tests but
+        ends more than 2 deg / 2 mm away (two fits of it disagree). The wide
+        band can slide on another bone's edges and pass the tests at their
+        margin (measured: 14.7 deg off, support 0.51; 16 deg off with noise,
+        blur and a calibration error, support 0.54); a femur does not turn
+        that far between frames at fluoroscopy rates unless the walk can
+        follow it.
     edge_polarity_min_cosine : float or None
         Default mode, :meth:`FemurTracker.track_images`: keep only edges whose
         image gradient agrees in direction and sign (cosine above this) with

@@ -188,6 +188,20 @@ def test_a_step_beyond_confirm_step_must_agree_with_the_walk_from_the_last_pose(
     assert result.lost and result.lost_reason.startswith("two fits of this frame disagree: the search band's turned "
                                                          "the pose"), result.lost_reason
     assert "ends 3.0 deg" in result.lost_reason
+    # A walk that the image tests refuse confirms nothing: the search band's fit alone is not trusted.
+    tracker = known_shape_tracker(model, sequence, "default", np.zeros(7))
+    walk = tracker._fit_to_fixed_point
+
+    def walk_lost(*args, **kwargs):
+        walked, converged = walk(*args, **kwargs)
+        return dataclasses.replace(walked, lost_reason="view a: only 30 % of the model's outline ..."), converged
+
+    tracker._fit_to_fixed_point = walk_lost
+    result = tracked(tracker)
+    assert result.lost and not result.passed_image_tests
+    assert result.lost_reason.startswith("a step not confirmed: the search band's fit turned the pose"), \
+        result.lost_reason
+    assert "the walk from the last pose is lost (view a: only 30 %" in result.lost_reason
     # Steps up to confirm_step are not fitted twice.
     tracker = FemurTracker(model, TrackerConfig(seed=3, confirm_step=20.0), shape_weights=sequence.true_weights)
     tracker.initialise_from_pose(sequence.frames[0].true_pose)
