@@ -189,6 +189,9 @@ def test_the_displays_and_the_calibration_error_are_what_they_say(patient, squat
     np.testing.assert_array_equal(blanked.frames[1].images[0], sequence.frames[1].images[0])
     with pytest.raises(ValueError, match="blank_frames: expected frame indices > 0"):
         dataclasses.replace(BY_NAME["forced_losses"], blank_frames=(0,))
+    # A run without clicks leaves out the conditions about the clicks alone, not the rig's combination.
+    assert BY_NAME["clicks_5px"].only_clicks and BY_NAME["start_offset_10mm"].only_clicks
+    assert not BY_NAME["rig_combined"].only_clicks and not BY_NAME["nominal"].only_clicks
 
 
 def test_runs_name_their_revision_and_configuration_and_a_report_is_of_one_revision(tmp_path):

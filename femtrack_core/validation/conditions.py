@@ -20,6 +20,7 @@ the tracker under it, with the truth unchanged or moved along:
 * a view whose bone leaves the field (the detector panned by 60 % of its
   width from the middle frame on), or frames with nothing in either view
   (blank: the track is lost and must be found again);
+* all of the display, leg, calibration and click changes at once (a rig gives them together);
 * node parameters (``image_polarity``, ``side``): the negative set's wrong settings;
 * the tracked shape (:mod:`~femtrack_core.validation.shapes`): a CT shape
   segmented from the phantom's voxels instead of its mesh, or a femur deformed
@@ -33,7 +34,7 @@ sequences, on which the tracker must also keep its accuracy.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import MISSING, dataclass, field, fields
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -157,10 +158,18 @@ class Condition:
                              f"{self.blank_frames!r}")
 
     @property
-    def changes_clicks(self) -> bool:
-        """Whether the condition is about the clicks (it says nothing of a run that sends none)."""
-        return bool(self.click_noise_px is not None or self.swap_clicks or self.clicked_landmarks
-                    or self.misclick_px or self.start_offset_mm or self.start_offset_deg)
+    def only_clicks(self) -> bool:
+        """Whether the condition changes the clicks and nothing else (it says nothing of a run that sends none)."""
+        changes_clicks = (self.click_noise_px is not None or self.swap_clicks or self.clicked_landmarks
+                          or self.misclick_px or self.start_offset_mm or self.start_offset_deg)
+        rest = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _NOT_IMAGING}
+        return bool(changes_clicks) and rest == {f.name: f.default if f.default is not MISSING else f.default_factory()
+                                                 for f in fields(self) if f.name not in _NOT_IMAGING}
+
+
+#: Fields of a Condition that are not the images, the geometry, the shape or the node's parameters.
+_NOT_IMAGING = ("name", "description", "negative", "shapes", "click_noise_px", "swap_clicks", "clicked_landmarks",
+                "misclick_px", "start_offset_mm", "start_offset_deg")
 
 
 #: The benchmark's conditions; the first is the nominal one (the headline).
@@ -181,6 +190,10 @@ CONDITIONS = (
     Condition("four_landmarks", "only 4 of the 7 landmarks clicked: the epicondyles, the medial distal condyle and "
               "the trochlear groove", clicked_landmarks=("lateral_epicondyle", "medial_epicondyle",
                                                           "medial_condyle_distal", "trochlear_groove")),
+    Condition("rig_combined", "all of a rig at once: bone dark, 16 bit with a hot pixel, Poisson noise and 1 px blur, "
+              "an image intensifier's disc, the right knee, the calibration off by 2 mm / 0.3 deg, clicks with 5 px "
+              "noise", bones_bright=False, bits=16, photons_per_pixel=1e4, blur_sigma_px=1.0, disc=True,
+              right_knee=True, source_error_mm=2.0, detector_error_deg=0.3, click_noise_px=5.0),
     Condition("ct_from_voxels", "the CT shape segmented from the phantom's voxels (0.7 mm CT blur, 200 HU "
               "threshold, cropped), given as an STL + landmarks YAML", ct_shape="voxels", shapes=("CT",)),
     Condition("outside_ssm_span_0.75mm", "the femur deformed along its normals by smooth random bumps (RMS 0.75 mm, "

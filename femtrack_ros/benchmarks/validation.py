@@ -110,7 +110,7 @@ def main(argv=None) -> int:
         for variant in arguments.variants:
             conditions = arguments.conditions if variant == arguments.condition_variant else ["nominal"]
             if arguments.no_clicks:
-                conditions = [name for name in conditions if not CONDITIONS[name].changes_clicks]
+                conditions = [name for name in conditions if not CONDITIONS[name].only_clicks]
             for condition in conditions:
                 modes = arguments.modes if condition == "nominal" else ["default"]
                 jobs += [(patient, variant, condition, setup, shape, mode) for setup in arguments.setups
