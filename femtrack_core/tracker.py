@@ -59,7 +59,7 @@ from femtrack_core.imaging import ImagePreparation
 from femtrack_core.initialisation import InitialPose, initial_pose_from_clicks, side_candidates
 from femtrack_core.local_optimiser import Refinement
 from femtrack_core.silhouette import MeshTopology
-from femtrack_core.tracker_config import MODES, PAPER_HALF_RANGE, TrackerConfig
+from femtrack_core.tracker_config import AUTO_MAX_WAIT_FRAMES, MODES, PAPER_HALF_RANGE, TrackerConfig
 from femtrack_core.transform import SimilarityTransform
 
 #: Two fits of a frame agree within this (deg, mm): see ``TrackerConfig.confirm_step``.
@@ -117,6 +117,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._untrusted_shape = ""
         # initialisation "auto": why a refused search's shape fit was implausible (then not searched again).
         self._implausible_shape = ""
+        # initialisation "auto": searches in a row that found nothing, and frames to wait before the next.
+        self._failed_searches = 0
+        self._search_wait = 0
         # Whether the current pose is a start the last frame did not trust (default mode: recovery_fits).
         self._start_untrusted = False
 
@@ -173,6 +176,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._started = False
         self._start_untrusted = False
         self._implausible_shape = ""
+        self._failed_searches = self._search_wait = 0
         self._rng = np.random.default_rng(self._config.seed)
         self._imaging.reset()
         if not self._shape_known:
@@ -278,7 +282,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         each fitted as a frame 0 (GA, shape fit, refinement, loss tests), and
         the best is kept only if it passes the loss tests and no distinct
         candidate fits nearly as well; otherwise the frame is lost with the
-        reason and the next frame searches again.
+        reason and the next frame searches again (after ``auto_backoff_after``
+        such frames in a row, the next searches wait 1, 3, 7, ... frames).
         """
         views = _check_views(views)
         images, masks = tuple(images), tuple(masks)
@@ -291,7 +296,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         if self._pose is None:
             if not self._config.searches_images:
                 raise RuntimeError("track_images: the tracker is not initialised; call initialise() first")
-            return self._acquire(views, images, masks)
+            return self._search(views, images, masks)
         result = self._track_frame(views, images, masks)
         if not self._config.searches_images:
             return result
@@ -306,6 +311,26 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                 # Re-acquire at the next frame: the knee, the shape, its scale and the polarity stay.
                 self._scale = float(self._pose.scale)
                 self._pose, self._frame_index, self._lost_in_row = None, 0, 0
+        return result
+
+    def _search(self, views, images, masks) -> FrameResult:
+        """A frame without a pose: :meth:`_acquire`, unless waiting after searches that found nothing."""
+        config = self._config
+        if self._search_wait > 0:
+            self._search_wait -= 1
+            next_search = "the next frame" if self._search_wait == 0 else f"{self._search_wait + 1} frames"
+            return FrameResult.unfitted(0, SimilarityTransform.identity(), self._weights, (
+                f"automatic initialisation: not searched in this frame: the last {self._failed_searches} searches "
+                f"in a row found nothing (auto_backoff_after {config.auto_backoff_after}); the next one in "
+                f"{next_search}"))
+        result = self._acquire(views, images, masks)
+        if self._pose is not None:
+            self._failed_searches = 0
+        else:
+            self._failed_searches += 1
+            beyond = self._failed_searches - config.auto_backoff_after
+            if config.auto_backoff_after and beyond >= 0:
+                self._search_wait = min(2 ** (beyond + 1) - 1, AUTO_MAX_WAIT_FRAMES)
         return result
 
     def _track_frame(self, views, images, masks, *, searched: bool = False) -> FrameResult:

@@ -19,6 +19,9 @@ SILHOUETTE_RULES = ("all", "outer")
 #: ``initialisation`` values: the femur found from the images until clicks or a pose arrive, or only those.
 INITIALISATION_RULES = ("auto", "landmarks", "pose")
 
+#: ``auto_backoff_after``: the longest wait between two searches, frames.
+AUTO_MAX_WAIT_FRAMES = 31
+
 #: The paper's initial GA spread: +-10 deg, +-10 mm, +-0.1 scale.
 PAPER_HALF_RANGE = (10.0, 10.0, 10.0, 10.0, 10.0, 10.0, 0.1)
 
@@ -204,6 +207,11 @@ class TrackerConfig:
     reacquire_after_lost : int
         ``"auto"``: this many lost frames in a row (after the default mode's own recovery) and the next
         frame is searched globally again (shape, knee and polarity kept).
+    auto_backoff_after : int
+        ``"auto"``: after this many searches in a row found no trusted pose, the next searches wait
+        1, 3, 7, ... frames (doubling, at most :data:`AUTO_MAX_WAIT_FRAMES`); the frames between are LOST
+        without a search (a search takes seconds: views that cannot determine the pose, L0-L10, were
+        searched for 7.6 s a frame). 0: search every frame.
     seed : int
         Seed of the GA's random generator: a given seed gives identical tracks.
     """
@@ -250,6 +258,7 @@ class TrackerConfig:
     auto_orientations: int = 1000
     auto_max_ambiguity: float = 0.9
     reacquire_after_lost: int = 2
+    auto_backoff_after: int = 3
     seed: int = 0
 
     def __post_init__(self):
@@ -300,8 +309,10 @@ class TrackerConfig:
         positive("recovery_band_px", self.recovery_band_px)
         positive("fine_band_px", self.fine_band_px)
         positive("walk_band_px", self.walk_band_px)
-        if isinstance(self.recovery_fits, bool) or int(self.recovery_fits) != self.recovery_fits or self.recovery_fits < 0:
-            raise ValueError(f"recovery_fits: expected an integer >= 0, got {self.recovery_fits!r}")
+        for name in ("recovery_fits", "auto_backoff_after"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+                raise ValueError(f"{name}: expected an integer >= 0, got {value!r}")
         positive("converged_step", self.converged_step)
         positive("confirm_step", self.confirm_step)
         if self.edge_polarity_min_cosine is not None and not -1.0 < self.edge_polarity_min_cosine < 1.0:

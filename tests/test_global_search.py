@@ -122,14 +122,28 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
     assert not following.lost and following.initialisation == ""
 
 
-def test_a_frame_without_the_bone_is_lost_and_searched_again(model, sequence):
+def test_a_frame_without_the_bone_is_lost_and_searched_again_after_waits_that_double(model, sequence):
     frame = sequence.frames[0]
     blank = np.full((2, 256, 256), 30, dtype=np.uint8)  # no edges at all (a noisy frame is slow to refuse)
     tracker = FemurTracker(model, TrackerConfig(initialisation="auto", auto_orientations=200))
-    for _ in range(2):
+    reasons = []
+    for _ in range(9):
         result = tracker.track_images(frame.views, tuple(blank))
         assert result.lost and result.lost_reason.startswith("automatic initialisation"), result.lost_reason
-        assert tracker.pose is None  # nothing trusted: the next frame searches again
+        assert tracker.pose is None  # nothing trusted: a later frame searches again
+        reasons.append(result.lost_reason)
+    # auto_backoff_after 3: searched at frames 0, 1, 2, then after waits of 1 and 3 frames: 4, 8.
+    waiting = [reason.startswith("automatic initialisation: not searched in this frame") for reason in reasons]
+    assert waiting == [False, False, False, True, False, True, True, True, False]
+    assert reasons[3].endswith("the last 3 searches in a row found nothing (auto_backoff_after 3); the next one "
+                               "in the next frame"), reasons[3]
+    assert reasons[5].endswith("the last 4 searches in a row found nothing (auto_backoff_after 3); the next one "
+                               "in 3 frames"), reasons[5]
+    tracker.reset()  # and so do clicks or a pose: the next frame is searched
+    assert not tracker.track_images(frame.views, tuple(blank)).lost_reason.startswith(
+        "automatic initialisation: not searched")
+    with pytest.raises(ValueError, match="auto_backoff_after: expected an integer >= 0, got -1"):
+        TrackerConfig(auto_backoff_after=-1)
 
 
 def test_a_search_whose_shape_fit_was_implausible_is_not_tried_again_until_a_reset(model, sequence):
