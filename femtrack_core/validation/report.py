@@ -113,7 +113,7 @@ def status_summary(runs: list) -> dict:
 NO_SEARCHED_POSE = "automatic initialisation"
 
 
-def _tracked(run: dict) -> tuple:
+def tracked_frames(run: dict) -> tuple:
     """(errors (N, 6), indices) of the frames of ``run`` that have a pose the tracker fitted.
 
     Not the frames whose search for the femur found none (:data:`NO_SEARCHED_POSE`): their
@@ -139,8 +139,8 @@ def aggregate(runs: list) -> dict:
                 group = [r for r in selected if r["shape"] == shape and r["setup"] == setup]
                 if not group:
                     continue
-                errors = np.concatenate([_tracked(r)[0] for r in group])
-                ids = np.concatenate([[r["patient"]] * len(_tracked(r)[1]) for r in group])
+                errors = np.concatenate([tracked_frames(r)[0] for r in group])
+                ids = np.concatenate([[r["patient"]] * len(tracked_frames(r)[1]) for r in group])
                 name = f"{shape}({setup})"
                 groups[name] = {
                     "patients": [r["patient"] for r in group], "errors": summarise_errors(errors, ids),
@@ -206,8 +206,8 @@ def boxplots(runs: list, output_dir: Path) -> list:
                              == (variant, mode, shape, setup)]
                     if not group:
                         continue
-                    errors = np.concatenate([_tracked(r)[0] for r in group])
-                    ids = np.concatenate([[r["patient"]] * len(_tracked(r)[1]) for r in group])
+                    errors = np.concatenate([tracked_frames(r)[0] for r in group])
+                    ids = np.concatenate([[r["patient"]] * len(tracked_frames(r)[1]) for r in group])
                     data.append(remeaned(errors, ids)[:, column])
                     labels.append(f"{shape}\n{setup}")
             plot.boxplot(data, whis=(5, 95), showfliers=True)

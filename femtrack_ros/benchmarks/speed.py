@@ -45,7 +45,7 @@ from femtrack_core.datasets.shared_data import lower_limb_dir
 from femtrack_core.tracker import MODES
 from femtrack_core.validation.evaluation import AXES, UNITS, precision
 from femtrack_core.validation.protocol import DEFAULT_PATIENTS, SETUPS, ProtocolConfig, benchmark_ssm, load_patient, record
-from femtrack_core.validation.report import SHAPES
+from femtrack_core.validation.report import SHAPES, tracked_frames
 from femtrack_ros.benchmarks.driver import STAGES, run_sequence
 from femtrack_ros.parameters import default_config
 
@@ -70,9 +70,9 @@ def summarise(runs: list) -> dict:
         for shape in SHAPES:
             for setup in SETUPS:
                 cell = [run for run in mine if run["shape"] == shape and run["setup"] == setup]
-                if cell:
-                    errors[f"{shape}({setup})"] = np.median(
-                        np.abs(np.concatenate([run["errors"] for run in cell])), axis=0).tolist()
+                tracked = np.concatenate([tracked_frames(run)[0] for run in cell]) if cell else np.empty((0, 6))
+                if len(tracked):
+                    errors[f"{shape}({setup})"] = np.median(np.abs(tracked), axis=0).tolist()
         summary[mode] = {
             "frames": int(totals.size), "median_ms": 1e3 * float(np.median(totals)),
             "p95_ms": 1e3 * float(np.percentile(totals, 95)), "fps_median": float(1.0 / np.median(totals)),
@@ -114,7 +114,8 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
                   f"(target < {TARGETS['memory_mib']:.0f} MiB); the SSM and the DRRs were built or loaded "
                   f"before, in another process (its peak: {settings['preparation_peak_rss_mib']:.0f} MiB).", "",
               "Accuracy on the same frames: median |error| per axis in the true anatomical frame "
-              "(" + ", ".join(f"{a} {u}" for a, u in zip(AXES, UNITS)) + "):", "",
+              "(" + ", ".join(f"{a} {u}" for a, u in zip(AXES, UNITS)) + "; without the frames where the "
+              "search for the femur found no pose, as the validation report):", "",
               "| set-up | " + " | ".join(f"{mode} {a}" for mode in summary for a in AXES) + " |",
               "|---|" + "---|" * (len(AXES) * len(summary))]
     cells = sorted({cell for row in summary.values() for cell in row["median_abs_error"]})
@@ -134,9 +135,11 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
         lines += ["", "Targets: " + "; ".join(met) + "."]
     default_runs = [run for run in runs if run["mode"] == "default"]
     if default_runs:
-        predicted = np.array([sd for run in default_runs for sd in run["predicted_sd"][1:]])
-        errors = np.array([e for run in default_runs for e in run["errors"][1:]])
-        ids = np.concatenate([[i] * (len(run["errors"]) - 1) for i, run in enumerate(default_runs)])
+        # Frames 1..T-1 with a fitted pose (as the accuracy table).
+        frames = [(run, [i for i in tracked_frames(run)[1] if i > 0]) for run in default_runs]
+        predicted = np.array([run["predicted_sd"][i] for run, indices in frames for i in indices]).reshape(-1, 6)
+        errors = np.array([run["errors"][i] for run, indices in frames for i in indices]).reshape(-1, 6)
+        ids = np.concatenate([[k] * len(indices) for k, (_, indices) in enumerate(frames)])
         # To the covariance's order (translation, then rotation).
         errors = np.concatenate([errors[:, 3:], errors[:, :3]], axis=1)
         spread = precision(errors, ids)
