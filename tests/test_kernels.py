@@ -16,15 +16,22 @@ from femtrack_core.tracker import PAPER_HALF_RANGE
 
 
 @pytest.fixture(scope="module")
-def scene():
+def truth():
+    """A simulated frame: the true vertices and pose, the topology and both views' observations."""
     model = default_model()
     sequence = simulate_sequence(model, n_frames=1, seed=7)
     frame = sequence.frames[0]
     topology = MeshTopology.from_faces(model.faces, len(model.mean))
     observations = [ContourObservation(v, c) for v, c in zip(frame.views, frame.contours)]
+    return sequence.true_vertices, frame.true_pose, topology, observations
+
+
+@pytest.fixture(scope="module")
+def scene(truth):
+    vertices, pose, topology, observations = truth
     # A GA-like population: uniform within the paper's initial spread of the true pose.
     deltas = np.random.default_rng(5).uniform(-1.0, 1.0, (12, 7)) * np.asarray(PAPER_HALF_RANGE)
-    posed, valid = posed_population(sequence.true_vertices, frame.true_pose, deltas)
+    posed, valid = posed_population(vertices, pose, deltas)
     assert valid.all()
     return topology, observations, posed
 
@@ -111,19 +118,15 @@ def test_population_cost_equals_per_mesh_reference(scene, silhouette):
     assert silhouette_cost(population[:0], topology, observations, silhouette=silhouette).shape == (0,)
 
 
-def test_a_pose_costs_the_same_bits_in_any_population():
+def test_a_pose_costs_the_same_bits_in_any_population(truth):
     """The GA reuses the cost of a repeated individual (femtrack_core.ga): a
     pose's vertices and cost must not depend on the poses evaluated with it."""
-    model = default_model()
-    sequence = simulate_sequence(model, n_frames=1, seed=7)
-    frame = sequence.frames[0]
-    topology = MeshTopology.from_faces(model.faces, len(model.mean))
-    observations = [ContourObservation(v, c) for v, c in zip(frame.views, frame.contours)]
+    vertices, pose, topology, observations = truth
     deltas = np.random.default_rng(8).uniform(-1.0, 1.0, (9, 7)) * np.asarray(PAPER_HALF_RANGE)
-    posed, _ = posed_population(sequence.true_vertices, frame.true_pose, deltas)
+    posed, _ = posed_population(vertices, pose, deltas)
     costs = silhouette_cost(posed, topology, observations)
     subset = [7, 2, 5]
-    alone, _ = posed_population(sequence.true_vertices, frame.true_pose, deltas[subset])
+    alone, _ = posed_population(vertices, pose, deltas[subset])
     assert alone.tobytes() == posed[subset].tobytes()
     assert silhouette_cost(alone, topology, observations).tobytes() == costs[subset].tobytes()
 
