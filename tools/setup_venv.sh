@@ -195,5 +195,10 @@ import femtrack_core, femtrack_ros  # noqa: F401
 print("setup_venv: verified rclpy, femtrack.msg and tf2_msgs.msg (CDR round trips), femtrack_core, femtrack_ros")
 EOF
 
+# --- 6. the tracker's Numba kernels, compiled once (cached in the sources' __pycache__) -------
+log "compiling the tracker's kernels (about 1.5 min on 2 cores)"
+env -u _ROS_WHEELS_BOOTSTRAP_COMPLETE -u LD_LIBRARY_PATH -u AMENT_PREFIX_PATH \
+  "$VPY" -m femtrack_core.validation.warmup || die "compiling the tracker's kernels failed"
+
 touch "$STAMP"
 log "done: $VENV"
