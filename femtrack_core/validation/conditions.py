@@ -34,7 +34,7 @@ sequences, on which the tracker must also keep its accuracy.
 
 from __future__ import annotations
 
-from dataclasses import MISSING, dataclass, field, fields
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -160,16 +160,13 @@ class Condition:
     @property
     def only_clicks(self) -> bool:
         """Whether the condition changes the clicks and nothing else (it says nothing of a run that sends none)."""
-        changes_clicks = (self.click_noise_px is not None or self.swap_clicks or self.clicked_landmarks
-                          or self.misclick_px or self.start_offset_mm or self.start_offset_deg)
-        rest = {f.name: getattr(self, f.name) for f in fields(self) if f.name not in _NOT_IMAGING}
-        return bool(changes_clicks) and rest == {f.name: f.default if f.default is not MISSING else f.default_factory()
-                                                 for f in fields(self) if f.name not in _NOT_IMAGING}
+        plain = Condition(self.name, self.description, negative=self.negative, shapes=self.shapes)
+        return self != plain and replace(self, **{name: getattr(plain, name) for name in _CLICK_FIELDS}) == plain
 
 
-#: Fields of a Condition that are not the images, the geometry, the shape or the node's parameters.
-_NOT_IMAGING = ("name", "description", "negative", "shapes", "click_noise_px", "swap_clicks", "clicked_landmarks",
-                "misclick_px", "start_offset_mm", "start_offset_deg")
+#: The fields of a Condition that change the clicks.
+_CLICK_FIELDS = ("click_noise_px", "swap_clicks", "clicked_landmarks", "misclick_px", "start_offset_mm",
+                 "start_offset_deg")
 
 
 #: The benchmark's conditions; the first is the nominal one (the headline).
