@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from femtrack_core.anatomy import model_shaft_axis
 from femtrack_core.cost import ContourObservation
 from femtrack_core.frame_fit import support_rank
 from femtrack_core.frame_result import FrameResult, WorkCounter
@@ -75,9 +76,10 @@ class AutomaticInitialisation:
         polarities = [self._imaging.polarity(index) for index in range(2)]
         # A track already started keeps its knee and shape; the first one tries every knee.
         sides = [self._side] if self._started else list(self._candidates)
-        # With its shaft axis (an SSM built from whole femurs has one) the search turns the model about the images' shaft.
+        # With its shaft axis (stored in an SSM built from whole femurs, measured on a known shape with a shaft) the
+        # search turns the model about the images' shaft.
         models = {side: (self._candidates[side].instance(self._weights), self._topology_of(side),
-                         self._candidates[side].metadata.get("anatomy", {}).get("shaft_axis")) for side in sides}
+                         model_shaft_axis(self._candidates[side], self._weights)) for side in sides}
         # The SSM's mean size to start with, adjusted by the search (a known shape keeps 1, a re-acquisition its scale).
         search = search_poses(models, views, images, [f.mask for f in fields], polarities,
                               scale=self._scale if self._started else 1.0,

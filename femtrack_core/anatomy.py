@@ -74,6 +74,12 @@ TROCHLEA_HALF_WIDTH_MM = 15.0
 #: Anterior-facing: outward normal within 60 deg of the anterior axis.
 _ANTERIOR_FACING_COSINE = 0.5
 
+#: A distal femur's shaft axis is measured between these heights (mm) above its most distal point.
+SHAFT_HEIGHTS_MM = (50.0, 100.0)
+# ... over at least this length (mm) of shaft.
+_MIN_SHAFT_MM = 30.0
+# The ends compared for width (which one is distal) are this thick (mm).
+_END_SLAB_MM = 15.0
 # Vertices within this distance (mm) of a bone end are tested for a sphere (the femoral head).
 _END_CAP_MM = 30.0
 # Shaft axis: centroids of transverse slabs over this fraction range of the bone's length.
@@ -333,6 +339,81 @@ def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
         raise ValueError("model: expected metadata['anatomy']['long_axis'] (built by femtrack_core.datasets.build_ssm)") \
             from None
     return anatomical_frame(model.landmarks(weights), long_axis, model.side or "left")
+
+
+def measure_shaft_axis(vertices, distal_points=None):
+    """The shaft axis of a distal (or whole) femur, measured on its surface; ``None`` without enough shaft.
+
+    The line through the centroids of 10 mm transverse slabs between
+    :data:`SHAFT_HEIGHTS_MM` above the bone's most distal point (above the
+    metaphysis's flare, in the part of the shaft a knee image shows), the
+    slabs taken across the first principal axis and then across the line
+    found, three times. The distal end is the one the ``distal_points`` lie
+    at, or else the wider one (the condyles are wider than the shaft).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm
+    distal_points : (K, 3) float, mm, optional
+        Points at the distal end, e.g. the distal condyle landmarks.
+
+    Returns
+    -------
+    axis : (3,) float, unit, or None
+        Pointing proximally; ``None`` if the bone reaches less than
+        ``SHAFT_HEIGHTS_MM[0] + 30`` mm above its distal point (e.g. an
+        implant, or a crop of the condyles only).
+    """
+    vertices = as_array("vertices", vertices, (None, 3))
+    if len(vertices) < 100:
+        raise ValueError(f"vertices: expected a femur's surface (>= 100 vertices), got {len(vertices)}")
+    centre = vertices.mean(axis=0)
+    _, _, principal = np.linalg.svd(vertices - centre, full_matrices=False)
+    axis = principal[0]
+    height = (vertices - centre) @ axis
+    if distal_points is not None and len(distal_points):
+        distal_points = as_array("distal_points", distal_points, (None, 3))
+        distal_is_low = np.mean((distal_points - centre) @ axis) < 0.5 * (height.min() + height.max())
+    else:
+        distal_is_low = (_spread_across(vertices[height < height.min() + _END_SLAB_MM], axis)
+                         > _spread_across(vertices[height > height.max() - _END_SLAB_MM], axis))
+    axis = axis if distal_is_low else -axis
+    for _ in range(3):
+        height = (vertices - centre) @ axis
+        height = height - height.min()
+        top = min(SHAFT_HEIGHTS_MM[1], float(height.max()))
+        if top - SHAFT_HEIGHTS_MM[0] < _MIN_SHAFT_MM:
+            return None
+        starts = np.arange(SHAFT_HEIGHTS_MM[0], top - _SHAFT_SLAB_MM + 1e-9, 0.5 * _SHAFT_SLAB_MM)
+        slabs = [(height >= start) & (height < start + _SHAFT_SLAB_MM) for start in starts]
+        centres = np.array([vertices[slab].mean(axis=0) for slab in slabs if np.count_nonzero(slab) >= 10])
+        if len(centres) < 3:
+            return None
+        _, _, line = np.linalg.svd(centres - centres.mean(axis=0), full_matrices=False)
+        axis = line[0] * np.sign(line[0] @ axis)
+    return axis
+
+
+def model_shaft_axis(model, weights=None):
+    """The shaft axis of a :class:`~femtrack_core.ssm.ShapeModel` (unit, model frame), or ``None``.
+
+    The one stored at build time (``metadata["anatomy"]["shaft_axis"]``,
+    from the whole femurs), else :func:`measure_shaft_axis` on the instance
+    (a known shape: a CT segmentation or a mesh file), its distal end at its
+    distal condyle landmarks.
+    """
+    stored = (model.metadata.get("anatomy") or {}).get("shaft_axis")
+    if stored is not None:
+        stored = as_array("model.metadata['anatomy']['shaft_axis']", stored, (3,))
+        return stored / np.linalg.norm(stored)
+    distal = [i for i, name in enumerate(model.landmark_names) if name.endswith("condyle_distal")]
+    return measure_shaft_axis(model.instance(weights), model.landmarks(weights)[distal] if distal else None)
+
+
+def _spread_across(points, axis) -> float:
+    """RMS distance (mm) of ``points`` from the line along ``axis`` through their centroid."""
+    offsets = points - points.mean(axis=0)
+    return float(np.sqrt(np.mean(np.sum((offsets - np.outer(offsets @ axis, axis)) ** 2, axis=1))))
 
 
 def _orthonormal_pair(primary, secondary, primary_name: str, secondary_name: str):

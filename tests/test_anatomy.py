@@ -8,7 +8,7 @@ import trimesh
 from scipy.spatial.transform import Rotation
 
 from femtrack_core.anatomy import (LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, find_landmarks,
-                                   locate_landmarks, model_anatomical_frame)
+                                   locate_landmarks, measure_shaft_axis, model_anatomical_frame, model_shaft_axis)
 from femtrack_core.datasets.shared_data import lower_limb_dir
 from femtrack_core.ssm import default_model
 from femtrack_core.transform import SimilarityTransform
@@ -105,6 +105,41 @@ def test_a_mirrored_right_femur_is_rejected():
         analyse_whole_femur(vertices)
 
 
+def _distal_femur_like(shaft_top_mm: float, rotation: Rotation):
+    """Surface points of a shaft (radius 13 mm) on wide condyles (an ellipsoid 80 x 60 x 50 mm), turned."""
+    turns = np.linspace(0.0, 2.0 * np.pi, 48, endpoint=False)
+    heights = np.arange(35.0, shaft_top_mm, 2.0)
+    shaft = np.column_stack([13.0 * np.cos(np.tile(turns, len(heights))), 13.0 * np.sin(np.tile(turns, len(heights))),
+                             np.repeat(heights, len(turns))])
+    condyles = trimesh.creation.icosphere(subdivisions=3).vertices * [40.0, 30.0, 25.0] + [0.0, 5.0, 25.0]
+    return rotation.apply(np.vstack([shaft, condyles]))
+
+
+def test_the_shaft_axis_of_a_distal_femur_is_the_line_of_its_shaft():
+    rotation = Rotation.from_rotvec([0.3, -0.5, 0.2])
+    axis = rotation.apply([0.0, 0.0, 1.0])
+    vertices = _distal_femur_like(120.0, rotation)
+    # The distal end: the wider one, or where given points lie; then the axis points proximally.
+    for distal_points in (None, vertices[vertices @ axis < 5.0]):
+        measured = measure_shaft_axis(vertices, distal_points)
+        assert np.degrees(np.arccos(measured @ axis)) < 0.5
+    mirror = np.array([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(measure_shaft_axis(vertices * mirror), measured * mirror, atol=1e-9)
+    # Condyles with 30 mm of shaft above them (e.g. an implant's component) have no shaft to measure.
+    assert measure_shaft_axis(_distal_femur_like(70.0, rotation)) is None
+
+
+def test_a_shape_models_stored_shaft_axis_is_used_and_a_known_shapes_is_measured(model):
+    stored = np.asarray(model.metadata["anatomy"]["shaft_axis"])
+    np.testing.assert_allclose(model_shaft_axis(model), stored / np.linalg.norm(stored))
+    metadata = {"anatomy": {key: value for key, value in model.metadata["anatomy"].items() if key != "shaft_axis"}}
+    known = dataclasses.replace(model, modes=np.zeros((0, model.n_vertices, 3)), variances=np.zeros(0),
+                                metadata=metadata)
+    measured = model_shaft_axis(known)
+    # The mean's distal shaft, against the axis of the middle of the whole femurs' shafts.
+    assert np.degrees(np.arccos(measured @ stored / np.linalg.norm(stored))) < 15.0
+
+
 def test_bad_input_raises_naming_the_argument(model):
     landmarks = model.landmarks()
     with pytest.raises(ValueError, match="landmarks"):
@@ -122,5 +157,7 @@ def test_bad_input_raises_naming_the_argument(model):
         find_landmarks(model.mean, model.faces, long_axis=[0, 0, 1], medial=[0, 0, 2])
     with pytest.raises(ValueError, match="vertices"):
         analyse_whole_femur(np.zeros((10, 3)))
+    with pytest.raises(ValueError, match="vertices"):
+        measure_shaft_axis(np.zeros((10, 3)))
     with pytest.raises(ValueError, match="model"):
         model_anatomical_frame(dataclasses.replace(model, metadata={}))

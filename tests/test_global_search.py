@@ -5,6 +5,8 @@ them as a frame 0 and trusts one only if it passes the loss tests. Known answers
 frame 0 of the same images, and a frame without the bone, which must be LOST, never OK.
 """
 
+import dataclasses
+
 import numpy as np
 import pytest
 from _sequences import uint8_images
@@ -120,6 +122,21 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
     # Then tracked frame by frame as after clicks.
     following = auto.track_images(frames[1].views, uint8_images(frames[1]))
     assert not following.lost and following.initialisation == ""
+
+
+def test_a_known_shape_without_a_stored_shaft_axis_is_turned_about_the_shaft_it_measures(model, sequence):
+    frames = sequence.frames
+    # The imaged femur as a known shape (a CT's or a mesh file's: no modes, no shaft axis from whole femurs).
+    anatomy = {key: value for key, value in model.metadata["anatomy"].items() if key != "shaft_axis"}
+    known = dataclasses.replace(model, mean=sequence.true_vertices, modes=np.zeros((0, model.n_vertices, 3)),
+                                variances=np.zeros(0), metadata={"anatomy": anatomy})
+    result = FemurTracker(known, TrackerConfig(initialisation="auto")).track_images(frames[0].views,
+                                                                                     uint8_images(frames[0]))
+    assert not result.lost, result.lost_reason
+    assert result.initialisation.startswith("global search: 288 orientations about 2 shaft directions"), \
+        result.initialisation
+    rotation, translation = np.split(np.abs(pose_error(result.pose, frames[0].true_pose)), 2)
+    assert rotation.max() < 1.0 and translation.max() < 2.4  # deg; mm: 2 of this scene's 1.2 mm pixels
 
 
 def test_a_frame_without_the_bone_is_lost_and_searched_again_after_waits_that_double(model, sequence):
