@@ -78,6 +78,8 @@ _ANTERIOR_FACING_COSINE = 0.5
 SHAFT_HEIGHTS_MM = (50.0, 100.0)
 # ... over at least this length (mm) of shaft.
 _MIN_SHAFT_MM = 30.0
+#: A measured shaft axis crosses the transepicondylar axis at this angle (deg) or more.
+MIN_SHAFT_TO_EPICONDYLES_DEG = 60.0
 # The ends compared for width (which one is distal) are this thick (mm).
 _END_SLAB_MM = 15.0
 # Vertices within this distance (mm) of a bone end are tested for a sphere (the femoral head).
@@ -361,8 +363,8 @@ def measure_shaft_axis(vertices, distal_points=None):
     -------
     axis : (3,) float, unit, or None
         Pointing proximally; ``None`` if the bone reaches less than
-        ``SHAFT_HEIGHTS_MM[0] + 30`` mm above its distal point (e.g. an
-        implant, or a crop of the condyles only).
+        ``SHAFT_HEIGHTS_MM[0] + 30`` mm above its distal point (a crop of
+        the condyles only).
     """
     vertices = as_array("vertices", vertices, (None, 3))
     if len(vertices) < 100:
@@ -398,16 +400,28 @@ def model_shaft_axis(model, weights=None):
     """The shaft axis of a :class:`~femtrack_core.ssm.ShapeModel` (unit, model frame), or ``None``.
 
     The one stored at build time (``metadata["anatomy"]["shaft_axis"]``,
-    from the whole femurs), else :func:`measure_shaft_axis` on the instance
-    (a known shape: a CT segmentation or a mesh file), its distal end at its
-    distal condyle landmarks.
+    from the whole femurs); else, for a femur (a model with both epicondyle
+    landmarks: a CT segmentation or a mesh file with femtrack's landmark
+    names), :func:`measure_shaft_axis` on the instance, its distal end at
+    the distal condyle landmarks. A measured axis must cross the
+    transepicondylar axis at :data:`MIN_SHAFT_TO_EPICONDYLES_DEG` or more:
+    an object whose longest extent runs medio-laterally (a femoral implant
+    is as wide as it is long) has no shaft.
     """
     stored = (model.metadata.get("anatomy") or {}).get("shaft_axis")
     if stored is not None:
         stored = as_array("model.metadata['anatomy']['shaft_axis']", stored, (3,))
         return stored / np.linalg.norm(stored)
-    distal = [i for i, name in enumerate(model.landmark_names) if name.endswith("condyle_distal")]
-    return measure_shaft_axis(model.instance(weights), model.landmarks(weights)[distal] if distal else None)
+    names = list(model.landmark_names)
+    if not {"lateral_epicondyle", "medial_epicondyle"} <= set(names):
+        return None
+    landmarks = model.landmarks(weights)
+    distal = [i for i, name in enumerate(names) if name.endswith("condyle_distal")]
+    axis = measure_shaft_axis(model.instance(weights), landmarks[distal] if distal else None)
+    across = landmarks[names.index("medial_epicondyle")] - landmarks[names.index("lateral_epicondyle")]
+    if axis is None or abs(axis @ across) > np.cos(np.radians(MIN_SHAFT_TO_EPICONDYLES_DEG)) * np.linalg.norm(across):
+        return None
+    return axis
 
 
 def _spread_across(points, axis) -> float:

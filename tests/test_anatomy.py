@@ -125,7 +125,7 @@ def test_the_shaft_axis_of_a_distal_femur_is_the_line_of_its_shaft():
         assert np.degrees(np.arccos(measured @ axis)) < 0.5
     mirror = np.array([-1.0, 1.0, 1.0])
     np.testing.assert_allclose(measure_shaft_axis(vertices * mirror), measured * mirror, atol=1e-9)
-    # Condyles with 30 mm of shaft above them (e.g. an implant's component) have no shaft to measure.
+    # Condyles with 30 mm of shaft above them have no shaft to measure.
     assert measure_shaft_axis(_distal_femur_like(70.0, rotation)) is None
 
 
@@ -138,6 +138,14 @@ def test_a_shape_models_stored_shaft_axis_is_used_and_a_known_shapes_is_measured
     measured = model_shaft_axis(known)
     # The mean's distal shaft, against the axis of the middle of the whole femurs' shafts.
     assert np.degrees(np.arccos(measured @ stored / np.linalg.norm(stored))) < 15.0
+    # Without epicondyle landmarks it may not be a femur (an implant's longest extent is medio-lateral): no axis.
+    names = tuple(f"point_{i}" for i in range(len(known.landmark_names)))
+    assert model_shaft_axis(dataclasses.replace(known, landmark_names=names)) is None
+    # Nor if the line it measures runs along the epicondyles (landmarks at the two ends of the bone).
+    height = known.mean @ measured
+    ends = known.landmark_vertices.copy()
+    ends[:2] = [np.argmin(height), np.argmax(height)]
+    assert model_shaft_axis(dataclasses.replace(known, landmark_vertices=ends)) is None
 
 
 def test_bad_input_raises_naming_the_argument(model):
