@@ -18,9 +18,9 @@ A shape model's fit that was refused as implausible
 the next frames: a femur at the edge of the model's span fits it
 implausibly on one frame and just plausibly on the next, and the poses then
 carry the model's bias (measured: a femur deformed out of the span, refused
-on frames 0 and 1, accepted on frame 2, drifted to 3.6 deg off). As after
-clicks, whose frame 0 has one chance, only landmarks, an initial pose or a
-reset start again.
+on frames 0 and 1, accepted on frame 2, drifted to 3.6 deg off). Nor after
+clicks whose frame 0 fitted an implausible shape (``FemurTracker.track_images``).
+Only landmarks, an initial pose or a reset start again.
 """
 
 from __future__ import annotations

@@ -58,6 +58,7 @@ from femtrack_core.geometry import XRayView
 from femtrack_core.imaging import ImagePreparation
 from femtrack_core.initialisation import InitialPose, initial_pose_from_clicks, side_candidates
 from femtrack_core.local_optimiser import Refinement
+from femtrack_core.loss_detection import check_shape
 from femtrack_core.silhouette import MeshTopology
 from femtrack_core.tracker_config import AUTO_MAX_WAIT_FRAMES, MODES, PAPER_HALF_RANGE, TrackerConfig
 from femtrack_core.transform import SimilarityTransform
@@ -303,8 +304,13 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         if self._frame_index == 1 and self._untrusted_shape and not self._shape_known:
             # Frame 0 of landmarks or a pose was lost with the shape it fitted (e.g. clicks off by 5 px, the
             # shape absorbing the error): no later frame could be OK with that shape. Start again as without
-            # them: the next frame is searched for, the shape fitted again from the mean.
+            # them: the next frame is searched for, the shape fitted again from the mean. Unless the shape
+            # was implausible: as after a search, a femur the model fits only at times is not trusted
+            # (measured: a held-out femur fitted implausibly from clicks, then plausibly by the search of
+            # frame 1, with every later frame OK 4.4 deg and 4 mm off).
+            implausible = check_shape(self._weights, self._model.variances, self._config)
             self.reset()
+            self._implausible_shape = implausible
         elif self._frame_index > 1:
             self._lost_in_row = self._lost_in_row + 1 if result.lost and not result.passed_image_tests else 0
             if self._lost_in_row >= self._config.reacquire_after_lost:

@@ -200,6 +200,21 @@ def test_a_clicked_frame_0_lost_with_its_fitted_shape_is_searched_again(model, s
     assert tracker.pose is kept.pose
 
 
+def test_a_clicked_frame_0_whose_shape_is_implausible_is_not_searched_again_until_new_clicks(model, sequence):
+    # Every fitted shape is implausible at this probability (the scene's shape is a draw from the prior).
+    frames = sequence.frames
+    tracker = FemurTracker(model, TrackerConfig(initialisation="auto", min_shape_probability=0.999))
+    tracker.initialise(frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
+    first = tracker.track_images(frames[0].views, uint8_images(frames[0]))
+    assert first.lost and "the fitted shape is implausible" in first.lost_reason, first.lost_reason
+    again = tracker.track_images(frames[1].views, uint8_images(frames[1]))
+    assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier one fitted a shape "
+                                        "the model finds implausible"), again.lost_reason
+    # New clicks start again.
+    tracker.initialise(frames[1].views, sequence.landmarks_a, sequence.landmarks_b)
+    assert "not tried again" not in tracker.track_images(frames[1].views, uint8_images(frames[1])).lost_reason
+
+
 def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):
     frame = sequence.frames[0]
     with pytest.raises(RuntimeError, match="not initialised"):
