@@ -285,14 +285,30 @@ class FrameFitting:
             return NOT_MEASURED
         return pose_determinacy(refinement.information, self._config.ok_max_error_mm, self._config.ok_max_error_deg)
 
-    def _judge_track(self, views, result: FrameResult, *, fitted_shape: bool) -> FrameResult:
+    def _judge_track(self, views, result: FrameResult, *, fitted_shape: bool,
+                     start: SimilarityTransform | None = None) -> FrameResult:
         """The tests of the track on a frame that passed the image tests (:attr:`FrameResult.passed_image_tests`).
 
         The views must determine the pose; and a shape fitted at frame 0
         (``fitted_shape``: in this frame) is only trusted if that frame's pose
         was: a start far off is fitted with a shape that absorbs the error,
-        and later frames can then fit the images well with both wrong.
+        and later frames can then fit the images well with both wrong. With
+        the shape fitted, a frame 0 that ends farther from its ``start`` (the
+        pose clicks or an initial pose gave) than the GA's spread around it
+        is lost too: the images and the start disagree, and the shape may
+        have absorbed the difference (measured: a held-out femur, clicks with
+        5 px noise, the fit 16 deg from them and 17 deg off about the long
+        axis, with the image tests passed).
         """
+        if fitted_shape and start is not None and not result.lost:
+            turned, moved = pose_step(start, result.pose, self._vertices)
+            spread = np.asarray(self._config.ga_half_range)
+            if turned > spread[:3].max() or moved > spread[3:6].max():
+                result = dataclasses.replace(result, passed_image_tests=True, lost_reason=(
+                    f"frame 0's fit, with the shape, ended {turned:.1f} deg and {moved:.1f} mm from the pose the "
+                    f"landmarks or the initial pose gave, beyond the GA's spread around it (ga_half_range "
+                    f"{spread[:3].max():g} deg, {spread[3:6].max():g} mm): the images and the start disagree and "
+                    f"the shape may have absorbed the difference (clicks off?)"))
         if fitted_shape:
             # Kept as long as this shape is (until a reset or the next frame 0 fits it again).
             self._untrusted_shape = result.lost_reason

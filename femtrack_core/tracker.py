@@ -322,6 +322,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
     def _search(self, views, images, masks) -> FrameResult:
         """A frame without a pose: :meth:`_acquire`, unless waiting after searches that found nothing."""
         config = self._config
+        if self._implausible_shape:
+            # Not searched at all ("not tried again"): not a search that found nothing, nothing to back off from.
+            return self._acquire(views, images, masks)
         if self._search_wait > 0:
             self._search_wait -= 1
             next_search = "the next frame" if self._search_wait == 0 else f"{self._search_wait + 1} frames"
@@ -379,7 +382,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         converged = True
         if unsettled and self._config.recovery_fits > 0 and (not result.lost or self._frame_index == 0):
             result, converged = self._fit_to_fixed_point(views, images, prepared, result)
-        result = self._commit(self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed))
+        start = self._pose if self._frame_index == 0 and not searched else None
+        result = self._commit(self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed,
+                                                start=start))
         # The next frame starts from a pose the image tests refused, or from one still moving: it is recovering.
         self._start_untrusted = (result.lost and not result.passed_image_tests) or not converged
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "

@@ -207,9 +207,10 @@ def test_a_clicked_frame_0_whose_shape_is_implausible_is_not_searched_again_unti
     tracker.initialise(frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
     first = tracker.track_images(frames[0].views, uint8_images(frames[0]))
     assert first.lost and "the fitted shape is implausible" in first.lost_reason, first.lost_reason
-    again = tracker.track_images(frames[1].views, uint8_images(frames[1]))
-    assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier one fitted a shape "
-                                        "the model finds implausible"), again.lost_reason
+    for frame in (frames[1], frames[2], frames[1], frames[2]):  # more than auto_backoff_after: still the reason
+        again = tracker.track_images(frame.views, uint8_images(frame))
+        assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier one fitted a "
+                                            "shape the model finds implausible"), again.lost_reason
     # New clicks start again.
     tracker.initialise(frames[1].views, sequence.landmarks_a, sequence.landmarks_b)
     assert "not tried again" not in tracker.track_images(frames[1].views, uint8_images(frames[1])).lost_reason
