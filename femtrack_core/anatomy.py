@@ -36,8 +36,10 @@ of the ISB recommendation for the femur (Wu et al. 2002, J Biomech 35:543):
 * ``Y = Z x X``: anterior.
 
 The frame is right-handed (right, anterior, superior). A cropped distal femur
-has no head, so the long-axis direction is computed on the whole femurs at
-build time and stored in the model metadata (``metadata["anatomy"]``).
+has no head, so the head centre is computed on the whole femurs at build time
+and stored in the model metadata (``metadata["anatomy"]``): the mean's, its
+change with each mode's weight (so that an instance has its own long axis,
+see :func:`model_anatomical_frame`) and the mean's long-axis direction.
 
 Orientation of the LLP26 data (found by :func:`analyse_whole_femur`):
 ``+x`` lateral, ``+y`` posterior, ``+z`` proximal, i.e. LPS.
@@ -330,17 +332,29 @@ def anatomical_frame(landmarks, long_axis, side: str = "left") -> SimilarityTran
 def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
     """:func:`anatomical_frame` of a :class:`~femtrack_core.ssm.ShapeModel` instance, in the model frame.
 
-    Uses the instance's landmarks, the long axis stored at build time and the
-    model's side (a model of unknown side is taken as a left one).
+    Uses the instance's landmarks, its long axis and the model's side (a
+    model of unknown side is taken as a left one). The long axis is the
+    instance's own, from its epicondylar midpoint to its femoral-head centre,
+    where the model has the head's modes (``metadata["anatomy"]``
+    ``femoral_head_centre_mm`` and ``femoral_head_centre_modes_mm``, built
+    by :mod:`femtrack_core.datasets.build_ssm`); otherwise the long axis
+    stored with the model (``long_axis``, e.g. a known shape's).
     """
     if tuple(model.landmark_names) != LANDMARK_NAMES:
         raise ValueError(f"model: expected landmarks {LANDMARK_NAMES}, got {tuple(model.landmark_names)}")
-    try:
-        long_axis = model.metadata["anatomy"]["long_axis"]
-    except (KeyError, TypeError):
-        raise ValueError("model: expected metadata['anatomy']['long_axis'] (built by femtrack_core.datasets.build_ssm)") \
-            from None
-    return anatomical_frame(model.landmarks(weights), long_axis, model.side or "left")
+    anatomy = model.metadata.get("anatomy") if isinstance(model.metadata, dict) else None
+    if not isinstance(anatomy, dict) or "long_axis" not in anatomy:
+        raise ValueError("model: expected metadata['anatomy']['long_axis'] (built by femtrack_core.datasets.build_ssm)")
+    landmarks = model.landmarks(weights)
+    long_axis = np.asarray(anatomy["long_axis"], dtype=float)
+    head_modes = anatomy.get("femoral_head_centre_modes_mm")
+    if weights is not None and head_modes is not None:
+        weights = np.asarray(weights, dtype=float)
+        head_modes = as_array("metadata['anatomy']['femoral_head_centre_modes_mm']", head_modes, (model.n_modes, 3))
+        head = np.asarray(anatomy["femoral_head_centre_mm"], dtype=float) + weights @ head_modes[:len(weights)]
+        epicondyles = landmarks[[LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]]
+        long_axis = head - epicondyles.mean(axis=0)
+    return anatomical_frame(landmarks, long_axis, model.side or "left")
 
 
 def measure_shaft_axis(vertices, distal_points=None):

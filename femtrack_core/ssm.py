@@ -258,7 +258,8 @@ class ShapeModel:
         metadata = json.loads(json.dumps(self.metadata))
         anatomy = metadata["anatomy"]
         anatomy["side"] = "right" if self.side == "left" else "left"
-        for key in ("long_axis", "anterior_axis", "medial_axis", "shaft_axis", "femoral_head_centre_mm"):
+        for key in ("long_axis", "anterior_axis", "medial_axis", "shaft_axis", "femoral_head_centre_mm",
+                    "femoral_head_centre_modes_mm"):
             if key in anatomy:
                 anatomy[key] = (np.asarray(anatomy[key], dtype=float) * reflect).tolist()
         if "source_offset_mm" in metadata:

@@ -148,6 +148,34 @@ def test_a_shape_models_stored_shaft_axis_is_used_and_a_known_shapes_is_measured
     assert model_shaft_axis(dataclasses.replace(known, landmark_vertices=ends)) is None
 
 
+@needs_llp26
+def test_an_instances_long_axis_runs_to_its_own_femoral_head():
+    """S14 held out: with the mean's long axis its frame is 3.5 / 3.8 deg off about X / Y, with its own head < 1.5."""
+    from femtrack_core.datasets.build_ssm import build_distal_femur_model
+    from femtrack_core.validation.protocol import load_patient
+
+    held_out = build_distal_femur_model(lower_limb_dir(), exclude=["S14"])
+    patient = load_patient("S14", held_out)
+    weights, pose = held_out.fit(patient.ct_model.mean)
+    anatomy = held_out.metadata["anatomy"]
+    means_axis = dataclasses.replace(held_out, metadata={**held_out.metadata, "anatomy": {
+        key: value for key, value in anatomy.items() if key != "femoral_head_centre_modes_mm"}})
+
+    def error_deg(shape_model):
+        frame = pose * model_anatomical_frame(shape_model, weights)
+        return np.degrees(np.abs((patient.anatomical_frame.rotation.inv() * frame.rotation).as_euler("xyz")))
+
+    own, means = error_deg(held_out), error_deg(means_axis)
+    assert own[:2].max() < 1.5 and means[:2].min() > 3.0, (own, means)
+    # The mean's own head gives the stored long axis; a mirrored model's instance has the mirrored axis.
+    np.testing.assert_allclose(model_anatomical_frame(held_out, np.zeros(3)).rotation.as_matrix(),
+                               model_anatomical_frame(held_out).rotation.as_matrix(), atol=1e-9)
+    reflect = np.array([-1.0, 1.0, 1.0])
+    np.testing.assert_allclose(model_anatomical_frame(held_out.mirrored(), weights).rotation.as_matrix()[:, 2],
+                               model_anatomical_frame(held_out, weights).rotation.as_matrix()[:, 2] * reflect,
+                               atol=1e-9)
+
+
 def test_bad_input_raises_naming_the_argument(model):
     landmarks = model.landmarks()
     with pytest.raises(ValueError, match="landmarks"):
@@ -169,3 +197,7 @@ def test_bad_input_raises_naming_the_argument(model):
         measure_shaft_axis(np.zeros((10, 3)))
     with pytest.raises(ValueError, match="model"):
         model_anatomical_frame(dataclasses.replace(model, metadata={}))
+    one_head_mode = {**model.metadata["anatomy"], "femoral_head_centre_modes_mm": [[0.0, 0.0, 1.0]]}
+    with pytest.raises(ValueError, match=r"femoral_head_centre_modes_mm.*expected shape"):
+        model_anatomical_frame(dataclasses.replace(model, metadata={**model.metadata, "anatomy": one_head_mode}),
+                               np.zeros(2))

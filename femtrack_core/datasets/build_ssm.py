@@ -12,7 +12,9 @@ decided once on that mean (:func:`crop_distal`) and applied
 to every subject; (4) GPA + PCA of the cropped shapes
 (:meth:`~femtrack_core.ssm.ShapeModel.build`); (5) the whole-femur axes carried
 into the model frame, the seven landmarks and the long axis
-(:func:`~femtrack_core.anatomy.locate_landmarks`); (6) save. The build is
+(:func:`~femtrack_core.anatomy.locate_landmarks`); (6) the femoral head
+of an instance, regressed on the training shapes' weights
+(:func:`femoral_head_modes`); (7) save. The build is
 deterministic: the same data and options give a byte-identical file.
 """
 
@@ -170,6 +172,11 @@ def build_distal_femur_model(data_dir, *, exclude=(), length_mm: float = DISTAL_
     frame = anatomical_frame(model.mean[landmark_vertices], long_axis)
     frame_axes = frame.rotation.as_matrix()
 
+    # (6) The femoral head of an instance: each subject's head centre brought
+    # into the model frame by its fit, regressed on its weights, so that an
+    # instance's long axis is its own and not the mean's.
+    head_modes = femoral_head_modes(model, whole_shapes, kept_vertex_ids)
+
     metadata = {
         "description": "Statistical shape model of the left distal femur (rigid GPA + PCA, paper Eq. 1-2).",
         "source": ("LLP26 lower-limb-and-pelvis principal component model, Auckland Bioengineering Institute; "
@@ -199,11 +206,49 @@ def build_distal_femur_model(data_dir, *, exclude=(), length_mm: float = DISTAL_
             "medial_axis": frame_axes[:, 0].tolist(),
             "anterior_axis": frame_axes[:, 1].tolist(),
             "femoral_head_centre_mm": head_centre.tolist(),
+            "femoral_head_centre_modes_mm": head_modes.tolist(),
             "femoral_head_radius_mm": whole_axes.head_radius,
         },
     }
     return dataclasses.replace(model, landmark_names=LANDMARK_NAMES, landmark_vertices=landmark_vertices,
                                metadata={**model.metadata, **metadata})
+
+
+def femoral_head_modes(model: ShapeModel, whole_shapes, kept_vertex_ids) -> np.ndarray:
+    """The femoral-head centre's change per unit weight of each mode (module step 6).
+
+    Each training femur's head centre (:func:`~femtrack_core.anatomy.analyse_whole_femur`)
+    is brought into the model frame by the rigid pose of :meth:`ShapeModel.fit`
+    of its distal crop, and the centres are regressed linearly on the fitted
+    weights (least squares, with an intercept). The head of the instance of
+    weights ``w`` is then ``femoral_head_centre_mm + w @ modes``. Measured
+    leave-one-out on the 23 LLP26 femurs (each held out of the model, its
+    crop fitted by :meth:`ShapeModel.fit`): the instance's anatomical frame
+    is off the subject's own by median 0.24 / 0.40 deg about X / Y, at most
+    1.35 / 1.37 deg; with the mean's long axis instead, median 0.84 / 0.57
+    deg, at most 3.51 / 3.82 deg (S14). Z (about the long axis, set by the
+    epicondyles) is unchanged.
+
+    Parameters
+    ----------
+    model : ShapeModel
+        Built from ``whole_shapes[:, kept_vertex_ids]``.
+    whole_shapes : (O, W, 3) float, mm
+        The whole training femurs.
+    kept_vertex_ids : (V,) int
+
+    Returns
+    -------
+    modes : (M, 3) float, mm per mm of weight
+    """
+    centres, weights = [], []
+    for shape in whole_shapes:
+        subject_weights, pose = model.fit(shape[kept_vertex_ids])
+        centres.append(pose.inverse().apply(analyse_whole_femur(shape).head_centre[None])[0])
+        weights.append(subject_weights)
+    design = np.column_stack([np.ones(len(weights)), np.asarray(weights)])
+    coefficients, *_ = np.linalg.lstsq(design, np.asarray(centres), rcond=None)
+    return coefficients[1:]
 
 
 def main(argv=None) -> int:

@@ -6,7 +6,8 @@ anterior, Z epicondylar midpoint -> femoral-head centre, origin
 mid-epicondylar). The *true* frame is the CT shape's (its landmarks, the long
 axis of the subject's whole femur); the *tracked* frame is the tracked pose
 applied to the anatomical frame of the tracked shape (for an SSM instance: its
-landmarks and the SSM's stored long axis). The error is the motion taking the
+landmarks and its own long axis, to the femoral head the SSM places from its
+weights). The error is the motion taking the
 true anatomical frame to the tracked one, read in the true frame's axes:
 rotations about X, Y, Z (extrinsic ``"xyz"`` Euler angles, deg; for errors of
 a few degrees the order hardly matters) and the displacement of the origin

@@ -50,8 +50,8 @@ the crop's centroid). Its anatomical frame uses those landmarks and the long
 axis from the epicondylar midpoint to the femoral-head centre of the
 subject's *whole* femur (the SSM's own rule, :mod:`femtrack_core.datasets.build_ssm`),
 stored as ``metadata["anatomy"]["long_axis"]`` so that
-:func:`~femtrack_core.anatomy.model_anatomical_frame` works on it as on the
-SSM. True poses map the CT shape's model frame to the world.
+:func:`~femtrack_core.anatomy.model_anatomical_frame` works on it as on an
+SSM instance (whose head the SSM places from its weights). True poses map the CT shape's model frame to the world.
 
 Landmark clicks at ``t = 0`` are the true landmarks' projections plus
 Gaussian pixel noise (sigma 2 px), seeded; L0's clicks are shared by both
