@@ -362,15 +362,27 @@ class ProtocolRecording:
         return Sequence(self.patient, self.variant, setup, frames, tuple(self.clicks[n] for n in names))
 
 
+def ssm_build_digest() -> str:
+    """Short hash of the code that builds an SSM (``build_ssm``, ``anatomy``, ``ssm``)."""
+    digest = hashlib.sha256()
+    package = Path(__file__).parent.parent
+    for module in ("datasets/build_ssm.py", "anatomy.py", "ssm.py"):
+        digest.update((package / module).read_bytes())
+    return digest.hexdigest()[:12]
+
+
 def benchmark_ssm(patients, work_dir) -> ShapeModel:
     """The SSM built without ``patients`` (built once, then cached in ``work_dir``).
+
+    The cached file is named by :func:`ssm_build_digest`, so that a model
+    built by older code is not used again.
 
     Raises
     ------
     ValueError
         If it is not cached and the LLP26 data are absent.
     """
-    path = Path(work_dir) / f"ssm_excluding_{'_'.join(sorted(patients))}.npz"
+    path = Path(work_dir) / f"ssm_excluding_{'_'.join(sorted(patients))}_{ssm_build_digest()}.npz"
     if not path.is_file():
         if lower_limb_dir() is None:
             raise ValueError("patients: the llp26 data (../shared/data/llp26-lower-limb) is needed to build the SSM")
