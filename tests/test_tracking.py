@@ -371,3 +371,19 @@ def test_a_frame_lost_without_a_fit_reports_every_stage():
     result = FrameResult.unfitted(0, SimilarityTransform.identity(), np.zeros(2), "no bone", elapsed=0.5)
     assert result.timings == {"contours": 0.0, "matching": 0.0, "optimiser": 0.5}
     assert result.lost and result.lost_reason == "no bone"
+
+
+def test_a_frame_0_fitted_beyond_the_ga_spread_from_its_start_is_lost(model, sequence):
+    """Clicks or a pose 12 deg or 12 mm off: the fit finds the femur, but the start and the images disagree."""
+    first = sequence.frames[0]
+    for offset in ([12.0, 0, 0, 0, 0, 0, 0], [0, 0, 0, 0, 12.0, 0, 0]):
+        tracker = FemurTracker(model, TrackerConfig(seed=3))
+        tracker.initialise_from_pose(first.true_pose.perturbed(np.array(offset)))
+        result = tracker.track_images(first.views, first.images)
+        assert result.lost and result.passed_image_tests, result.lost_reason
+        assert result.lost_reason.startswith("frame 0's fit, with the shape, ended"), result.lost_reason
+        assert "beyond the GA's spread around it (ga_half_range 10 deg, 10 mm)" in result.lost_reason
+    # Within the spread (5 deg and 3 mm off): trusted.
+    tracker = FemurTracker(model, TrackerConfig(seed=3))
+    tracker.initialise_from_pose(first.true_pose.perturbed(np.array([5.0, 0, 0, 0, 3.0, 0, 0])))
+    assert not tracker.track_images(first.views, first.images).lost
