@@ -227,7 +227,10 @@ def femoral_head_modes(model: ShapeModel, whole_shapes, kept_vertex_ids) -> np.n
     is off the subject's own by median 0.24 / 0.40 deg about X / Y, at most
     1.35 / 1.37 deg; with the mean's long axis instead, median 0.84 / 0.57
     deg, at most 3.51 / 3.82 deg (S14). Z (about the long axis, set by the
-    epicondyles) is unchanged.
+    epicondyles) is unchanged. With random errors of 0.4 SD in every weight
+    (an image fit's are not the projection's), median 0.47 / 0.52 deg. Not
+    every subject gains: S05's frame moves from 0.24 / 0.41 to 1.35 / 1.21
+    deg off: the regression places its head worse than the mean does.
 
     Parameters
     ----------
