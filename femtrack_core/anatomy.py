@@ -144,12 +144,7 @@ def analyse_whole_femur(vertices) -> WholeFemurAxes:
         If no end looks like a femoral head or the condyles are not posterior
         (not a whole left femur).
     """
-    vertices = as_array("vertices", vertices, (None, 3))
-    if len(vertices) < 100:
-        raise ValueError(f"vertices: expected a whole femur (>= 100 vertices), got {len(vertices)}")
-    centroid = vertices.mean(axis=0)
-    _, _, principal = np.linalg.svd(vertices - centroid, full_matrices=False)
-    axis = principal[0]
+    vertices, centroid, axis = _principal_axis(vertices, "a whole femur")
 
     # (1) The spherical end is the head; orient the axis towards it.
     fits = []
@@ -380,12 +375,7 @@ def measure_shaft_axis(vertices, distal_points=None):
         ``SHAFT_HEIGHTS_MM[0] + 30`` mm above its distal point (a crop of
         the condyles only).
     """
-    vertices = as_array("vertices", vertices, (None, 3))
-    if len(vertices) < 100:
-        raise ValueError(f"vertices: expected a femur's surface (>= 100 vertices), got {len(vertices)}")
-    centre = vertices.mean(axis=0)
-    _, _, principal = np.linalg.svd(vertices - centre, full_matrices=False)
-    axis = principal[0]
+    vertices, centre, axis = _principal_axis(vertices, "a femur's surface")
     height = (vertices - centre) @ axis
     if distal_points is not None and len(distal_points):
         distal_points = as_array("distal_points", distal_points, (None, 3))
@@ -436,6 +426,16 @@ def model_shaft_axis(model, weights=None):
     if axis is None or abs(axis @ across) > np.cos(np.radians(MIN_SHAFT_TO_EPICONDYLES_DEG)) * np.linalg.norm(across):
         return None
     return axis
+
+
+def _principal_axis(vertices, expected: str):
+    """``vertices`` checked (``expected``: what they must be, >= 100 of them), their centroid and first principal axis."""
+    vertices = as_array("vertices", vertices, (None, 3))
+    if len(vertices) < 100:
+        raise ValueError(f"vertices: expected {expected} (>= 100 vertices), got {len(vertices)}")
+    centre = vertices.mean(axis=0)
+    _, _, principal = np.linalg.svd(vertices - centre, full_matrices=False)
+    return vertices, centre, principal[0]
 
 
 def _spread_across(points, axis) -> float:
