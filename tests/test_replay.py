@@ -25,7 +25,7 @@ from _ros_env import REPO, domain_for, loopback_environment, loopback_process_en
 from femtrack.msg import TrackerState
 from femtrack_ros import topics
 from femtrack_ros.bag import BagReader
-from femtrack_ros.conversions import array_to_image, ns_to_stamp
+from femtrack_ros.conversions import array_to_image, ns_to_stamp, stamp_to_ns
 
 DOMAIN = domain_for("test_replay")
 DEMO_BAG = REPO / "bags" / "demo"
@@ -109,7 +109,7 @@ def test_a_best_effort_publisher_is_followed_and_received(live):
     publishers = [listener.create_publisher(Image, name, qos_profile_sensor_data)
                   for name in (topics.IMAGE_A, topics.IMAGE_B)]
     before = len(states)
-    stamp = time.time_ns()
+    stamp = first = time.time_ns()
 
     def publish_pair():
         nonlocal stamp
@@ -118,11 +118,15 @@ def test_a_best_effort_publisher_is_followed_and_received(live):
             header = Header(stamp=ns_to_stamp(stamp), frame_id=view)
             publisher.publish(array_to_image(np.zeros((64, 64), np.uint8), "mono8", header))
 
+    def received() -> int:
+        # Only the states of these images: the previous test's replay may still be delivering its last ones.
+        return sum(1 for state in states[before:] if stamp_to_ns(state.header.stamp) > first)
+
     deadline = time.monotonic() + 30
-    while len(states) < before + 3 and time.monotonic() < deadline:
+    while received() < 3 and time.monotonic() < deadline:
         publish_pair()
         live["spin_until"](lambda: False, 0.1)
-    assert len(states) >= before + 3  # a reliable subscription would have received nothing
+    assert received() >= 3  # a reliable subscription would have received nothing
     assert "a publisher offers only best effort: subscribing best effort" in live["log"].read_text()
     assert last_diagnostics(live)["image QoS (view a, view b)"] == "best_effort, best_effort"
     for publisher in publishers:
