@@ -108,6 +108,13 @@ def test_a_best_effort_publisher_is_followed_and_received(live):
     listener, states = live["listener"], live["states"]
     publishers = [listener.create_publisher(Image, name, qos_profile_sensor_data)
                   for name in (topics.IMAGE_A, topics.IMAGE_B)]
+    # The previous test's looping replay may still be queued in the node (queue_policy all): let it drain
+    # (no new state for 5 s) so that these images are not waiting behind it.
+    drained = time.monotonic() + 300
+    count = -1
+    while count != len(states) and time.monotonic() < drained:
+        count = len(states)
+        live["spin_until"](lambda: len(states) > count, 5)
     before = len(states)
     stamp = first = time.time_ns()
 
@@ -122,12 +129,13 @@ def test_a_best_effort_publisher_is_followed_and_received(live):
         # Only the states of these images: the previous test's replay may still be delivering its last ones.
         return sum(1 for state in states[before:] if stamp_to_ns(state.header.stamp) > first)
 
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 60
     while received() < 3 and time.monotonic() < deadline:
         publish_pair()
         live["spin_until"](lambda: False, 0.1)
     assert received() >= 3  # a reliable subscription would have received nothing
-    assert "a publisher offers only best effort: subscribing best effort" in live["log"].read_text()
+    assert live["spin_until"](
+        lambda: "a publisher offers only best effort: subscribing best effort" in live["log"].read_text(), 10)
     assert last_diagnostics(live)["image QoS (view a, view b)"] == "best_effort, best_effort"
     for publisher in publishers:
         listener.destroy_publisher(publisher)
