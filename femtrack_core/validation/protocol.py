@@ -193,10 +193,7 @@ def renderer_digest() -> str:
     The image cache is keyed by it rather than by the repository's revision,
     so that a change elsewhere does not force hours of rendering again.
     """
-    digest = hashlib.sha256()
-    for module in ("drr.py", "phantom.py", "protocol.py"):
-        digest.update((Path(__file__).parent / module).read_bytes())
-    return digest.hexdigest()[:12]
+    return _source_digest("validation/drr.py", "validation/phantom.py", "validation/protocol.py")
 
 
 @dataclass(frozen=True)
@@ -364,9 +361,14 @@ class ProtocolRecording:
 
 def ssm_build_digest() -> str:
     """Short hash of the code that builds an SSM (``build_ssm``, ``anatomy``, ``ssm``)."""
+    return _source_digest("datasets/build_ssm.py", "anatomy.py", "ssm.py")
+
+
+def _source_digest(*modules: str) -> str:
+    """12 hex digits of the SHA-256 of ``femtrack_core`` source files (paths relative to the package)."""
     digest = hashlib.sha256()
     package = Path(__file__).parent.parent
-    for module in ("datasets/build_ssm.py", "anatomy.py", "ssm.py"):
+    for module in modules:
         digest.update((package / module).read_bytes())
     return digest.hexdigest()[:12]
 
