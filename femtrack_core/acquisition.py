@@ -19,7 +19,9 @@ the next frames: a femur at the edge of the model's span fits it
 implausibly on one frame and just plausibly on the next, and the poses then
 carry the model's bias (measured: a femur deformed out of the span, refused
 on frames 0 and 1, accepted on frame 2, drifted to 3.6 deg off). Nor after
-clicks whose frame 0 fitted an implausible shape (``FemurTracker.track_images``).
+clicks whose frame 0 fitted an implausible shape or disagreed with the clicked epicondyles
+(``FemurTracker.track_images``): the silhouettes then fit a turned femur with a shape that makes up for it,
+and a search without the clicks would find the same fit with nothing to tell it from the femur.
 Only landmarks, an initial pose or a reset start again.
 """
 
@@ -66,10 +68,10 @@ class AutomaticInitialisation:
         """
         config = self._config
         started = time.perf_counter()
-        if self._implausible_shape:
+        if self._distrusted_fit:
             return FrameResult.unfitted(0, SimilarityTransform.identity(), self._weights, (
-                f"automatic initialisation: not tried again: an earlier one fitted a shape the model finds implausible "
-                f"({self._implausible_shape}); a femur the model fits only at times is not trusted (landmarks, an "
+                f"automatic initialisation: not tried again: an earlier fit of this femur was not trusted "
+                f"({self._distrusted_fit}); a femur the model fits only at times is not trusted (landmarks, an "
                 f"initial pose or a reset start again)"), elapsed=time.perf_counter() - started)
         fields = [self._imaging.field_of_view(index, image, mask)
                   for index, (image, mask) in enumerate(zip(images, masks))]
@@ -131,7 +133,7 @@ class AutomaticInitialisation:
                       f"{config.auto_max_ambiguity:g}); give landmarks, an initial pose or the side")
         if reason:
             self._restore(before)
-            self._implausible_shape = implausible
+            self._distrusted_fit = implausible
             return dataclasses.replace(result, lost_reason=reason, **work)
         self._started = True
         return dataclasses.replace(result, initialisation=note, **work)

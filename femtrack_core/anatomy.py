@@ -352,6 +352,48 @@ def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
     return anatomical_frame(landmarks, long_axis, model.side or "left")
 
 
+def clicked_turn_about_long_axis(model, weights, pose: SimilarityTransform, landmarks_3d) -> float:
+    """How far clicked epicondyles turn a posed instance's anatomical frame about its long axis (deg, signed).
+
+    The medio-lateral axis through the clicked (triangulated) epicondyles,
+    made orthogonal to the instance's long axis, against the instance's own
+    ``X`` axis (:func:`model_anatomical_frame`), both in the world: the
+    rotation about the long axis taking the latter to the former. A shape
+    fitted with the pose can trade a turn of the femur about its long axis
+    for a shape that makes up for it in the silhouettes; the epicondyles
+    clicked on the images say where the medio-lateral axis is.
+
+    Parameters
+    ----------
+    model : ShapeModel
+        With the anatomy of :func:`model_anatomical_frame`.
+    weights : (M,) float, mm or None
+    pose : SimilarityTransform
+        Model frame -> world.
+    landmarks_3d : (7, 3) float, mm
+        World landmarks in :data:`LANDMARK_NAMES` order (NaN rows: not
+        triangulated).
+
+    Returns
+    -------
+    float, deg
+        Positive counter-clockwise about the long axis (pointing
+        proximally); NaN if an epicondyle was not triangulated.
+    """
+    if not isinstance(pose, SimilarityTransform):
+        raise ValueError(f"pose: expected SimilarityTransform, got {type(pose).__name__}")
+    landmarks_3d = as_array("landmarks_3d", landmarks_3d, (len(LANDMARK_NAMES), 3), finite=False)
+    lateral = landmarks_3d[LANDMARK_NAMES.index("lateral_epicondyle")]
+    medial = landmarks_3d[LANDMARK_NAMES.index("medial_epicondyle")]
+    if not (np.all(np.isfinite(lateral)) and np.all(np.isfinite(medial))):
+        return float("nan")
+    frame = model_anatomical_frame(model, weights)
+    x_axis, long_axis = (pose.rotation * frame.rotation).apply(np.eye(3)[[0, 2]])
+    across = medial - lateral if (model.side or "left") == "left" else lateral - medial
+    long_axis, clicked = _orthonormal_pair(long_axis, across, "the long axis", "the clicked epicondyles")
+    return float(np.degrees(np.arctan2(np.cross(x_axis, clicked) @ long_axis, x_axis @ clicked)))
+
+
 def measure_shaft_axis(vertices, distal_points=None):
     """The shaft axis of a distal (or whole) femur, measured on its surface; ``None`` without enough shaft.
 

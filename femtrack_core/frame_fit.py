@@ -25,6 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from femtrack_core._checks import as_array
+from femtrack_core.anatomy import clicked_turn_about_long_axis
 from femtrack_core.contours import band_edges
 from femtrack_core.cost import ContourObservation, match_views
 from femtrack_core.frame_result import FrameResult, WorkCounter
@@ -309,6 +310,10 @@ class FrameFitting:
                     f"landmarks or the initial pose gave, beyond the GA's spread around it (ga_half_range "
                     f"{spread[:3].max():g} deg, {spread[3:6].max():g} mm): the images and the start disagree and "
                     f"the shape may have absorbed the difference (clicks off?)"))
+        if fitted_shape and self._initial_clicks is not None and not result.lost:
+            reason = self._clicks_disagreement(result.pose)
+            if reason:
+                result = dataclasses.replace(result, passed_image_tests=True, lost_reason=reason)
         if fitted_shape:
             # Kept as long as this shape is (until a reset or the next frame 0 fits it again).
             self._untrusted_shape = result.lost_reason
@@ -318,6 +323,24 @@ class FrameFitting:
         if not reason and self._untrusted_shape:
             reason = f"the shape fitted at frame 0 is not trusted: that frame was lost ({self._untrusted_shape})"
         return dataclasses.replace(result, lost_reason=reason, passed_image_tests=True) if reason else result
+
+    def _clicks_disagreement(self, pose: SimilarityTransform) -> str:
+        """Why frame 0's fit with its shape disagrees with the clicked epicondyles (``""``: it does not).
+
+        The silhouettes alone can trade a turn of the femur about its long
+        axis for a shape that makes up for it: measured on held-out femurs
+        with 2 px clicks, SSM fits 6-8 deg off about the long axis with every
+        image test passed, where the clicked epicondyles turned the fit's
+        medio-lateral axis by 6.3-6.7 deg; on the well-fitted femurs by
+        0.4-0.8 deg. The clicks measure the error the silhouettes cannot.
+        """
+        turn = clicked_turn_about_long_axis(self._model, self._weights, pose, self._initial_clicks.landmarks_3d)
+        limit = self._config.ok_max_error_deg
+        if not np.isfinite(turn) or abs(turn) <= limit:
+            return ""
+        return (f"frame 0's fit, with the shape, disagrees with the clicked epicondyles: they turn its "
+                f"medio-lateral axis {turn:+.1f} deg about the long axis (ok_max_error_deg {limit:g}); pose and shape "
+                f"may have traded against each other (click the epicondyles again, or track a CT shape)")
 
     @property
     def _robust_scale(self) -> float | None:

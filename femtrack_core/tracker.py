@@ -105,6 +105,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._imaging = ImagePreparation(config.image_polarity, config.field_of_view)
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
+        # The clicks' initialisation of this track (InitialPose): frame 0's fit with its shape is checked against it.
+        self._initial_clicks = None
         self._frame_index = 0
         self._executor: ThreadPoolExecutor | None = None
         # Per view, the interior edges the local optimiser fits this frame (None: all).
@@ -116,8 +118,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._scale = 1.0
         # Why the frame 0 the shape was fitted at was lost ("": it was not, or no shape was fitted).
         self._untrusted_shape = ""
-        # initialisation "auto": why a refused search's shape fit was implausible (then not searched again).
-        self._implausible_shape = ""
+        # initialisation "auto": why an earlier fit of this femur is not trusted (its shape implausible, or the
+        # clicks disagreeing with it): then not searched again.
+        self._distrusted_fit = ""
         # initialisation "auto": searches in a row that found nothing, and frames to wait before the next.
         self._failed_searches = 0
         self._search_wait = 0
@@ -172,11 +175,12 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         (With ``initialisation="auto"`` the next frame of :meth:`track_images` finds the femur itself.)
         """
         self._pose = None
+        self._initial_clicks = None
         self._frame_index = 0
         self._lost_in_row = 0
         self._started = False
         self._start_untrusted = False
-        self._implausible_shape = ""
+        self._distrusted_fit = ""
         self._failed_searches = self._search_wait = 0
         self._rng = np.random.default_rng(self._config.seed)
         self._imaging.reset()
@@ -227,6 +231,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._use_model(initial.side)
         self.reset()
         self._pose = initial.pose
+        self._initial_clicks = initial
         self._started = True
         return initial
 
@@ -307,10 +312,13 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             # them: the next frame is searched for, the shape fitted again from the mean. Unless the shape
             # was implausible: as after a search, a femur the model fits only at times is not trusted
             # (measured: a held-out femur fitted implausibly from clicks, then plausibly by the search of
-            # frame 1, with every later frame OK 4.4 deg and 4 mm off).
-            implausible = check_shape(self._weights, self._model.variances, self._config)
+            # frame 1, with every later frame OK 4.4 deg and 4 mm off). Nor if the fit disagreed with the
+            # clicked epicondyles: a search, without them, would find the same turned fit and pass it.
+            distrusted = check_shape(self._weights, self._model.variances, self._config)
+            if not distrusted and self._initial_clicks is not None:
+                distrusted = self._clicks_disagreement(self._pose)
             self.reset()
-            self._implausible_shape = implausible
+            self._distrusted_fit = distrusted
         elif self._frame_index > 1:
             self._lost_in_row = self._lost_in_row + 1 if result.lost and not result.passed_image_tests else 0
             if self._lost_in_row >= self._config.reacquire_after_lost:
@@ -322,7 +330,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
     def _search(self, views, images, masks) -> FrameResult:
         """A frame without a pose: :meth:`_acquire`, unless waiting after searches that found nothing."""
         config = self._config
-        if self._implausible_shape:
+        if self._distrusted_fit:
             # Not searched at all ("not tried again"): not a search that found nothing, nothing to back off from.
             return self._acquire(views, images, masks)
         if self._search_wait > 0:

@@ -7,8 +7,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from femtrack_core.anatomy import (LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, find_landmarks,
-                                   locate_landmarks, measure_shaft_axis, model_anatomical_frame, model_shaft_axis)
+from femtrack_core.anatomy import (LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, clicked_turn_about_long_axis,
+                                   find_landmarks, locate_landmarks, measure_shaft_axis, model_anatomical_frame,
+                                   model_shaft_axis)
 from femtrack_core.datasets.shared_data import lower_limb_dir
 from femtrack_core.ssm import default_model
 from femtrack_core.transform import SimilarityTransform
@@ -201,3 +202,25 @@ def test_bad_input_raises_naming_the_argument(model):
     with pytest.raises(ValueError, match=r"femoral_head_centre_modes_mm.*expected shape"):
         model_anatomical_frame(dataclasses.replace(model, metadata={**model.metadata, "anatomy": one_head_mode}),
                                np.zeros(2))
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_clicked_epicondyles_turned_about_the_long_axis_are_measured(side):
+    """Epicondyles turned 5 deg about the posed instance's long axis read +5 deg; both knees; NaN unclicked."""
+    model = default_model() if side == "left" else default_model().mirrored()
+    rng = np.random.default_rng(4)
+    weights = rng.normal(0.0, 1.0, len(model.variances)) * np.sqrt(model.variances)
+    pose = SimilarityTransform(Rotation.from_rotvec([0.3, -0.5, 1.1]), np.array([10.0, -20.0, 500.0]), 1.05)
+    clicked = pose.apply(model.landmarks(weights))
+    assert clicked_turn_about_long_axis(model, weights, pose, clicked) == pytest.approx(0.0, abs=1e-9)
+    frame = pose * model_anatomical_frame(model, weights)
+    long_axis = frame.rotation.apply([0.0, 0.0, 1.0])
+    epicondyles = [LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]
+    middle = clicked[epicondyles].mean(axis=0)
+    turned = clicked.copy()
+    turned[epicondyles] = middle + Rotation.from_rotvec(np.radians(5.0) * long_axis).apply(clicked[epicondyles] - middle)
+    assert clicked_turn_about_long_axis(model, weights, pose, turned) == pytest.approx(5.0, abs=1e-6)
+    turned[epicondyles[1]] = np.nan
+    assert np.isnan(clicked_turn_about_long_axis(model, weights, pose, turned))
+    with pytest.raises(ValueError, match="landmarks_3d: expected shape"):
+        clicked_turn_about_long_axis(model, weights, pose, clicked[:5])

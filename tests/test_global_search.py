@@ -170,8 +170,8 @@ def test_a_search_whose_shape_fit_was_implausible_is_not_tried_again_until_a_res
     first = tracker.track_images(frames[0].views, uint8_images(frames[0]))
     assert first.lost and "the fitted shape is implausible" in first.lost_reason, first.lost_reason
     again = tracker.track_images(frames[1].views, uint8_images(frames[1]))
-    assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier one fitted a shape "
-                                        "the model finds implausible"), again.lost_reason
+    assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier fit of this femur was "
+                                        "not trusted (the fitted shape is implausible"), again.lost_reason
     assert tracker.pose is None
     tracker.reset()
     searched = tracker.track_images(frames[1].views, uint8_images(frames[1]))
@@ -209,8 +209,8 @@ def test_a_clicked_frame_0_whose_shape_is_implausible_is_not_searched_again_unti
     assert first.lost and "the fitted shape is implausible" in first.lost_reason, first.lost_reason
     for frame in (frames[1], frames[2], frames[1], frames[2]):  # more than auto_backoff_after: still the reason
         again = tracker.track_images(frame.views, uint8_images(frame))
-        assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier one fitted a "
-                                            "shape the model finds implausible"), again.lost_reason
+        assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier fit of this femur "
+                                            "was not trusted (the fitted shape is implausible"), again.lost_reason
     # New clicks start again.
     tracker.initialise(frames[1].views, sequence.landmarks_a, sequence.landmarks_b)
     assert "not tried again" not in tracker.track_images(frames[1].views, uint8_images(frames[1])).lost_reason

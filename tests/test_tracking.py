@@ -9,7 +9,9 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
+from femtrack_core.anatomy import LANDMARK_NAMES, clicked_turn_about_long_axis, model_anatomical_frame
 from femtrack_core.contours import render_mask
 from femtrack_core.cost import ContourObservation, match_view, silhouette_cost
 from femtrack_core.ga import GAConfig, minimise_ga
@@ -387,3 +389,38 @@ def test_a_frame_0_fitted_beyond_the_ga_spread_from_its_start_is_lost(model, seq
     tracker = FemurTracker(model, TrackerConfig(seed=3))
     tracker.initialise_from_pose(first.true_pose.perturbed(np.array([5.0, 0, 0, 0, 3.0, 0, 0])))
     assert not tracker.track_images(first.views, first.images).lost
+
+
+def test_a_frame_0_fit_that_the_clicked_epicondyles_turn_is_lost_and_not_searched_again(model, sequence):
+    """Clicked epicondyles 8 deg about the long axis from the femur the images show: the SSM fit is not trusted.
+
+    The silhouettes cannot tell a femur turned about its long axis with a
+    shape that makes up for it; the clicked epicondyles can.
+    """
+    first = sequence.frames[0]
+    truth = first.true_pose.apply(sequence.true_vertices[model.landmark_vertices])
+    long_axis = (first.true_pose * model_anatomical_frame(model, sequence.true_weights)).rotation.apply([0, 0, 1.0])
+    epicondyles = [LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]
+    middle = truth[epicondyles].mean(axis=0)
+    turned = truth.copy()
+    turned[epicondyles] = middle + Rotation.from_rotvec(np.radians(8.0) * long_axis).apply(truth[epicondyles] - middle)
+    clicks = [view.project(turned) for view in first.views]
+    tracker = FemurTracker(model, TrackerConfig(seed=3))
+    tracker.initialise(first.views, *clicks)
+    result = tracker.track_images(first.views, first.images)
+    assert result.lost and result.passed_image_tests, result.lost_reason
+    assert result.lost_reason.startswith("frame 0's fit, with the shape, disagrees with the clicked epicondyles: they "
+                                         "turn its medio-lateral axis +"), result.lost_reason
+    # The fit itself found the femur the images show; the search (no clicks) is not tried on it again.
+    assert np.abs(pose_error(result.pose, first.true_pose)[:3]).max() < 2.0
+    again = tracker.track_images(sequence.frames[1].views, sequence.frames[1].images)
+    assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier fit of this femur was "
+                                        "not trusted (frame 0's fit, with the shape, disagrees"), again.lost_reason
+    # Clicks on the true landmarks measure the fit's own error about the long axis (3.0 deg on this femur).
+    tracker = FemurTracker(model, TrackerConfig(seed=3))
+    tracker.initialise(first.views, *[view.project(truth) for view in first.views])
+    fit = tracker.track_images(first.views, first.images)
+    error = pose_error(fit.pose, first.true_pose, estimate_frame=model_anatomical_frame(model, fit.shape_weights),
+                       truth_frame=model_anatomical_frame(model, sequence.true_weights))
+    turn = clicked_turn_about_long_axis(model, fit.shape_weights, fit.pose, truth)
+    assert turn == pytest.approx(-error[2], abs=0.3)
