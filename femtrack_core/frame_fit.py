@@ -299,7 +299,9 @@ class FrameFitting:
         is lost too: the images and the start disagree, and the shape may
         have absorbed the difference (measured: a held-out femur, clicks with
         5 px noise, the fit 16 deg from them and 17 deg off about the long
-        axis, with the image tests passed).
+        axis, with the image tests passed). So is a frame 0 of clicks whose
+        fit, with the shape, the clicked epicondyles turn about the long axis
+        by more than ``ok_max_error_deg`` (:meth:`_clicks_disagreement`).
         """
         if fitted_shape and start is not None and not result.lost:
             turned, moved = pose_step(start, result.pose, self._vertices)
