@@ -324,6 +324,13 @@ def anatomical_frame(landmarks, long_axis, side: str = "left") -> SimilarityTran
     return SimilarityTransform(Rotation.from_matrix(rotation_matrix), 0.5 * (lateral + medial), 1.0)
 
 
+def has_anatomical_frame(model) -> bool:
+    """Whether :func:`model_anatomical_frame` can read ``model``'s anatomical frame (an implant mesh's it cannot)."""
+    anatomy = model.metadata.get("anatomy") if isinstance(model.metadata, dict) else None
+    return (tuple(model.landmark_names) == LANDMARK_NAMES and isinstance(anatomy, dict)
+            and "long_axis" in anatomy)
+
+
 def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
     """:func:`anatomical_frame` of a :class:`~femtrack_core.ssm.ShapeModel` instance, in the model frame.
 

@@ -25,7 +25,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from femtrack_core._checks import as_array
-from femtrack_core.anatomy import clicked_turn_about_long_axis
+from femtrack_core.anatomy import clicked_turn_about_long_axis, has_anatomical_frame
 from femtrack_core.contours import band_edges
 from femtrack_core.cost import ContourObservation, match_views
 from femtrack_core.frame_result import FrameResult, WorkCounter
@@ -336,6 +336,8 @@ class FrameFitting:
         medio-lateral axis by 6.3-6.7 deg; on the well-fitted femurs by
         0.4-0.8 deg. The clicks measure the error the silhouettes cannot.
         """
+        if not has_anatomical_frame(self._model):
+            return ""  # no anatomical frame to turn (e.g. a mesh without femtrack's anatomy)
         turn = clicked_turn_about_long_axis(self._model, self._weights, pose, self._initial_clicks.landmarks_3d)
         limit = self._config.ok_max_error_deg
         if not np.isfinite(turn) or abs(turn) <= limit:

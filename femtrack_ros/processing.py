@@ -23,7 +23,7 @@ from std_msgs.msg import Header
 from tf2_msgs.msg import TFMessage
 
 from femtrack.msg import Landmarks, TrackerState, XRayCalibration
-from femtrack_core.anatomy import model_anatomical_frame
+from femtrack_core.anatomy import has_anatomical_frame, model_anatomical_frame
 from femtrack_core.image_files import read_mask
 from femtrack_core.initialisation import InitialPose
 from femtrack_core.ssm import ShapeModel, default_model, load_model
@@ -170,12 +170,8 @@ class FrameProcessor:
         self._publish_overlays = publish_overlays
         self._model_frame = model_frame
         self._anatomical_frame = anatomical_frame
-        try:
-            model_anatomical_frame(model)
-            #: Whether the model has the anatomy metadata of the femur's anatomical frame (an implant mesh has not).
-            self.has_anatomy = True
-        except ValueError:
-            self.has_anatomy = False
+        #: Whether the model has the anatomy metadata of the femur's anatomical frame (an implant mesh has not).
+        self.has_anatomy = has_anatomical_frame(model)
         # The shape (SSM weights) and scale of the last mesh, and the shape's anatomical frame in the model frame.
         self._shape_key: tuple | None = None
         self._anatomy: SimilarityTransform | None = None
