@@ -15,7 +15,10 @@ PERIOD_NS = 100_000_000
 def write_small_bag(path, *, n_frames: int = 3, seed: int = 3, namespace: str = topics.DEFAULT_NAMESPACE):
     """A 256 x 256 sequence with landmark clicks and the true anatomical frame as ground truth; returns ``path``."""
     model = default_model()
-    sequence = simulate_sequence(model, n_frames=n_frames, image_size=(256, 256), pixel_spacing_mm=1.2, seed=seed)
+    # Clicks of 0.5 px SD, 0.6 mm: a rig's 2 px at 0.3 mm. 2 px of these coarse pixels would be 2.4 mm, and the
+    # clicked epicondyles alone would then turn the frame by up to 4 deg, which frame 0 rightly refuses.
+    sequence = simulate_sequence(model, n_frames=n_frames, image_size=(256, 256), pixel_spacing_mm=1.2, seed=seed,
+                                 click_noise_px=0.5)
     frame = model_anatomical_frame(model, sequence.true_weights)
     frames = [SequenceFrame(START_NS + i * PERIOD_NS, tuple((image * 255).astype(np.uint8) for image in f.images),
                             f.true_pose * frame) for i, f in enumerate(sequence.frames)]
