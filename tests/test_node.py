@@ -5,6 +5,7 @@ silhouette-only sequence of the default SSM (no shared data needed).
 """
 
 import os
+import re
 import subprocess
 import sys
 import time
@@ -135,6 +136,9 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
     assert len(states) == N_FRAMES
     assert [s.frame_index for s in states] == list(range(N_FRAMES))
     assert states[0].status == TrackerState.STATUS_INITIALISING
+    # The frame-0 check the silhouettes cannot make, in the state (within the 3 deg frame 0 allows).
+    turn = re.search(r"the clicked epicondyles turn the fit ([-+]\d+\.\d) deg about the long axis", states[0].message)
+    assert turn and abs(float(turn.group(1))) <= 3.0, states[0].message
     assert all(s.status == TrackerState.STATUS_OK for s in states[1:])
     assert len(poses) == N_FRAMES and all(p.header.frame_id == "world" for p in poses)
 
