@@ -313,9 +313,9 @@ class FrameFitting:
                     f"{spread[:3].max():g} deg, {spread[3:6].max():g} mm): the images and the start disagree and "
                     f"the shape may have absorbed the difference (clicks off?)"))
         if fitted_shape and self._initial_clicks is not None and not result.lost:
-            reason = self._clicks_disagreement(result.pose)
-            if reason:
-                result = dataclasses.replace(result, passed_image_tests=True, lost_reason=reason)
+            self._refused_by_clicks = self._clicks_disagreement(result.pose)
+            if self._refused_by_clicks:
+                result = dataclasses.replace(result, passed_image_tests=True, lost_reason=self._refused_by_clicks)
         if fitted_shape:
             # Kept as long as this shape is (until a reset or the next frame 0 fits it again).
             self._untrusted_shape = result.lost_reason

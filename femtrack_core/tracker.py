@@ -105,8 +105,10 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._imaging = ImagePreparation(config.image_polarity, config.field_of_view)
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
-        # The clicks' initialisation of this track (InitialPose): frame 0's fit with its shape is checked against it.
+        # The clicks' initialisation of this track (InitialPose): frame 0's fit with its shape is checked against
+        # it; why that fit was refused ("": it was not).
         self._initial_clicks = None
+        self._refused_by_clicks = ""
         self._frame_index = 0
         self._executor: ThreadPoolExecutor | None = None
         # Per view, the interior edges the local optimiser fits this frame (None: all).
@@ -176,6 +178,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         """
         self._pose = None
         self._initial_clicks = None
+        self._refused_by_clicks = ""
         self._frame_index = 0
         self._lost_in_row = 0
         self._started = False
@@ -314,9 +317,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             # (measured: a held-out femur fitted implausibly from clicks, then plausibly by the search of
             # frame 1, with every later frame OK 4.4 deg and 4 mm off). Nor if the fit disagreed with the
             # clicked epicondyles: a search, without them, would find the same turned fit and pass it.
-            distrusted = check_shape(self._weights, self._model.variances, self._config)
-            if not distrusted and self._initial_clicks is not None:
-                distrusted = self._clicks_disagreement(self._pose)
+            distrusted = check_shape(self._weights, self._model.variances, self._config) or self._refused_by_clicks
             self.reset()
             self._distrusted_fit = distrusted
         elif self._frame_index > 1:
