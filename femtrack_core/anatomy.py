@@ -326,9 +326,13 @@ def anatomical_frame(landmarks, long_axis, side: str = "left") -> SimilarityTran
 
 def has_anatomical_frame(model) -> bool:
     """Whether :func:`model_anatomical_frame` can read ``model``'s anatomical frame (an implant mesh's it cannot)."""
+    return tuple(model.landmark_names) == LANDMARK_NAMES and _anatomy_of(model) is not None
+
+
+def _anatomy_of(model) -> dict | None:
+    """``model.metadata["anatomy"]`` if it holds a long axis (built by ``build_ssm``), else ``None``."""
     anatomy = model.metadata.get("anatomy") if isinstance(model.metadata, dict) else None
-    return (tuple(model.landmark_names) == LANDMARK_NAMES and isinstance(anatomy, dict)
-            and "long_axis" in anatomy)
+    return anatomy if isinstance(anatomy, dict) and "long_axis" in anatomy else None
 
 
 def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
@@ -344,8 +348,8 @@ def model_anatomical_frame(model, weights=None) -> SimilarityTransform:
     """
     if tuple(model.landmark_names) != LANDMARK_NAMES:
         raise ValueError(f"model: expected landmarks {LANDMARK_NAMES}, got {tuple(model.landmark_names)}")
-    anatomy = model.metadata.get("anatomy") if isinstance(model.metadata, dict) else None
-    if not isinstance(anatomy, dict) or "long_axis" not in anatomy:
+    anatomy = _anatomy_of(model)
+    if anatomy is None:
         raise ValueError("model: expected metadata['anatomy']['long_axis'] (built by femtrack_core.datasets.build_ssm)")
     landmarks = model.landmarks(weights)
     long_axis = np.asarray(anatomy["long_axis"], dtype=float)
