@@ -37,7 +37,11 @@ from femtrack_core.shape_fit import fit_shape
 from femtrack_core.silhouette import contour_outline, outer_contour_edges, outer_outline
 from femtrack_core.transform import SimilarityTransform
 
-__all__ = ["FrameFitting", "pose_step", "support_rank"]
+#: How the reason of a pose LOST only because nothing verified its fitted shape about the long axis begins
+#: (its image tests passed; see ``FrameFitting._check_against_start``).
+NOT_VERIFIED = "not verified about the long axis"
+
+__all__ = ["NOT_VERIFIED", "FrameFitting", "pose_step", "support_rank"]
 
 
 class FrameFitting:
@@ -299,9 +303,10 @@ class FrameFitting:
         is lost too: the images and the start disagree, and the shape may
         have absorbed the difference (measured: a held-out femur, clicks with
         5 px noise, the fit 16 deg from them and 17 deg off about the long
-        axis, with the image tests passed). So is a frame 0 of clicks whose
-        fit, with the shape, the clicked epicondyles turn about the long axis
-        by more than ``ok_max_error_deg`` (:meth:`_clicks_disagreement`).
+        axis, with the image tests passed). So is a frame 0 whose fit, with
+        the shape, the start's epicondyles turn about the long axis by more
+        than ``ok_max_error_deg``; a fit nothing could check that way is not
+        trusted at all (:meth:`_check_against_start`).
         """
         if fitted_shape and start is not None and not result.lost:
             turned, moved = pose_step(start, result.pose, self._vertices)
@@ -312,10 +317,13 @@ class FrameFitting:
                     f"landmarks or the initial pose gave, beyond the GA's spread around it (ga_half_range "
                     f"{spread[:3].max():g} deg, {spread[3:6].max():g} mm): the images and the start disagree and "
                     f"the shape may have absorbed the difference (clicks off?)"))
-        if fitted_shape and self._initial_clicks is not None and not result.lost:
-            self._refused_by_clicks = self._clicks_disagreement(result.pose)
-            if self._refused_by_clicks:
-                result = dataclasses.replace(result, passed_image_tests=True, lost_reason=self._refused_by_clicks)
+        if fitted_shape:
+            # Both kept as long as this shape is.
+            self._refused_by_start, self._unverified_shape = (
+                self._check_against_start(result.pose) if not result.lost and has_anatomical_frame(self._model)
+                else ("", ""))
+            if self._refused_by_start:
+                result = dataclasses.replace(result, passed_image_tests=True, lost_reason=self._refused_by_start)
         if fitted_shape:
             # Kept as long as this shape is (until a reset or the next frame 0 fits it again).
             self._untrusted_shape = result.lost_reason
@@ -326,25 +334,39 @@ class FrameFitting:
             reason = f"the shape fitted at frame 0 is not trusted: that frame was lost ({self._untrusted_shape})"
         return dataclasses.replace(result, lost_reason=reason, passed_image_tests=True) if reason else result
 
-    def _clicks_disagreement(self, pose: SimilarityTransform) -> str:
-        """Why frame 0's fit with its shape disagrees with the clicked epicondyles (``""``: it does not).
+    def _check_against_start(self, pose: SimilarityTransform) -> tuple[str, str]:
+        """``(refused, unverified)``: frame 0's fit with its shape against the epicondyles of the track's start.
 
         The silhouettes alone can trade a turn of the femur about its long
         axis for a shape that makes up for it: measured on held-out femurs
         with 2 px clicks, SSM fits 6-8 deg off about the long axis with every
         image test passed, where the clicked epicondyles turned the fit's
         medio-lateral axis by 6.3-6.7 deg; on the well-fitted femurs by
-        0.4-0.8 deg. The clicks measure the error the silhouettes cannot.
+        0.4-0.8 deg. The start's epicondyles (clicked, or those of an initial
+        pose's model) measure the error the silhouettes cannot: ``refused``
+        says why the fit is turned beyond ``ok_max_error_deg`` (``""``: it is
+        not). Without them (the automatic initialisation, clicks without both
+        epicondyles) nothing measures it, and the same trade-off was measured
+        without clicks (a held-out femur fitted 7.8 deg off about the long
+        axis, every frame passing the image tests): ``unverified`` says so,
+        and the tracker trusts no pose of that shape (``""``: it was checked).
         """
-        if not has_anatomical_frame(self._model):
-            return ""  # no anatomical frame to turn (e.g. a mesh without femtrack's anatomy)
-        turn = clicked_turn_about_long_axis(self._model, self._weights, pose, self._initial_clicks.landmarks_3d)
         limit = self._config.ok_max_error_deg
-        if not np.isfinite(turn) or abs(turn) <= limit:
-            return ""
-        return (f"frame 0's fit, with the shape, disagrees with the clicked epicondyles: they turn its "
-                f"medio-lateral axis {turn:+.1f} deg about the long axis (ok_max_error_deg {limit:g}); pose and shape "
-                f"may have traded against each other (click the epicondyles again, or track a CT shape)")
+        trade = (f"the silhouettes can trade a turn of the femur about its long axis for the fitted shape (measured: "
+                 f"held-out femurs 6-8 deg off with every image test passed), and nothing checked this fit's turn "
+                 f"to within ok_max_error_deg {limit:g}; click both epicondyles in both views, or track a CT shape")
+        if self._start_landmarks is None:
+            return "", f"{NOT_VERIFIED}: the shape was fitted from the images alone; {trade}"
+        landmarks, source = self._start_landmarks
+        turn = clicked_turn_about_long_axis(self._model, self._weights, pose, landmarks)
+        if not np.isfinite(turn):
+            return "", (f"{NOT_VERIFIED}: the shape was fitted without {source} (not both "
+                        f"clicked in both views); {trade}")
+        if abs(turn) <= limit:
+            return "", ""
+        return (f"frame 0's fit, with the shape, disagrees with {source}: they turn its medio-lateral axis "
+                f"{turn:+.1f} deg about the long axis (ok_max_error_deg {limit:g}); pose and shape may have traded "
+                f"against each other (click the epicondyles again, or track a CT shape)"), ""
 
     @property
     def _robust_scale(self) -> float | None:

@@ -52,6 +52,7 @@ import numpy as np
 
 from femtrack_core._checks import as_array
 from femtrack_core.acquisition import AutomaticInitialisation
+from femtrack_core.anatomy import has_anatomical_frame
 from femtrack_core.frame_fit import FrameFitting, pose_step
 from femtrack_core.frame_result import FrameResult
 from femtrack_core.geometry import XRayView
@@ -105,10 +106,14 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._imaging = ImagePreparation(config.image_polarity, config.field_of_view)
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
-        # The clicks' initialisation of this track (InitialPose): frame 0's fit with its shape is checked against
-        # it; why that fit was refused ("": it was not).
-        self._initial_clicks = None
-        self._refused_by_clicks = ""
+        # The landmarks this track started from ((7, 3) world mm, and what gave them: the clicks triangulated, or
+        # an initial pose's model): frame 0's fit with its shape is checked against their epicondyles; why that
+        # fit was refused ("": it was not).
+        self._start_landmarks = None
+        self._refused_by_start = ""
+        # Why the poses of a shape fitted at frame 0 are not trusted about the long axis ("": they are checked):
+        # no start landmarks verified that fit's epicondyles (see FrameFitting._check_against_start).
+        self._unverified_shape = ""
         self._frame_index = 0
         self._executor: ThreadPoolExecutor | None = None
         # Per view, the interior edges the local optimiser fits this frame (None: all).
@@ -177,8 +182,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         (With ``initialisation="auto"`` the next frame of :meth:`track_images` finds the femur itself.)
         """
         self._pose = None
-        self._initial_clicks = None
-        self._refused_by_clicks = ""
+        self._start_landmarks = None
+        self._refused_by_start = ""
         self._frame_index = 0
         self._lost_in_row = 0
         self._started = False
@@ -191,7 +196,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             # A shape fitted at frame 0 belongs to that track (the next frame 0 fits it again).
             self._weights, self._shape_fixed = np.zeros(len(self._model.variances)), False
             self._vertices = self._model.instance(self._weights)
-            self._untrusted_shape = ""
+            self._untrusted_shape = self._unverified_shape = ""
 
     def initialise(self, views, landmarks_a, landmarks_b) -> InitialPose:
         """Landmark initialisation (paper Sect. 2.2, Eq. 3--4), from any 4 or more of the model's landmarks.
@@ -234,7 +239,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._use_model(initial.side)
         self.reset()
         self._pose = initial.pose
-        self._initial_clicks = initial
+        self._start_landmarks = (initial.landmarks_3d, "the clicked epicondyles")
         self._started = True
         return initial
 
@@ -255,6 +260,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             raise ValueError(f"pose: expected SimilarityTransform, got {type(pose).__name__}")
         self.reset()
         self._pose = pose
+        if has_anatomical_frame(self._model):
+            self._start_landmarks = (pose.apply(self._model.landmarks(self._weights)), "the initial pose's epicondyles")
         self._started = True
 
     def track_images(self, views, images, masks=(None, None)) -> FrameResult:
@@ -305,10 +312,10 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         if self._pose is None:
             if not self._config.searches_images:
                 raise RuntimeError("track_images: the tracker is not initialised; call initialise() first")
-            return self._search(views, images, masks)
+            return self._verified(self._search(views, images, masks))
         result = self._track_frame(views, images, masks)
         if not self._config.searches_images:
-            return result
+            return self._verified(result)
         if self._frame_index == 1 and self._untrusted_shape and not self._shape_known:
             # Frame 0 of landmarks or a pose was lost with the shape it fitted (e.g. clicks off by 5 px, the
             # shape absorbing the error): no later frame could be OK with that shape. Start again as without
@@ -317,7 +324,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             # (measured: a held-out femur fitted implausibly from clicks, then plausibly by the search of
             # frame 1, with every later frame OK 4.4 deg and 4 mm off). Nor if the fit disagreed with the
             # clicked epicondyles: a search, without them, would find the same turned fit and pass it.
-            distrusted = check_shape(self._weights, self._model.variances, self._config) or self._refused_by_clicks
+            distrusted = check_shape(self._weights, self._model.variances, self._config) or self._refused_by_start
             self.reset()
             self._distrusted_fit = distrusted
         elif self._frame_index > 1:
@@ -326,7 +333,17 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
                 # Re-acquire at the next frame: the knee, the shape, its scale and the polarity stay.
                 self._scale = float(self._pose.scale)
                 self._pose, self._frame_index, self._lost_in_row = None, 0, 0
-        return result
+        return self._verified(result)
+
+    def _verified(self, result: FrameResult) -> FrameResult:
+        """``result``, LOST (its image tests passed) if it would be trusted with a shape nothing verified.
+
+        Not a reason to search again: the pose is the images' best, the track
+        goes on from it; its rotation about the long axis is what nothing checked.
+        """
+        if result.lost or not self._unverified_shape:
+            return result
+        return dataclasses.replace(result, lost_reason=self._unverified_shape, passed_image_tests=True)
 
     def _search(self, views, images, masks) -> FrameResult:
         """A frame without a pose: :meth:`_acquire`, unless waiting after searches that found nothing."""
@@ -483,7 +500,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
         shape_open = not self._shape_fixed  # the shape is fitted in this frame if it gets fixed
         result = self._solve(views, tuple((contour, None) for contour in contours))
-        return self._commit(self._judge_track(views, result, fitted_shape=shape_open and self._shape_fixed))
+        return self._verified(self._commit(self._judge_track(views, result,
+                                                             fitted_shape=shape_open and self._shape_fixed)))
 
     # ------------------------------------------------------------- internals
     def _use_model(self, side) -> None:

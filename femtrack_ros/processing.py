@@ -268,6 +268,9 @@ class FrameProcessor:
         self.counters.image_notes = result.image_notes
         if result.lost:
             status, text = TrackerState.STATUS_LOST, f"track lost: {result.lost_reason}"
+            if result.initialisation:
+                # Found in the images but not trusted (e.g. a fitted shape nothing verified): say it was found.
+                text += f" (the femur was found in the images: {result.initialisation})"
             self.counters.lost += 1
             self.counters.last_lost_reason = result.lost_reason
         elif initialising or result.initialisation:

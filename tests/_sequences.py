@@ -15,16 +15,35 @@ PERIOD_NS = 100_000_000
 def write_small_bag(path, *, n_frames: int = 3, seed: int = 3, namespace: str = topics.DEFAULT_NAMESPACE):
     """A 256 x 256 sequence with landmark clicks and the true anatomical frame as ground truth; returns ``path``."""
     model = default_model()
-    # Clicks of 0.5 px SD, 0.6 mm: a rig's 2 px at 0.3 mm. 2 px of these coarse pixels would be 2.4 mm, and the
-    # clicked epicondyles alone would then turn the frame by up to 4 deg, which frame 0 rightly refuses.
-    sequence = simulate_sequence(model, n_frames=n_frames, image_size=(256, 256), pixel_spacing_mm=1.2, seed=seed,
-                                 click_noise_px=0.5)
+    sequence = _small_sequence(model, n_frames, seed)
     frame = model_anatomical_frame(model, sequence.true_weights)
     frames = [SequenceFrame(START_NS + i * PERIOD_NS, tuple((image * 255).astype(np.uint8) for image in f.images),
                             f.true_pose * frame) for i, f in enumerate(sequence.frames)]
     write_sequence_bag(path, sequence.frames[0].views, frames, model.landmark_names,
                        sequence.landmarks_a, sequence.landmarks_b, namespace=namespace)
     return path
+
+
+def write_small_bag_shape(folder, *, seed: int = 3) -> tuple:
+    """The femur imaged in :func:`write_small_bag`'s bag of ``seed`` as a CT's would be given: ``(mesh, landmarks)``.
+
+    A PLY surface and its landmarks' YAML (``name: [x, y, z]`` mm), in ``folder``.
+    """
+    model = default_model()
+    weights = _small_sequence(model, 1, seed).true_weights
+    mesh, landmarks = folder / "femur.ply", folder / "femur_landmarks.yaml"
+    model.mesh(weights).export(mesh)
+    landmarks.write_text("".join(f"{name}: [{float(x)!r}, {float(y)!r}, {float(z)!r}]\n"
+                                 for name, (x, y, z) in zip(model.landmark_names, model.landmarks(weights))))
+    return mesh, landmarks
+
+
+def _small_sequence(model, n_frames: int, seed: int):
+    # Clicks of 0.5 px SD, 0.6 mm: a rig's 2 px at 0.3 mm. 2 px of these coarse pixels would be 2.4 mm, and the
+    # clicked epicondyles alone would then turn the frame by up to 4 deg, which frame 0 rightly refuses.
+    # (The shape is drawn first: it does not depend on n_frames.)
+    return simulate_sequence(model, n_frames=n_frames, image_size=(256, 256), pixel_spacing_mm=1.2, seed=seed,
+                             click_noise_px=0.5)
 
 
 def copy_bag(source, target, *, skip=()):

@@ -224,8 +224,10 @@ def test_a_run_without_clicks_is_reported_beside_the_same_sequence_with_clicks(t
     slow = dict(near, end_to_end_s=[12.0, 0.1])
     lost = dict(near, status=["LOST", "INITIALISING"], reasons=["automatic initialisation: no candidate", ""],
                 errors=[[90.0] * 6, [0.2] * 6])
-    rows = automatic_rows([near, slow, lost], [clicked])
-    assert [row["agrees"] for row in rows] == [True, False, False]
+    # LOST only because the SSM shape fitted without clicks is not verified: the search found the pose.
+    unverified = dict(near, status=["LOST", "LOST"], reasons=["track lost: not verified about the long axis: ...", ""])
+    rows = automatic_rows([near, slow, lost, unverified], [clicked])
+    assert [row["agrees"] for row in rows] == [True, False, False, True]
     assert rows[0]["difference"] == pytest.approx((1.5, 1.9))
     assert rows[2]["frame0"] == {"status": "LOST", "reason": "automatic initialisation: no candidate"}
     assert rows[2]["reacquired"] == 1 and rows[2]["status"]["false_ok"] == 0

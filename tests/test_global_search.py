@@ -104,14 +104,22 @@ def test_the_outline_score_is_highest_at_the_true_pose(model, sequence):
                               [pose.scale])[0] < -0.15
 
 
+#: Why every pose of an SSM shape fitted without clicks is LOST (FrameFitting._check_against_start).
+UNVERIFIED = "not verified about the long axis: the shape was fitted from the images alone"
+
+
 def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, sequence):
     frames = sequence.frames
     clicked = FemurTracker(model, TrackerConfig(initialisation="landmarks"))
     clicked.initialise(frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
     reference = clicked.track_images(frames[0].views, uint8_images(frames[0]))
+    assert not reference.lost, reference.lost_reason  # the clicked epicondyles verified the fitted shape
     auto = FemurTracker(model, TrackerConfig(initialisation="auto"))
     result = auto.track_images(frames[0].views, uint8_images(frames[0]))
-    assert not result.lost, result.lost_reason
+    # The SSM's shape fitted from the images alone: nothing checks its turn about the long axis, so no pose of
+    # it is trusted, though the images support it (and it is the clicks' pose here).
+    assert result.lost and result.passed_image_tests and result.lost_reason.startswith(UNVERIFIED), \
+        result.lost_reason
     # (The shaft is found in both views: each knee's model turned about it, 2 x 72 orientations.)
     assert result.initialisation.startswith("global search: 288 orientations about 2 shaft directions") and \
         "left knee" in \
@@ -119,9 +127,15 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
     difference = reference.pose.inverse() * result.pose
     assert np.degrees(difference.rotation.magnitude()) < 2.0
     assert np.linalg.norm(result.pose.translation - reference.pose.translation) < 2.0
-    # Then tracked frame by frame as after clicks.
+    # Then tracked frame by frame as after clicks, every pose still unverified.
     following = auto.track_images(frames[1].views, uint8_images(frames[1]))
-    assert not following.lost and following.initialisation == ""
+    assert following.initialisation == "" and following.lost_reason.startswith(UNVERIFIED), following.lost_reason
+    rotation, translation = np.split(np.abs(pose_error(following.pose, frames[1].true_pose)), 2)
+    assert rotation.max() < 2.0 and translation.max() < 3.6  # deg; mm: 3 of this scene's 1.2 mm pixels
+    # A known shape (a CT's) has nothing to trade: the same search is trusted.
+    known = FemurTracker(model, TrackerConfig(initialisation="auto"), shape_weights=sequence.true_weights)
+    found = known.track_images(frames[0].views, uint8_images(frames[0]))
+    assert not found.lost and found.initialisation.startswith("global search"), found.lost_reason
 
 
 def test_a_known_shape_without_a_stored_shaft_axis_is_turned_about_the_shaft_it_measures(model, sequence):
@@ -191,7 +205,9 @@ def test_a_clicked_frame_0_lost_with_its_fitted_shape_is_searched_again(model, s
         return tracker, tracker.track_images(frames[1].views, uint8_images(frames[1]))
 
     _, searched = after_a_lost_clicked_frame_0("auto")
-    assert not searched.lost and searched.initialisation.startswith("global search"), searched.lost_reason
+    # Found again, with the shape fitted again from the images alone: not verified (see above).
+    assert searched.initialisation.startswith("global search") and searched.lost_reason.startswith(UNVERIFIED), \
+        searched.lost_reason
     rotation, translation = np.split(np.abs(pose_error(searched.pose, frames[1].true_pose)), 2)
     assert rotation.max() < 1.0 and translation.max() < 3.6  # deg; mm: 3 of this scene's 1.2 mm pixels
     # With landmarks only, the track goes on with the untrusted shape: every frame LOST, saying why.

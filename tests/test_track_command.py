@@ -9,7 +9,7 @@ import time
 import pytest
 
 from _ros_env import REPO
-from _sequences import copy_bag, write_small_bag
+from _sequences import copy_bag, write_small_bag, write_small_bag_shape
 
 from femtrack_ros import topics
 from femtrack_ros.bag import BagReader
@@ -38,15 +38,30 @@ def test_no_frame_with_a_pose_is_a_failure_that_says_why(bags, tmp_path):
     assert len(states) == 2  # the output is kept: its states show what happened
 
 
-def test_a_bag_without_landmarks_is_tracked_from_the_images(bags, tmp_path):
+def test_a_bag_without_landmarks_is_tracked_from_the_images_with_a_known_shape(bags, tmp_path):
     # initialisation "auto": the femur is found in frame 0's images (a silhouette scene), then tracked.
     _, without_landmarks = bags
-    result = track(without_landmarks, "-o", tmp_path / "out")  # the default initialisation, auto
+    mesh, landmarks = write_small_bag_shape(tmp_path)
+    result = track(without_landmarks, "-o", tmp_path / "out", "-p", f"model_path:={mesh}", "-p",
+                   f"model_landmarks:={landmarks}")  # the default initialisation, auto
     assert result.returncode == 0, result.stderr
     assert "initialising 1" in result.stdout and "ok 1" in result.stdout, result.stdout
     reader = BagReader(tmp_path / "out")
     first = reader.deserialize(next(iter(reader.messages([topics.resolve(topics.STATE)]))))
     assert "initialised from the images (global search" in first.message, first.message
+
+
+def test_a_shape_model_fitted_without_landmarks_gives_no_trusted_pose(bags, tmp_path):
+    # The SSM's shape fitted from the images alone: its turn about the long axis is not verified, so every frame
+    # is LOST (with its pose on the state) and the run fails, saying why.
+    _, without_landmarks = bags
+    result = track(without_landmarks, "-o", tmp_path / "out")
+    assert result.returncode == 1, result.stderr
+    assert "no frame got a pose: track lost: not verified about the long axis" in result.stderr, result.stderr
+    reader = BagReader(tmp_path / "out")
+    first = reader.deserialize(next(iter(reader.messages([topics.resolve(topics.STATE)]))))
+    assert "(the femur was found in the images: global search" in first.message, first.message
+    assert first.pose.orientation.w != 0.0 or first.pose.orientation.x != 0.0  # the pose the images support
 
 
 def test_a_tracked_bag_exits_0(bags, tmp_path):

@@ -424,3 +424,29 @@ def test_a_frame_0_fit_that_the_clicked_epicondyles_turn_is_lost_and_not_searche
                        truth_frame=model_anatomical_frame(model, sequence.true_weights))
     turn = clicked_turn_about_long_axis(model, fit.shape_weights, fit.pose, truth)
     assert turn == pytest.approx(-error[2], abs=0.3)
+
+
+def test_a_fitted_shape_that_nothing_checked_about_the_long_axis_gives_no_trusted_pose(model, sequence):
+    """Clicks without the epicondyles: the SSM fit's turn about the long axis is not measured, so not trusted.
+
+    The silhouettes alone can trade that turn for the shape (see above); a
+    track whose start said nothing about the epicondyles is LOST on every
+    frame, its image tests passed, saying why. An initial pose's model has
+    epicondyles: its fit is checked against them.
+    """
+    first, second = sequence.frames[:2]
+    epicondyles = [LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]
+    clicks_a, clicks_b = sequence.landmarks_a.copy(), sequence.landmarks_b.copy()
+    clicks_a[epicondyles] = clicks_b[epicondyles] = np.nan
+    tracker = FemurTracker(model, TrackerConfig(seed=3, initialisation="landmarks"))
+    tracker.initialise(first.views, clicks_a, clicks_b)
+    unverified = ("not verified about the long axis: the shape was fitted without the clicked epicondyles (not both "
+                  "clicked in both views)")
+    for frame in (first, second):
+        result = tracker.track_images(frame.views, frame.images)
+        assert result.lost and result.passed_image_tests, result.lost_reason
+        assert result.lost_reason.startswith(unverified), result.lost_reason
+        assert np.abs(pose_error(result.pose, frame.true_pose)).max() < 5.0  # the images' pose, tracked on
+    tracker.initialise_from_pose(first.true_pose)
+    checked = tracker.track_images(first.views, first.images)
+    assert not checked.lost_reason.startswith("not verified"), checked.lost_reason

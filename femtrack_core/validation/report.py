@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from femtrack_core.frame_fit import NOT_VERIFIED
 from femtrack_core.validation.evaluation import AXES, UNITS, kruskal_between, remeaned, summarise_errors
 from femtrack_core.validation.protocol import SETUPS
 from femtrack_core.tracker_config import TrackerConfig
@@ -272,8 +273,9 @@ def automatic_rows(automatic: list, clicked: list) -> list:
         ``difference`` (largest |difference| of the frame-0 errors about and
         along the anatomical axes, deg and mm: how far the two frame-0 poses
         are apart; ``None`` if either run has no frame-0 pose), ``agrees``
-        (frame 0 published within :data:`AUTO_AGREEMENT` of the clicks' pose
-        in at most :data:`AUTO_MAX_S`), ``reacquired`` (later frames
+        (frame 0 found within :data:`AUTO_AGREEMENT` of the clicks' pose
+        in at most :data:`AUTO_MAX_S`: published, or LOST only because its
+        fitted shape is not verified about the long axis), ``reacquired`` (later frames
         initialised again), ``status`` (:func:`status_summary` of the
         automatic run).
     """
@@ -288,12 +290,14 @@ def automatic_rows(automatic: list, clicked: list) -> list:
         times = (run["end_to_end_s"][0], run["cpu_s"][0], partner["end_to_end_s"][0] if partner is not None else None)
         published = run["status"][0] in PUBLISHED
         reason = "" if published else (run["reasons"][0] or "")
+        # Found: published, or LOST only because nothing verified its fitted shape (the pose the images support).
+        found = published or reason.startswith(f"track lost: {NOT_VERIFIED}")
         variant = "" if run["variant"] == "squat" else f", {run['variant']}"
         rows.append({"sequence": f"{run['patient']} {run['shape']}({run['setup']}){variant}",
                      "condition": run.get("condition", "nominal"), "negative": bool(run.get("negative", False)),
                      "frame0": {"status": run["status"][0], "reason": reason}, "frame0_s": times,
                      "difference": difference,
-                     "agrees": bool(published and difference is not None and difference[0] <= AUTO_AGREEMENT[0]
+                     "agrees": bool(found and difference is not None and difference[0] <= AUTO_AGREEMENT[0]
                                     and difference[1] <= AUTO_AGREEMENT[1] and times[0] <= AUTO_MAX_S),
                      "reacquired": sum(status == "INITIALISING" for status in run["status"][1:]),
                      "status": status_summary([run])})
@@ -306,8 +310,10 @@ def _automatic_lines(rows: list) -> list:
              "images at frame 0 and "
              "again after a loss. *Apart*: the largest |difference| between this run's frame-0 errors and the run "
              "with clicks' (deg about, mm along an anatomical axis: how far the two frame-0 poses are apart). "
-             f"*Agrees*: frame 0 published within {AUTO_AGREEMENT[0]:g} deg / {AUTO_AGREEMENT[1]:g} mm of the clicks' "
-             f"pose in <= {AUTO_MAX_S:g} s (wall clock, the tracker on both cores). *Re-acquired*: later frames "
+             f"*Agrees*: frame 0 found within {AUTO_AGREEMENT[0]:g} deg / {AUTO_AGREEMENT[1]:g} mm of the clicks' "
+             f"pose in <= {AUTO_MAX_S:g} s (wall clock, the tracker on both cores): published, or `LOST` only because "
+             f"an SSM shape fitted without clicks is not verified about the long axis (then no frame is published). "
+             "*Re-acquired*: later frames "
              "initialised from the images again.",
              "", "| condition | sequence | frame 0 | apart (deg / mm) | frame 0 s: auto (CPU) / clicks | agrees | "
              "re-acquired | not published | false OK | true OK |", "|---" * 10 + "|"]
