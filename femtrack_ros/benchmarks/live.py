@@ -40,6 +40,7 @@ import os
 import sys
 from pathlib import Path
 
+from femtrack_ros.benchmarks.provenance import cpu_probe_ms
 from femtrack_ros.benchmarks.soak import percentiles, run_soak
 
 TARGETS = {"tracked_fraction": 0.90, "p99_ms": 100.0, "rss_mib": 1024.0}
@@ -56,8 +57,11 @@ def line(result, rate_hz: float) -> str:
             f"DDS drops {drops}, never paired {result.never_paired}")
 
 
-def report(result, *, rate_hz: float, arguments: dict, load_before, load_after) -> dict:
-    """Everything the run measured, with the targets and whether they were met."""
+def report(result, *, rate_hz: float, arguments: dict, load_before, load_after, cpu_probe_ms=(None, None)) -> dict:
+    """Everything the run measured, with the targets and whether they were met.
+
+    ``cpu_probe_ms``: :func:`~femtrack_ros.benchmarks.provenance.cpu_probe_ms` before and after the run.
+    """
     p99_ms = percentiles(result.processed_latencies)[2] * 1e3
     tracked_fraction = result.tracked / result.frames_in if result.frames_in else 0.0
     rss_max_mib = None if result.rss_max_kib is None else result.rss_max_kib / 1024
@@ -78,6 +82,7 @@ def report(result, *, rate_hz: float, arguments: dict, load_before, load_after) 
         "node_rss_mib": {"start": _mib(result.rss_start_kib), "max": _mib(result.rss_max_kib),
                          "end": _mib(result.rss_end_kib)},
         "load_average_1_5_15": {"before": list(load_before), "after": list(load_after)},
+        "cpu_probe_ms": {"before": _round2(cpu_probe_ms[0]), "after": _round2(cpu_probe_ms[1])},
         "cpu_s": {"node": _round(result.node_cpu_s), "publisher_and_listener": _round(result.publisher_cpu_s)},
         "cpus": os.cpu_count(),
         "targets": TARGETS,
@@ -89,6 +94,10 @@ def report(result, *, rate_hz: float, arguments: dict, load_before, load_after) 
 
 def _round(value):
     return None if value is None else round(value, 1)
+
+
+def _round2(value):
+    return None if value is None else round(value, 2)
 
 
 def _mib(kib):
@@ -111,7 +120,7 @@ def main(argv=None) -> int:
     if arguments.seconds <= 0 or arguments.rate <= 0 or arguments.frames < 2 or arguments.image_size < 64:
         print("live: --seconds and --rate must be > 0, --frames >= 2, --image-size >= 64", file=sys.stderr)
         return 2
-    load_before = os.getloadavg()
+    load_before, probe_before = os.getloadavg(), cpu_probe_ms()
     try:
         result = run_soak(arguments.seconds, rate_hz=arguments.rate, n_frames=arguments.frames, flexion_step_deg=1.0,
                           image_size=(arguments.image_size,) * 2, drain_s=60.0, node_parameters=arguments.param,
@@ -120,6 +129,7 @@ def main(argv=None) -> int:
         print(f"live: {error}", file=sys.stderr)
         return 1
     summary = report(result, rate_hz=arguments.rate, load_before=load_before, load_after=os.getloadavg(),
+                     cpu_probe_ms=(probe_before, cpu_probe_ms()),
                      arguments={name: str(value) if isinstance(value, Path) else value
                                 for name, value in vars(arguments).items()})
     arguments.output.mkdir(parents=True, exist_ok=True)

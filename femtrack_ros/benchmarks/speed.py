@@ -46,6 +46,7 @@ from femtrack_core.tracker import MODES
 from femtrack_core.validation.evaluation import AXES, UNITS, precision
 from femtrack_core.validation.protocol import DEFAULT_PATIENTS, SETUPS, ProtocolConfig, benchmark_ssm, load_patient, record
 from femtrack_core.validation.report import SHAPES, tracked_frames
+from femtrack_ros.benchmarks.provenance import cpu_probe_ms
 from femtrack_ros.benchmarks.driver import STAGES, run_sequence
 from femtrack_ros.parameters import default_config
 
@@ -90,7 +91,10 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
                                            + "\n")
     lines = ["# Speed benchmark (issue 5)", "", f"Command: `{command}`", "",
              f"Machine: {settings['machine']}; {settings['cpus']} CPUs; Python {settings['python']}; "
-             f"load average before the run {settings['load_before']}, after {settings['load_after']}.", "",
+             f"load average before the run {settings['load_before']}, after {settings['load_after']}; "
+             f"CPU probe (`provenance.cpu_probe_ms`: 10^6 float32 square roots, median CPU ms; 0.41 on a fast day, "
+             f"~1 on a slow one) before {settings['cpu_probe_ms'][0]:.2f}, after {settings['cpu_probe_ms'][1]:.2f}.",
+             "",
              "End-to-end time per biplane frame (two 1024 x 1024 images in -> pose and outputs serialised), "
              "frames 1..T-1 of every sequence; frame 0 (landmarks, global search, shape fit) separately.", "",
              "| mode | frames | median ms | p95 ms | frames/s (median) | CPU ms per frame (median) | "
@@ -219,7 +223,7 @@ def main(argv=None) -> int:
     arguments = parser.parse_args(argv)
     if lower_limb_dir() is None:
         parser.error("the llp26 data (../shared/data/llp26-lower-limb) was not found")
-    load_before = " ".join(f"{v:.2f}" for v in os.getloadavg())
+    load_before, probe_before = " ".join(f"{v:.2f}" for v in os.getloadavg()), cpu_probe_ms()
     # Preparation here: the SSM and the DRRs into the cache (rendered on first use).
     ssm = benchmark_ssm(arguments.patients, arguments.work)
     for patient_id in arguments.patients:
@@ -234,6 +238,7 @@ def main(argv=None) -> int:
     settings = {"patients": arguments.patients, "frames": arguments.frames, "overlays": arguments.overlays,
                 "machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
                 "load_before": load_before, "load_after": " ".join(f"{v:.2f}" for v in os.getloadavg()),
+                "cpu_probe_ms": (probe_before, cpu_probe_ms()),
                 "peak_rss_mib": tracking_peak, "preparation_peak_rss_mib": peak_rss_mib()}
     command = "python -m femtrack_ros.benchmarks.speed " + " ".join(argv if argv is not None else sys.argv[1:])
     readme = write_report(runs, summary, arguments.output, command.strip(), settings)
