@@ -225,7 +225,7 @@ def test_a_run_without_clicks_is_reported_beside_the_same_sequence_with_clicks(t
     lost = dict(near, status=["LOST", "INITIALISING"], reasons=["automatic initialisation: no candidate", ""],
                 errors=[[90.0] * 6, [0.2] * 6])
     # LOST only because the SSM shape fitted without clicks is not verified: the search found the pose.
-    unverified = dict(near, status=["LOST", "LOST"], reasons=["track lost: not verified about the long axis: ...", ""])
+    unverified = dict(near, status=["LOST", "LOST"], reasons=["not verified about the long axis: ...", ""])
     rows = automatic_rows([near, slow, lost, unverified], [clicked])
     assert [row["agrees"] for row in rows] == [True, False, False, True]
     assert rows[0]["difference"] == pytest.approx((1.5, 1.9))

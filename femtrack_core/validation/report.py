@@ -291,7 +291,7 @@ def automatic_rows(automatic: list, clicked: list) -> list:
         published = run["status"][0] in PUBLISHED
         reason = "" if published else (run["reasons"][0] or "")
         # Found: published, or LOST only because nothing verified its fitted shape (the pose the images support).
-        found = published or reason.startswith(f"track lost: {NOT_VERIFIED}")
+        found = published or reason.startswith(NOT_VERIFIED)
         variant = "" if run["variant"] == "squat" else f", {run['variant']}"
         rows.append({"sequence": f"{run['patient']} {run['shape']}({run['setup']}){variant}",
                      "condition": run.get("condition", "nominal"), "negative": bool(run.get("negative", False)),
