@@ -318,14 +318,12 @@ class FrameFitting:
                     f"{spread[:3].max():g} deg, {spread[3:6].max():g} mm): the images and the start disagree and "
                     f"the shape may have absorbed the difference (clicks off?)"))
         if fitted_shape:
-            # Both kept as long as this shape is.
+            # All three kept as long as this shape is (until a reset or the next frame 0 fits it again).
             self._refused_by_start, self._unverified_shape = (
                 self._check_against_start(result.pose) if not result.lost and has_anatomical_frame(self._model)
                 else ("", ""))
             if self._refused_by_start:
                 result = dataclasses.replace(result, passed_image_tests=True, lost_reason=self._refused_by_start)
-        if fitted_shape:
-            # Kept as long as this shape is (until a reset or the next frame 0 fits it again).
             self._untrusted_shape = result.lost_reason
         if result.lost:
             return result
