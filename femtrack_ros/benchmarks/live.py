@@ -57,10 +57,10 @@ def line(result, rate_hz: float) -> str:
             f"DDS drops {drops}, never paired {result.never_paired}")
 
 
-def report(result, *, rate_hz: float, arguments: dict, load_before, load_after, cpu_probe_ms=(None, None)) -> dict:
+def report(result, *, rate_hz: float, arguments: dict, load_before, load_after, probe_ms=(None, None)) -> dict:
     """Everything the run measured, with the targets and whether they were met.
 
-    ``cpu_probe_ms``: :func:`~femtrack_ros.benchmarks.provenance.cpu_probe_ms` before and after the run.
+    ``probe_ms``: :func:`~femtrack_ros.benchmarks.provenance.cpu_probe_ms` before and after the run.
     """
     p99_ms = percentiles(result.processed_latencies)[2] * 1e3
     tracked_fraction = result.tracked / result.frames_in if result.frames_in else 0.0
@@ -82,7 +82,7 @@ def report(result, *, rate_hz: float, arguments: dict, load_before, load_after, 
         "node_rss_mib": {"start": _mib(result.rss_start_kib), "max": _mib(result.rss_max_kib),
                          "end": _mib(result.rss_end_kib)},
         "load_average_1_5_15": {"before": list(load_before), "after": list(load_after)},
-        "cpu_probe_ms": {"before": _round2(cpu_probe_ms[0]), "after": _round2(cpu_probe_ms[1])},
+        "cpu_probe_ms": {"before": _round2(probe_ms[0]), "after": _round2(probe_ms[1])},
         "cpu_s": {"node": _round(result.node_cpu_s), "publisher_and_listener": _round(result.publisher_cpu_s)},
         "cpus": os.cpu_count(),
         "targets": TARGETS,
@@ -129,7 +129,7 @@ def main(argv=None) -> int:
         print(f"live: {error}", file=sys.stderr)
         return 1
     summary = report(result, rate_hz=arguments.rate, load_before=load_before, load_after=os.getloadavg(),
-                     cpu_probe_ms=(probe_before, cpu_probe_ms()),
+                     probe_ms=(probe_before, cpu_probe_ms()),
                      arguments={name: str(value) if isinstance(value, Path) else value
                                 for name, value in vars(arguments).items()})
     arguments.output.mkdir(parents=True, exist_ok=True)
