@@ -41,7 +41,12 @@ from femtrack_core.transform import SimilarityTransform
 #: (its image tests passed; see ``FrameFitting._check_against_start``).
 NOT_VERIFIED = "not verified about the long axis"
 
-__all__ = ["NOT_VERIFIED", "FrameFitting", "pose_step", "support_rank"]
+#: How far clicked epicondyles may misread a fit's turn about the long axis (deg): a fit is refused beyond
+#: ``ok_max_error_deg`` less this. Measured with 2 px clicks: the read turn within 0.75 deg of minus the fit's true
+#: error on 15 runs of held-out femurs (S02, S05, S12), 0.5 deg on a simulated scene (a fit 3.1 deg off read 2.6).
+CLICKED_TURN_MARGIN_DEG = 1.0
+
+__all__ = ["CLICKED_TURN_MARGIN_DEG", "NOT_VERIFIED", "FrameFitting", "pose_step", "support_rank"]
 
 
 class FrameFitting:
@@ -340,10 +345,10 @@ class FrameFitting:
         with 2 px clicks, SSM fits 6-8 deg off about the long axis with every
         image test passed, where the clicked epicondyles turned the fit's
         medio-lateral axis by 6.3-6.7 deg; on the well-fitted femurs by
-        0.4-0.8 deg. The start's epicondyles (clicked, or those of an initial
-        pose's model) measure the error the silhouettes cannot: ``refused``
-        says why the fit is turned beyond ``ok_max_error_deg`` (``""``: it is
-        not). Without them (the automatic initialisation, clicks without both
+        0.4-0.8 deg. The clicked epicondyles measure the error the silhouettes
+        cannot (an initial pose vouches for it instead): ``refused``
+        says why the fit is turned beyond ``ok_max_error_deg`` less
+        :data:`CLICKED_TURN_MARGIN_DEG` (``""``: it is not). Without them (the automatic initialisation, clicks without both
         epicondyles) nothing measures it, and the same trade-off was measured
         without clicks (a held-out femur fitted 7.8 deg off about the long
         axis, every frame passing the image tests): ``unverified`` says so,
@@ -356,14 +361,17 @@ class FrameFitting:
         if self._start_landmarks is None:
             return "", f"{NOT_VERIFIED}: the shape was fitted from the images alone; {trade}"
         landmarks, source = self._start_landmarks
+        if landmarks is None:
+            return "", ""  # an initial pose: it vouches for the turn (only the GA-spread test above checks it)
         turn = clicked_turn_about_long_axis(self._model, self._weights, pose, landmarks)
         if not np.isfinite(turn):
             return "", (f"{NOT_VERIFIED}: the shape was fitted without {source} (not both "
                         f"clicked in both views); {trade}")
-        if abs(turn) <= limit:
+        if abs(turn) <= limit - CLICKED_TURN_MARGIN_DEG:
             return "", ""
         return (f"frame 0's fit, with the shape, disagrees with {source}: they turn its medio-lateral axis "
-                f"{turn:+.1f} deg about the long axis (ok_max_error_deg {limit:g}); pose and shape may have traded "
+                f"{turn:+.1f} deg about the long axis (ok_max_error_deg {limit:g} less "
+                f"{CLICKED_TURN_MARGIN_DEG:g} for the clicks' own error); pose and shape may have traded "
                 f"against each other (click the epicondyles again, or track a CT shape)"), ""
 
     @property

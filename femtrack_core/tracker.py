@@ -52,7 +52,6 @@ import numpy as np
 
 from femtrack_core._checks import as_array
 from femtrack_core.acquisition import AutomaticInitialisation
-from femtrack_core.anatomy import has_anatomical_frame
 from femtrack_core.frame_fit import FrameFitting, pose_step
 from femtrack_core.frame_result import FrameResult
 from femtrack_core.geometry import XRayView
@@ -106,9 +105,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._imaging = ImagePreparation(config.image_polarity, config.field_of_view)
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
-        # The landmarks this track started from ((7, 3) world mm, and what gave them: the clicks triangulated, or
-        # an initial pose's model): frame 0's fit with its shape is checked against their epicondyles; why that
-        # fit was refused ("": it was not).
+        # What this track started from: ((7, 3) world mm landmarks or None, and what gave them): clicks, whose
+        # triangulated epicondyles check frame 0's fit with its shape, or an initial pose (None: no landmarks);
+        # None: neither (the automatic initialisation). Why that fit was refused ("": it was not).
         self._start_landmarks = None
         self._refused_by_start = ""
         # Why the poses of a shape fitted at frame 0 are not trusted about the long axis ("": they are checked):
@@ -260,8 +259,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             raise ValueError(f"pose: expected SimilarityTransform, got {type(pose).__name__}")
         self.reset()
         self._pose = pose
-        if has_anatomical_frame(self._model):
-            self._start_landmarks = (pose.apply(self._model.landmarks(self._weights)), "the initial pose's epicondyles")
+        # The pose vouches for the turn about the long axis, but has no landmarks to measure a refitted shape's by:
+        # its model's are the mean shape's (measured: 2-3 deg from a refitted shape's frame on a restart).
+        self._start_landmarks = (None, "an initial pose")
         self._started = True
 
     def track_images(self, views, images, masks=(None, None)) -> FrameResult:

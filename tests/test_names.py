@@ -25,7 +25,9 @@ from femtrack_ros.parameters import default_config
 from femtrack_ros.tools.track_command import track_bag
 
 DOMAIN = domain_for("test_names")
-KNEES = {"/knee1": 3, "/knee2": 7}  # namespace -> seed of its sequence
+# Namespace -> seed of its sequence. Not seed 7: its SSM fit is 3.0 deg off about the long axis, which the clicked
+# epicondyles read as 2.8 deg and frame 0 refuses (CLICKED_TURN_MARGIN_DEG).
+KNEES = {"/knee1": 3, "/knee2": 4}
 N_FRAMES = 2
 
 

@@ -424,6 +424,9 @@ def test_a_frame_0_fit_that_the_clicked_epicondyles_turn_is_lost_and_not_searche
                        truth_frame=model_anatomical_frame(model, sequence.true_weights))
     turn = clicked_turn_about_long_axis(model, fit.shape_weights, fit.pose, truth)
     assert turn == pytest.approx(-error[2], abs=0.3)
+    # A fit 3.0 deg off is refused though its clicks read it within ok_max_error_deg: the limit keeps a margin for
+    # the clicks' own error (CLICKED_TURN_MARGIN_DEG).
+    assert fit.lost and "(ok_max_error_deg 3 less 1 for the clicks' own error)" in fit.lost_reason, fit.lost_reason
 
 
 def test_a_fitted_shape_that_nothing_checked_about_the_long_axis_gives_no_trusted_pose(model, sequence):
@@ -431,8 +434,8 @@ def test_a_fitted_shape_that_nothing_checked_about_the_long_axis_gives_no_truste
 
     The silhouettes alone can trade that turn for the shape (see above); a
     track whose start said nothing about the epicondyles is LOST on every
-    frame, its image tests passed, saying why. An initial pose's model has
-    epicondyles: its fit is checked against them.
+    frame, its image tests passed, saying why. An initial pose vouches for
+    the turn (a restart from the last good pose).
     """
     first, second = sequence.frames[:2]
     epicondyles = [LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]
@@ -448,5 +451,5 @@ def test_a_fitted_shape_that_nothing_checked_about_the_long_axis_gives_no_truste
         assert result.lost_reason.startswith(unverified), result.lost_reason
         assert np.abs(pose_error(result.pose, frame.true_pose)).max() < 5.0  # the images' pose, tracked on
     tracker.initialise_from_pose(first.true_pose)
-    checked = tracker.track_images(first.views, first.images)
-    assert not checked.lost_reason.startswith("not verified"), checked.lost_reason
+    vouched = tracker.track_images(first.views, first.images)
+    assert not vouched.lost_reason.startswith("not verified"), vouched.lost_reason
