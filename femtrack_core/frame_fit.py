@@ -346,13 +346,14 @@ class FrameFitting:
         image test passed, where the clicked epicondyles turned the fit's
         medio-lateral axis by 6.3-6.7 deg; on the well-fitted femurs by
         0.4-0.8 deg. The clicked epicondyles measure the error the silhouettes
-        cannot (an initial pose vouches for it instead): ``refused``
-        says why the fit is turned beyond ``ok_max_error_deg`` less
-        :data:`CLICKED_TURN_MARGIN_DEG` (``""``: it is not). Without them (the automatic initialisation, clicks without both
-        epicondyles) nothing measures it, and the same trade-off was measured
-        without clicks (a held-out femur fitted 7.8 deg off about the long
-        axis, every frame passing the image tests): ``unverified`` says so,
-        and the tracker trusts no pose of that shape (``""``: it was checked).
+        cannot (an initial pose vouches for it instead): ``refused`` says why
+        the fit is turned beyond ``ok_max_error_deg`` less
+        :data:`CLICKED_TURN_MARGIN_DEG` (``""``: it is not). Without them (the
+        automatic initialisation, clicks without both epicondyles) nothing
+        measures it, and the same trade-off was measured without clicks (a
+        held-out femur fitted 7.8 deg off about the long axis, every frame
+        passing the image tests): ``unverified`` says so, and the tracker
+        trusts no pose of that shape (``""``: it was checked or vouched for).
         """
         limit = self._config.ok_max_error_deg
         trade = (f"the silhouettes can trade a turn of the femur about its long axis for the fitted shape (measured: "
