@@ -108,13 +108,17 @@ def test_a_best_effort_publisher_is_followed_and_received(live):
     listener, states = live["listener"], live["states"]
     publishers = [listener.create_publisher(Image, name, qos_profile_sensor_data)
                   for name in (topics.IMAGE_A, topics.IMAGE_B)]
-    # The previous test's looping replay may still be queued in the node (queue_policy all): let it drain
-    # (no new state for 5 s) so that these images are not waiting behind it.
-    drained = time.monotonic() + 300
-    count = -1
-    while count != len(states) and time.monotonic() < drained:
-        count = len(states)
-        live["spin_until"](lambda: len(states) > count, 5)
+    # The previous test's looping replay may still be queued in the node (queue_policy all): let it drain, as the
+    # node's diagnostics say (nothing waiting, a state for every pair), so that these images are not waiting
+    # behind it. (A pause of 5 s without a state was taken for drained before: on a slow day a frame of the replay
+    # takes longer, and these images then waited behind the rest of it: a failure of a full-suite run.)
+    def drained() -> bool:
+        values = last_diagnostics(live)  # a fresh one (it waits up to 5 s)
+        return values["frames waiting"] == "0" and values["frames out (state messages)"] == values["frames paired"]
+
+    deadline = time.monotonic() + 300
+    while not drained():
+        assert time.monotonic() < deadline, last_diagnostics(live)
     before = len(states)
     stamp = first = time.time_ns()
 
