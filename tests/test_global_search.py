@@ -132,6 +132,10 @@ def test_auto_initialisation_agrees_with_the_clicks_and_then_tracks(model, seque
     assert following.initialisation == "" and following.lost_reason.startswith(UNVERIFIED), following.lost_reason
     rotation, translation = np.split(np.abs(pose_error(following.pose, frames[1].true_pose)), 2)
     assert rotation.max() < 2.0 and translation.max() < 3.6  # deg; mm: 3 of this scene's 1.2 mm pixels
+    # Clicks take over and verify the fit: trusted from then on.
+    auto.initialise(frames[0].views, sequence.landmarks_a, sequence.landmarks_b)
+    clicked_again = auto.track_images(frames[0].views, uint8_images(frames[0]))
+    assert not clicked_again.lost, clicked_again.lost_reason
     # A known shape (a CT's) has nothing to trade: the same search is trusted.
     known = FemurTracker(model, TrackerConfig(initialisation="auto"), shape_weights=sequence.true_weights)
     found = known.track_images(frames[0].views, uint8_images(frames[0]))
