@@ -322,11 +322,15 @@ class FrameFitting:
                     f"landmarks or the initial pose gave, beyond the GA's spread around it (ga_half_range "
                     f"{spread[:3].max():g} deg, {spread[3:6].max():g} mm): the images and the start disagree and "
                     f"the shape may have absorbed the difference (clicks off?)"))
+        measurable = not result.lost and self._frame_index == 0 and has_anatomical_frame(self._model)
+        if measurable and self._start_landmarks is not None and self._start_landmarks[0] is not None:
+            # Frame 0 of clicks, any shape: the turn the silhouettes cannot check, measured once (the node shows it).
+            result = dataclasses.replace(result, clicked_turn_deg=clicked_turn_about_long_axis(
+                self._model, self._weights, result.pose, self._start_landmarks[0]))
         if fitted_shape:
             # All three kept as long as this shape is (until a reset or the next frame 0 fits it again).
             self._refused_by_start, self._unverified_shape = (
-                self._check_against_start(result.pose) if not result.lost and has_anatomical_frame(self._model)
-                else ("", ""))
+                self._check_against_start(result.clicked_turn_deg) if measurable else ("", ""))
             if self._refused_by_start:
                 result = dataclasses.replace(result, passed_image_tests=True, lost_reason=self._refused_by_start)
             self._untrusted_shape = result.lost_reason
@@ -337,8 +341,10 @@ class FrameFitting:
             reason = f"the shape fitted at frame 0 is not trusted: that frame was lost ({self._untrusted_shape})"
         return dataclasses.replace(result, lost_reason=reason, passed_image_tests=True) if reason else result
 
-    def _check_against_start(self, pose: SimilarityTransform) -> tuple[str, str]:
+    def _check_against_start(self, turn: float) -> tuple[str, str]:
         """``(refused, unverified)``: frame 0's fit with its shape against the epicondyles of the track's start.
+
+        ``turn``: :attr:`FrameResult.clicked_turn_deg` of the fit (deg; NaN without clicked epicondyles).
 
         The silhouettes alone can trade a turn of the femur about its long
         axis for a shape that makes up for it: measured on held-out femurs
@@ -364,7 +370,6 @@ class FrameFitting:
         landmarks, source = self._start_landmarks
         if landmarks is None:
             return "", ""  # an initial pose: it vouches for the turn (only the GA-spread test above checks it)
-        turn = clicked_turn_about_long_axis(self._model, self._weights, pose, landmarks)
         if not np.isfinite(turn):
             return "", (f"{NOT_VERIFIED}: the shape was fitted without {source} (not both "
                         f"clicked in both views); {trade}")

@@ -69,6 +69,11 @@ class FrameResult:
         not determine the pose (:func:`~femtrack_core.loss_detection.check_determinacy`),
         or the shape was fitted at a frame 0 that was lost. The pose passed
         the image tests, and the next frame starts from it.
+    clicked_turn_deg : float, deg
+        Frame 0 of clicks: how far the clicked epicondyles turn the fit's
+        anatomical frame about its long axis
+        (:func:`~femtrack_core.anatomy.clicked_turn_about_long_axis`); NaN on
+        other frames, without both epicondyles or without the model's anatomy.
     """
 
     frame_index: int
@@ -91,6 +96,7 @@ class FrameResult:
     initialisation: str = ""
     determinacy: Determinacy = NOT_MEASURED
     passed_image_tests: bool = False
+    clicked_turn_deg: float = float("nan")
 
     @classmethod
     def unfitted(cls, frame_index: int, pose, shape_weights, reason: str, *, elapsed: float = 0.0, contours=(),

@@ -23,7 +23,7 @@ from std_msgs.msg import Header
 from tf2_msgs.msg import TFMessage
 
 from femtrack.msg import Landmarks, TrackerState, XRayCalibration
-from femtrack_core.anatomy import clicked_turn_about_long_axis, has_anatomical_frame, model_anatomical_frame
+from femtrack_core.anatomy import has_anatomical_frame, model_anatomical_frame
 from femtrack_core.image_files import read_mask
 from femtrack_core.initialisation import InitialPose
 from femtrack_core.ssm import ShapeModel, default_model, load_model
@@ -288,13 +288,11 @@ class FrameProcessor:
                     fit = self.last_initialisation
                     source += f" ({np.count_nonzero(np.isfinite(fit.residuals))} landmarks, RMS {fit.rms:.1f} mm)"
                     source += f"; side {fit.side_note}"
-                    if self.has_anatomy:
-                        # What the silhouettes cannot check: the clicked epicondyles against the fit's
-                        # medio-lateral axis (frame 0 is LOST beyond ok_max_error_deg with a fitted shape).
-                        turn = clicked_turn_about_long_axis(self._tracker.model, result.shape_weights, result.pose,
-                                                            fit.landmarks_3d)
-                        if np.isfinite(turn):
-                            source += f"; the clicked epicondyles turn the fit {turn:+.1f} deg about the long axis"
+                    if np.isfinite(result.clicked_turn_deg):
+                        # What the silhouettes cannot check (with a fitted shape, frame 0 is LOST beyond
+                        # ok_max_error_deg less CLICKED_TURN_MARGIN_DEG).
+                        source += (f"; the clicked epicondyles turn the fit {result.clicked_turn_deg:+.1f} deg about "
+                                   f"the long axis")
             status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}; {views_text}"
             self.counters.initialising += 1
         else:
