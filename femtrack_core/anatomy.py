@@ -405,6 +405,40 @@ def clicked_turn_about_long_axis(model, weights, pose: SimilarityTransform, land
     return float(np.degrees(np.arctan2(np.cross(x_axis, clicked) @ long_axis, x_axis @ clicked)))
 
 
+def clicked_origin_offset(model, weights, pose: SimilarityTransform, landmarks_3d) -> np.ndarray:
+    """How far clicked epicondyles put the anatomical origin from a posed instance's, in its anatomical axes (mm).
+
+    The origin of :func:`anatomical_frame` is the epicondyles' midpoint: the
+    clicked (triangulated) midpoint less the instance's, read along the
+    instance's anatomical X, Y, Z (:func:`model_anatomical_frame`, posed).
+
+    Parameters
+    ----------
+    model : ShapeModel
+        With the anatomy of :func:`model_anatomical_frame`.
+    weights : (M,) float, mm or None
+    pose : SimilarityTransform
+        Model frame -> world.
+    landmarks_3d : (7, 3) float, mm
+        World landmarks in :data:`LANDMARK_NAMES` order (NaN rows: not
+        triangulated).
+
+    Returns
+    -------
+    (3,) float, mm
+        NaN if an epicondyle was not triangulated.
+    """
+    if not isinstance(pose, SimilarityTransform):
+        raise ValueError(f"pose: expected SimilarityTransform, got {type(pose).__name__}")
+    landmarks_3d = as_array("landmarks_3d", landmarks_3d, (len(LANDMARK_NAMES), 3), finite=False)
+    epicondyles = [LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]
+    clicked = landmarks_3d[epicondyles]
+    if not np.all(np.isfinite(clicked)):
+        return np.full(3, np.nan)
+    axes = pose * model_anatomical_frame(model, weights)
+    return axes.rotation.inv().apply(clicked.mean(axis=0) - axes.translation)
+
+
 def measure_shaft_axis(vertices, distal_points=None):
     """The shaft axis of a distal (or whole) femur, measured on its surface; ``None`` without enough shaft.
 

@@ -15,7 +15,7 @@ PERIOD_NS = 100_000_000
 def write_small_bag(path, *, n_frames: int = 3, seed: int = 3, namespace: str = topics.DEFAULT_NAMESPACE):
     """A 256 x 256 sequence with landmark clicks and the true anatomical frame as ground truth; returns ``path``."""
     model = default_model()
-    sequence = _small_sequence(model, n_frames, seed)
+    sequence = small_sequence(model, n_frames, seed)
     frame = model_anatomical_frame(model, sequence.true_weights)
     frames = [SequenceFrame(START_NS + i * PERIOD_NS, tuple((image * 255).astype(np.uint8) for image in f.images),
                             f.true_pose * frame) for i, f in enumerate(sequence.frames)]
@@ -30,7 +30,7 @@ def write_small_bag_shape(folder, *, seed: int = 3) -> tuple:
     A PLY surface and its landmarks' YAML (``name: [x, y, z]`` mm), in ``folder``.
     """
     model = default_model()
-    weights = _small_sequence(model, 1, seed).true_weights
+    weights = small_sequence(model, 1, seed).true_weights
     mesh, landmarks = folder / "femur.ply", folder / "femur_landmarks.yaml"
     model.mesh(weights).export(mesh)
     landmarks.write_text("".join(f"{name}: [{float(x)!r}, {float(y)!r}, {float(z)!r}]\n"
@@ -38,7 +38,7 @@ def write_small_bag_shape(folder, *, seed: int = 3) -> tuple:
     return mesh, landmarks
 
 
-def _small_sequence(model, n_frames: int, seed: int):
+def small_sequence(model, n_frames: int, seed: int):
     # Clicks of 0.5 px SD, 0.6 mm: a rig's 2 px at 0.3 mm. 2 px of these coarse pixels would be 2.4 mm, and the
     # clicked epicondyles alone would then turn the frame by up to 4 deg, which frame 0 rightly refuses.
     # (The shape is drawn first: it does not depend on n_frames.)
