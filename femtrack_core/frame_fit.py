@@ -23,11 +23,9 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from femtrack_core._checks import as_array
-from femtrack_core.anatomy import (clicked_origin_offset, clicked_turn_about_long_axis, has_anatomical_frame,
-                                   model_anatomical_frame)
+from femtrack_core.anatomy import clicked_origin_offset, clicked_turn_about_long_axis, has_anatomical_frame
 from femtrack_core.contours import band_edges
 from femtrack_core.cost import ContourObservation, match_views
 from femtrack_core.frame_result import FrameResult, WorkCounter
@@ -53,7 +51,8 @@ CLICKED_TURN_MARGIN_DEG = 1.0
 #: within 0.45 mm of minus the fit's true error.
 CLICKED_ORIGIN_MARGIN_MM = 0.5
 
-__all__ = ["CLICKED_ORIGIN_MARGIN_MM", "CLICKED_TURN_MARGIN_DEG", "NOT_VERIFIED", "FrameFitting", "pose_step", "support_rank"]
+__all__ = ["CLICKED_ORIGIN_MARGIN_MM", "CLICKED_TURN_MARGIN_DEG", "NOT_VERIFIED", "FrameFitting", "pose_step",
+           "support_rank"]
 
 
 class FrameFitting:
@@ -269,7 +268,6 @@ class FrameFitting:
         pose, refinement = self._optimise_pose(observations, self._pose, counter, global_search=first_frame,
                                                range_factor=range_factor)
         if first_frame and not self._shape_fixed:
-            pose = self._turned_to_clicks(observations, pose, counter)
             self._weights = fit_shape(self._model, self._topology, observations, pose, self._weights,
                                       silhouette=config.silhouette_points, iterations=config.shape_iterations,
                                       noise_mm=config.shape_noise_mm, robust_scale_mm=self._robust_scale)
@@ -277,38 +275,6 @@ class FrameFitting:
             self._shape_fixed = True
             pose, refinement = self._optimise_pose(observations, pose, counter, global_search=config.mode == "paper")
         return pose, refinement
-
-    def _turned_to_clicks(self, observations, pose: SimilarityTransform, counter) -> SimilarityTransform:
-        """Default mode, frame 0 of clicked epicondyles, the shape not fitted yet: ``pose`` turned as they say.
-
-        The pose fitted with the mean shape is where the mean shape's
-        silhouettes best match the images; the femur's own shape differs,
-        and the silhouettes let a turn about the long axis make up for the
-        difference (measured on simulated scenes: the mean shape's fit turned
-        2.8-6.7 deg off about the long axis, the shape fitted there kept the
-        turn). The clicked epicondyles say where the medio-lateral axis is:
-        the pose is turned about the long axis onto them, then refined on the
-        silhouettes with that turn held, and the shape is fitted there. The
-        shape then fits the images at the clicks' turn; whether the pose,
-        refined again freely with it, stays there is checked at the end of
-        the frame (:meth:`_check_against_start`).
-        """
-        landmarks = None if self._start_landmarks is None else self._start_landmarks[0]
-        if self._config.mode != "default" or landmarks is None or not has_anatomical_frame(self._model):
-            return pose
-        turn = clicked_turn_about_long_axis(self._model, self._weights, pose, landmarks)
-        if not np.isfinite(turn):
-            return pose
-        frame = model_anatomical_frame(self._model, self._weights)
-        long_axis = (pose.rotation * frame.rotation).apply([0.0, 0.0, 1.0])
-        centre = pose.apply(frame.translation[None])[0]
-        turning = Rotation.from_rotvec(np.radians(turn) * long_axis)
-        turned = SimilarityTransform(turning * pose.rotation, centre + turning.apply(pose.translation - centre),
-                                     pose.scale)
-        return refine_pose(self._vertices, self._topology, observations, turned,
-                           iterations=self._config.refine_iterations, robust_scale_mm=self._config.robust_scale_mm,
-                           fit_scale=not self._shape_known, correlation_px=2.0 * self._config.edge_sigma_px,
-                           executor=self._views_executor(), edge_masks=self._edge_masks, held_axis=long_axis).pose
 
     def _assess(self, views, observations, pose, refinement, evidence, *, judge: bool = True):
         """``(pose, refinement, matches, PoseCheck)`` of a fitted pose (``judge=False``: :data:`_NOT_JUDGED`)."""
@@ -364,16 +330,16 @@ class FrameFitting:
                     f"the shape may have absorbed the difference (clicks off?)"))
         measurable = not result.lost and self._frame_index == 0 and has_anatomical_frame(self._model)
         if measurable and self._start_landmarks is not None and self._start_landmarks[0] is not None:
-            # Frame 0 of clicks, any shape: the turn the silhouettes cannot check, measured once (the node shows it).
-            result = dataclasses.replace(result, clicked_turn_deg=clicked_turn_about_long_axis(
-                self._model, self._weights, result.pose, self._start_landmarks[0]))
+            # Frame 0 of clicks, any shape: what the silhouettes cannot check, measured once (the node shows it).
+            clicked = self._start_landmarks[0]
+            result = dataclasses.replace(
+                result, clicked_turn_deg=clicked_turn_about_long_axis(self._model, self._weights, result.pose, clicked),
+                clicked_origin_mm=clicked_origin_offset(self._model, self._weights, result.pose, clicked))
         if fitted_shape:
             # All three kept as long as this shape is (until a reset or the next frame 0 fits it again).
-            offset = (clicked_origin_offset(self._model, self._weights, result.pose, self._start_landmarks[0])
-                      if measurable and self._start_landmarks is not None and self._start_landmarks[0] is not None
-                      else np.full(3, np.nan))
             self._refused_by_start, self._unverified_shape = (
-                self._check_against_start(result.clicked_turn_deg, offset) if measurable else ("", ""))
+                self._check_against_start(result.clicked_turn_deg, result.clicked_origin_mm) if measurable
+                else ("", ""))
             if self._refused_by_start:
                 result = dataclasses.replace(result, passed_image_tests=True, lost_reason=self._refused_by_start)
             self._untrusted_shape = result.lost_reason
@@ -388,7 +354,7 @@ class FrameFitting:
         """``(refused, unverified)``: frame 0's fit with its shape against the epicondyles of the track's start.
 
         ``turn``: :attr:`FrameResult.clicked_turn_deg` of the fit (deg; NaN without clicked epicondyles);
-        ``offset``: (3,) :func:`~femtrack_core.anatomy.clicked_origin_offset` of the fit (mm; NaN without).
+        ``offset``: :attr:`FrameResult.clicked_origin_mm` of the fit ((3,) mm; NaN without).
 
         The silhouettes alone can trade a turn of the femur about its long
         axis for a shape that makes up for it: measured on held-out femurs
@@ -407,10 +373,11 @@ class FrameFitting:
         The clicked epicondyles' midpoint is the anatomical origin: a fit whose
         origin lies beyond ``ok_max_error_mm`` less
         :data:`CLICKED_ORIGIN_MARGIN_MM` from it along an anatomical axis is
-        refused too (measured on simulated scenes: with the turn taken from
-        the clicks, a fit 3.1 mm off along Y and 3.7 deg about X, every image
-        test passed, its origin read 3.0 mm off; the read offset within
-        0.45 mm of minus the true error on 20 scenes).
+        refused too: the silhouettes let pose and shape trade a shift of the
+        origin as well (measured on the tests' small scenes: a fit 2.8 mm off
+        along Y and 3.8 deg about X, every image test passed, its origin read
+        2.7 mm off; the read offset within 0.45 mm of minus the true error on
+        20 scenes).
         """
         limit = self._config.ok_max_error_deg
         trade = (f"the silhouettes can trade a turn of the femur about its long axis for the fitted shape (measured: "

@@ -74,6 +74,11 @@ class FrameResult:
         anatomical frame about its long axis
         (:func:`~femtrack_core.anatomy.clicked_turn_about_long_axis`); NaN on
         other frames, without both epicondyles or without the model's anatomy.
+    clicked_origin_mm : (3,) float, mm
+        Frame 0 of clicks: the clicked epicondyles' midpoint less the fit's
+        anatomical origin, along its anatomical axes
+        (:func:`~femtrack_core.anatomy.clicked_origin_offset`); NaN as
+        ``clicked_turn_deg``.
     """
 
     frame_index: int
@@ -97,6 +102,7 @@ class FrameResult:
     determinacy: Determinacy = NOT_MEASURED
     passed_image_tests: bool = False
     clicked_turn_deg: float = float("nan")
+    clicked_origin_mm: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
 
     @classmethod
     def unfitted(cls, frame_index: int, pose, shape_weights, reason: str, *, elapsed: float = 0.0, contours=(),

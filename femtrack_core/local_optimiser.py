@@ -60,7 +60,7 @@ class Refinement:
 def refine_pose(vertices, topology: MeshTopology, observations, start: SimilarityTransform, *,
                 iterations: int = 30, robust_scale_mm: float = 1.0, fit_scale: bool = True,
                 correlation_px: float = 1.0, step_tolerance: float = 1e-2, executor=None,
-                edge_masks=None, held_axis=None) -> Refinement:
+                edge_masks=None) -> Refinement:
     """Local pose refinement on the point-to-ray distances (default mode).
 
     ICP-style Gauss--Newton: each round matches every contour pixel to its
@@ -103,11 +103,6 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
         Per observation, the interior edges of ``topology`` whose contour
         edges may be silhouette points (e.g. the outer outline of a solid
         object); default: all.
-    held_axis : (3,) float or None
-        A world direction about which the pose is not turned: each step's
-        rotation about it is held at zero (e.g. the long axis, where clicked
-        epicondyles, not the silhouettes, say how far the femur is turned).
-        The covariance and information are the images' alone.
 
     Returns
     -------
@@ -125,11 +120,6 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
     if not isinstance(start, SimilarityTransform):
         raise ValueError(f"start: expected SimilarityTransform, got {type(start).__name__}")
     n_parameters = 7 if fit_scale else 6
-    if held_axis is not None:
-        held_axis = as_array("held_axis", held_axis, (3,))
-        if not np.linalg.norm(held_axis) > 0:
-            raise ValueError(f"held_axis: expected a non-zero direction, got {held_axis.tolist()}")
-        held_axis = held_axis / np.linalg.norm(held_axis)
     faces = topology.faces.astype(np.uint64)
     edge_masks = [None] * len(observations) if edge_masks is None else list(edge_masks)
     if len(edge_masks) != len(observations):
@@ -167,12 +157,8 @@ def refine_pose(vertices, topology: MeshTopology, observations, start: Similarit
         # The damped normal equations of the world-axes rotation omega about the
         # model origin, the translation tau and the scale factor.
         damping = 1e-9 * np.trace(hessian) / n_parameters
-        system = hessian + damping * np.eye(n_parameters)
-        if held_axis is not None:
-            # A stiff penalty on the step's rotation about the axis (zero gradient): it stays about 1e-9 of the rest.
-            system[:3, :3] += 1e9 * np.trace(hessian) / n_parameters * np.outer(held_axis, held_axis)
         try:
-            step = -np.linalg.solve(system, gradient)
+            step = -np.linalg.solve(hessian + damping * np.eye(n_parameters), gradient)
         except np.linalg.LinAlgError:
             break
         pose = SimilarityTransform(Rotation.from_rotvec(step[0:3]) * pose.rotation, pose.translation + step[3:6],

@@ -290,9 +290,10 @@ class FrameProcessor:
                     source += f"; side {fit.side_note}"
                     if np.isfinite(result.clicked_turn_deg):
                         # What the silhouettes cannot check (with a fitted shape, frame 0 is LOST beyond
-                        # ok_max_error_deg less CLICKED_TURN_MARGIN_DEG).
+                        # ok_max_error_deg less CLICKED_TURN_MARGIN_DEG, ok_max_error_mm less CLICKED_ORIGIN_MARGIN_MM).
                         source += (f"; the clicked epicondyles turn the fit {result.clicked_turn_deg:+.1f} deg about "
-                                   f"the long axis")
+                                   f"the long axis and put its origin "
+                                   f"{np.abs(result.clicked_origin_mm).max():.1f} mm off along an anatomical axis")
             status, text = TrackerState.STATUS_INITIALISING, f"initialised from {source}; {views_text}"
             self.counters.initialising += 1
         else:

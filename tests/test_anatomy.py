@@ -7,9 +7,9 @@ import pytest
 import trimesh
 from scipy.spatial.transform import Rotation
 
-from femtrack_core.anatomy import (LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, clicked_turn_about_long_axis,
-                                   find_landmarks, locate_landmarks, measure_shaft_axis, model_anatomical_frame,
-                                   model_shaft_axis)
+from femtrack_core.anatomy import (LANDMARK_NAMES, analyse_whole_femur, anatomical_frame, clicked_origin_offset,
+                                   clicked_turn_about_long_axis, find_landmarks, locate_landmarks, measure_shaft_axis,
+                                   model_anatomical_frame, model_shaft_axis)
 from femtrack_core.datasets.shared_data import lower_limb_dir
 from femtrack_core.ssm import default_model
 from femtrack_core.transform import SimilarityTransform
@@ -224,3 +224,23 @@ def test_clicked_epicondyles_turned_about_the_long_axis_are_measured(side):
     assert np.isnan(clicked_turn_about_long_axis(model, weights, pose, turned))
     with pytest.raises(ValueError, match="landmarks_3d: expected shape"):
         clicked_turn_about_long_axis(model, weights, pose, clicked[:5])
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+def test_clicked_epicondyles_moved_along_an_anatomical_axis_move_the_origin_by_as_much(side):
+    """Both epicondyles moved 2 mm along the posed instance's anatomical Y read (0, 2, 0) mm; NaN unclicked."""
+    model = default_model() if side == "left" else default_model().mirrored()
+    rng = np.random.default_rng(5)
+    weights = rng.normal(0.0, 1.0, len(model.variances)) * np.sqrt(model.variances)
+    pose = SimilarityTransform(Rotation.from_rotvec([-0.4, 0.2, 0.9]), np.array([-15.0, 5.0, 480.0]), 0.95)
+    clicked = pose.apply(model.landmarks(weights))
+    np.testing.assert_allclose(clicked_origin_offset(model, weights, pose, clicked), 0.0, atol=1e-9)
+    anterior = (pose * model_anatomical_frame(model, weights)).rotation.apply([0.0, 1.0, 0.0])
+    epicondyles = [LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]
+    moved = clicked.copy()
+    moved[epicondyles] += 2.0 * anterior
+    np.testing.assert_allclose(clicked_origin_offset(model, weights, pose, moved), [0.0, 2.0, 0.0], atol=1e-9)
+    moved[epicondyles[0]] = np.nan
+    assert np.all(np.isnan(clicked_origin_offset(model, weights, pose, moved)))
+    with pytest.raises(ValueError, match="pose: expected SimilarityTransform"):
+        clicked_origin_offset(model, weights, None, clicked)

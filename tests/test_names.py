@@ -25,9 +25,10 @@ from femtrack_ros.parameters import default_config
 from femtrack_ros.tools.track_command import track_bag
 
 DOMAIN = domain_for("test_names")
-# Namespace -> seed of its sequence. Not seed 4: its SSM fit's origin is 2.4 mm off along Y, which the clicked
-# epicondyles read as 2.6 mm and frame 0 refuses (CLICKED_ORIGIN_MARGIN_MM).
-KNEES = {"/knee1": 3, "/knee2": 7}
+# Namespace -> seed of its sequence. Not seed 7: its SSM fit is 3.0 deg off about the long axis, which the clicked
+# epicondyles read as 2.8 deg and frame 0 refuses (CLICKED_TURN_MARGIN_DEG); nor seed 4: its fit's origin is 2.3 mm
+# off along Y, read as 2.6 mm (CLICKED_ORIGIN_MARGIN_MM).
+KNEES = {"/knee1": 3, "/knee2": 1}
 N_FRAMES = 2
 
 

@@ -137,8 +137,9 @@ def test_live_node_tracks_every_frame_like_the_offline_run(context, environment,
     assert [s.frame_index for s in states] == list(range(N_FRAMES))
     assert states[0].status == TrackerState.STATUS_INITIALISING
     # The frame-0 check the silhouettes cannot make, in the state (within the 3 deg frame 0 allows).
-    turn = re.search(r"the clicked epicondyles turn the fit ([-+]\d+\.\d) deg about the long axis", states[0].message)
-    assert turn and abs(float(turn.group(1))) <= 3.0, states[0].message
+    turn = re.search(r"the clicked epicondyles turn the fit ([-+]\d+\.\d) deg about the long axis and put its "
+                     r"origin (\d+\.\d) mm off along an anatomical axis", states[0].message)
+    assert turn and abs(float(turn.group(1))) <= 2.0 and float(turn.group(2)) <= 2.5, states[0].message
     assert all(s.status == TrackerState.STATUS_OK for s in states[1:])
     assert len(poses) == N_FRAMES and all(p.header.frame_id == "world" for p in poses)
 

@@ -6,6 +6,7 @@ answer is known and the contour has no edge-detection error.
 """
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -393,61 +394,70 @@ def test_a_frame_0_fitted_beyond_the_ga_spread_from_its_start_is_lost(model, seq
     assert not tracker.track_images(first.views, first.images).lost
 
 
-def test_frame_0_takes_its_turn_about_the_long_axis_from_the_clicked_epicondyles(model, sequence):
-    """With the SSM, frame 0's turn about the long axis is the clicked epicondyles', not the mean shape's.
+def test_a_frame_0_fit_that_the_clicked_epicondyles_turn_is_lost_and_not_searched_again(model, sequence):
+    """Clicked epicondyles 8 deg about the long axis from the femur the images show: the SSM fit is not trusted.
 
     The silhouettes cannot tell a femur turned about its long axis with a
-    shape that makes up for it; the clicked epicondyles can. Exact clicks:
-    the fit is turned onto them before its shape is fitted (this femur's
-    fit was 3.0 deg off about the long axis when the mean shape's
-    silhouettes set the turn). Clicks turned 8 deg off the femur: the shape
-    that fits the images at their turn is implausible, and nothing of that
-    fit is trusted or searched again.
+    shape that makes up for it; the clicked epicondyles can.
     """
     first = sequence.frames[0]
     truth = first.true_pose.apply(sequence.true_vertices[model.landmark_vertices])
-    tracker = FemurTracker(model, TrackerConfig(seed=3))
-    tracker.initialise(first.views, *[view.project(truth) for view in first.views])
-    fit = tracker.track_images(first.views, first.images)
-    error = pose_error(fit.pose, first.true_pose, estimate_frame=model_anatomical_frame(model, fit.shape_weights),
-                       truth_frame=model_anatomical_frame(model, sequence.true_weights))
-    assert not fit.lost, fit.lost_reason
-    assert abs(error[2]) < 1.0 and abs(fit.clicked_turn_deg) < 1.0, (error, fit.clicked_turn_deg)
-    assert clicked_turn_about_long_axis(model, fit.shape_weights, fit.pose, truth) == pytest.approx(-error[2], abs=0.3)
-    assert np.abs(error[:3]).max() < 1.5 and np.abs(error[3:]).max() < 1.5, error
-    # Clicked epicondyles turned 8 deg about the long axis.
     long_axis = (first.true_pose * model_anatomical_frame(model, sequence.true_weights)).rotation.apply([0, 0, 1.0])
     epicondyles = [LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]
     middle = truth[epicondyles].mean(axis=0)
     turned = truth.copy()
     turned[epicondyles] = middle + Rotation.from_rotvec(np.radians(8.0) * long_axis).apply(truth[epicondyles] - middle)
+    clicks = [view.project(turned) for view in first.views]
     tracker = FemurTracker(model, TrackerConfig(seed=3))
-    tracker.initialise(first.views, *[view.project(turned) for view in first.views])
+    tracker.initialise(first.views, *clicks)
     result = tracker.track_images(first.views, first.images)
-    assert result.lost and result.lost_reason.startswith("the fitted shape is implausible"), result.lost_reason
+    assert result.lost and result.passed_image_tests, result.lost_reason
+    assert result.lost_reason.startswith("frame 0's fit, with the shape, disagrees with the clicked epicondyles: they "
+                                         "turn its medio-lateral axis +"), result.lost_reason
+    # The fit itself found the femur the images show; the search (no clicks) is not tried on it again.
+    assert np.abs(pose_error(result.pose, first.true_pose)[:3]).max() < 2.0
     again = tracker.track_images(sequence.frames[1].views, sequence.frames[1].images)
     assert again.lost_reason.startswith("automatic initialisation: not tried again: an earlier fit of this femur was "
-                                        "not trusted (the fitted shape is implausible"), again.lost_reason
+                                        "not trusted (frame 0's fit, with the shape, disagrees"), again.lost_reason
+    # Clicks on the true landmarks measure the fit's own error about the long axis (3.0 deg on this femur).
+    tracker = FemurTracker(model, TrackerConfig(seed=3))
+    tracker.initialise(first.views, *[view.project(truth) for view in first.views])
+    fit = tracker.track_images(first.views, first.images)
+    error = pose_error(fit.pose, first.true_pose, estimate_frame=model_anatomical_frame(model, fit.shape_weights),
+                       truth_frame=model_anatomical_frame(model, sequence.true_weights))
+    turn = clicked_turn_about_long_axis(model, fit.shape_weights, fit.pose, truth)
+    assert turn == pytest.approx(-error[2], abs=0.3)
+    # A fit 3.0 deg off is refused though its clicks read it within ok_max_error_deg: the limit keeps a margin for
+    # the clicks' own error (CLICKED_TURN_MARGIN_DEG).
+    assert fit.lost and "(ok_max_error_deg 3 less 1 for the clicks' own error)" in fit.lost_reason, fit.lost_reason
 
 
 def test_a_frame_0_fit_whose_origin_the_clicked_epicondyles_misplace_is_refused(model):
-    """The clicked epicondyles' midpoint is the anatomical origin: a fit 3.1 mm from it is refused.
+    """The clicked epicondyles' midpoint is the anatomical origin: a fit they put beyond 2.5 mm from it is refused.
 
-    The tests' small scene seed 2 (1.2 mm pixels, 0.5 px clicks): with the
-    SSM the fit is 3.1 mm off along Y and 3.7 deg about X with every image
-    test passed; its clicks read the origin 3.0 mm off.
+    The tests' small scene seed 3 (1.2 mm pixels, 0.5 px clicks): its SSM
+    fit, 0.9 mm off along Y (read 1.3), is trusted; with both clicked
+    epicondyles moved 2 mm posteriorly its origin reads 2.9 mm off, and the
+    fit is refused.
     """
-    scene = small_sequence(model, 2, 2)
+    scene = small_sequence(model, 2, 3)
     first = scene.frames[0]
     tracker = FemurTracker(model, TrackerConfig())
     tracker.initialise(first.views, scene.landmarks_a, scene.landmarks_b)
     fit = tracker.track_images(first.views, uint8_images(first))
-    error = pose_error(fit.pose, first.true_pose, estimate_frame=model_anatomical_frame(model, fit.shape_weights),
-                       truth_frame=model_anatomical_frame(model, scene.true_weights))
-    assert abs(error[4]) > 3.0, error
-    assert fit.lost and fit.passed_image_tests, fit.lost_reason
-    assert "their midpoint (the anatomical origin) lies 3.0 mm from the fit's along Y (ok_max_error_mm 3 less 0.5" \
-        in fit.lost_reason, fit.lost_reason
+    assert not fit.lost, fit.lost_reason
+    assert abs(fit.clicked_origin_mm[1]) == pytest.approx(1.3, abs=0.1), fit.clicked_origin_mm
+    truth = first.true_pose.apply(scene.true_vertices[model.landmark_vertices])
+    anterior = (first.true_pose * model_anatomical_frame(model, scene.true_weights)).rotation.apply([0, 1.0, 0])
+    moved = truth.copy()
+    moved[[LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]] -= 2.0 * anterior
+    tracker = FemurTracker(model, TrackerConfig())
+    tracker.initialise(first.views, *[view.project(moved) for view in first.views])
+    refused = tracker.track_images(first.views, uint8_images(first))
+    assert refused.lost and refused.passed_image_tests, refused.lost_reason
+    assert abs(refused.clicked_origin_mm[1]) > 2.5, refused.clicked_origin_mm
+    assert re.search(r"their midpoint \(the anatomical origin\) lies \d\.\d mm from the fit's along Y "
+                     r"\(ok_max_error_mm 3 less 0\.5", refused.lost_reason), refused.lost_reason
 
 
 def test_a_fitted_shape_that_nothing_checked_about_the_long_axis_gives_no_trusted_pose(model, sequence):
