@@ -255,8 +255,8 @@ def smooth_runs(scaled, weight, near, reach, taps):
     centre = taps[radius]
     # Rows pass (zero outside the window: the padding columns).
     offsets, starts, stops = reach
-    rows_image = np.zeros((height, width), dtype=np.float32)
-    rows_weight = np.zeros((height, width), dtype=np.float32)
+    rows_image = np.empty((height, width), dtype=np.float32)
+    rows_weight = np.empty((height, width), dtype=np.float32)
     for r in range(height):
         for i in range(offsets[r], offsets[r + 1]):
             a, b = starts[i], stops[i]
@@ -276,7 +276,7 @@ def smooth_runs(scaled, weight, near, reach, taps):
     # Columns pass (zero outside the window), then the normalisation
     # (scikit-image's "bleed-over" correction).
     offsets, starts, stops = near
-    smoothed = np.zeros((height, width), dtype=np.float32)
+    smoothed = np.empty((height, width), dtype=np.float32)
     sum_i = np.empty(width, dtype=np.float32)
     sum_w = np.empty(width, dtype=np.float32)
     eps = np.float32(np.finfo(np.float32).eps)
@@ -351,9 +351,9 @@ def gradient_runs(smoothed, near):
     """
     height, width = smoothed.shape
     run_offsets, run_starts, run_stops = near
-    grad_v = np.zeros((height, width), dtype=np.float32)
-    grad_u = np.zeros((height, width), dtype=np.float32)
-    magnitude = np.zeros((height, width), dtype=np.float32)
+    grad_v = np.empty((height, width), dtype=np.float32)
+    grad_u = np.empty((height, width), dtype=np.float32)
+    magnitude = np.empty((height, width), dtype=np.float32)
     for r in range(height):
         for i in range(run_offsets[r], run_offsets[r + 1]):
             a, b = run_starts[i], run_stops[i]
