@@ -165,48 +165,44 @@ def nearest_seeds(rows, cols, seed_rows, seed_cols, seed_index, height, width, b
 @numba.njit(cache=True, nogil=True)
 def dilate_runs(runs, radius, extend, width):
     """Union of each row's runs with those of the ``radius`` rows above and
-    below, each widened by ``extend`` columns on both sides (clipped to ``width``)."""
+    below, each widened by ``extend`` columns on both sides (clipped to ``width``).
+
+    As :func:`band_runs`: each widened run adds one interval to each of its
+    ``2 radius + 1`` rows (a difference array), and a running sum per row
+    gives the union, overlapping and touching intervals merged.
+    """
     offsets, starts, stops = runs
     height = offsets.size - 1
+    cover = np.zeros((height, width + 1), dtype=np.int32)
+    row_first = np.full(height, width, dtype=np.int64)
+    row_last = np.full(height, -1, dtype=np.int64)
+    for r in range(height):
+        for i in range(offsets[r], offsets[r + 1]):
+            start, stop = max(starts[i] - extend, 0), min(stops[i] + extend, width)
+            for q in range(max(r - radius, 0), min(r + radius + 1, height)):
+                cover[q, start] += 1
+                cover[q, stop] -= 1
+                row_first[q] = min(row_first[q], start)
+                row_last[q] = max(row_last[q], stop)
     capacity = starts.size * (2 * radius + 1) + 1
     out_offsets = np.zeros(height + 1, dtype=np.int64)
     out_starts = np.empty(capacity, dtype=np.int32)
     out_stops = np.empty(capacity, dtype=np.int32)
-    gathered_starts = np.empty(capacity, dtype=np.int32)
-    gathered_stops = np.empty(capacity, dtype=np.int32)
     n_out = 0
     for r in range(height):
         out_offsets[r] = n_out
-        # Gather the neighbouring rows' runs, sorted by start: insertion sort
-        # (a few runs per row), or a quicksort when there are many.
-        first, last = max(r - radius, 0), min(r + radius + 1, height)
-        n = offsets[last] - offsets[first]
-        if n > 64:
-            order = np.argsort(starts[offsets[first]:offsets[last]])
-            for j in range(n):
-                i = offsets[first] + order[j]
-                gathered_starts[j] = max(starts[i] - extend, 0)
-                gathered_stops[j] = min(stops[i] + extend, width)
-        else:
-            n = 0
-            for i in range(offsets[first], offsets[last]):
-                start, stop = max(starts[i] - extend, 0), min(stops[i] + extend, width)
-                j = n
-                while j > 0 and gathered_starts[j - 1] > start:
-                    gathered_starts[j], gathered_stops[j] = gathered_starts[j - 1], gathered_stops[j - 1]
-                    j -= 1
-                gathered_starts[j], gathered_stops[j] = start, stop
-                n += 1
-        # Merge the overlapping or touching ones.
-        i = 0
-        while i < n:
-            start, stop = gathered_starts[i], gathered_stops[i]
-            i += 1
-            while i < n and gathered_starts[i] <= stop:
-                stop = max(stop, gathered_stops[i])
-                i += 1
-            out_starts[n_out], out_stops[n_out] = start, stop
-            n_out += 1
+        count = 0
+        row = cover[r]
+        for c in range(row_first[r], row_last[r] + 1):
+            step = row[c]
+            if step == 0:
+                continue
+            if count == 0:
+                out_starts[n_out] = c
+            count += step
+            if count == 0:
+                out_stops[n_out] = c
+                n_out += 1
     out_offsets[height] = n_out
     return out_offsets, out_starts[:n_out].copy(), out_stops[:n_out].copy()
 
