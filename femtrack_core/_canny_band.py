@@ -90,9 +90,21 @@ def band_runs(seed_rows, seed_cols, height, width, band_limit):
             first = min(first, seed_first[rs])
             last = max(last, seed_last[rs])
         row_first[r], row_last[r] = max(first - reach, 0), min(last + reach + 1, width)
+    return cover_runs(cover, row_first, row_last, height * ((width + 1) // 2))
+
+
+@numba.njit(cache=True, nogil=True)
+def cover_runs(cover, row_first, row_last, capacity):
+    """The runs where a difference array's running sum per row is positive (columns ``row_first..row_last``).
+
+    ``cover[r, c]``: how many intervals of row ``r`` start at ``c`` less how
+    many end there; overlapping and touching intervals come out merged.
+    ``capacity``: at most that many runs.
+    """
+    height = cover.shape[0]
     offsets = np.zeros(height + 1, dtype=np.int64)
-    starts = np.empty(height * ((width + 1) // 2), dtype=np.int32)
-    stops = np.empty(height * ((width + 1) // 2), dtype=np.int32)
+    starts = np.empty(capacity, dtype=np.int32)
+    stops = np.empty(capacity, dtype=np.int32)
     n_runs = 0
     for r in range(height):
         offsets[r] = n_runs
@@ -184,27 +196,7 @@ def dilate_runs(runs, radius, extend, width):
                 cover[q, stop] -= 1
                 row_first[q] = min(row_first[q], start)
                 row_last[q] = max(row_last[q], stop)
-    capacity = starts.size * (2 * radius + 1) + 1
-    out_offsets = np.zeros(height + 1, dtype=np.int64)
-    out_starts = np.empty(capacity, dtype=np.int32)
-    out_stops = np.empty(capacity, dtype=np.int32)
-    n_out = 0
-    for r in range(height):
-        out_offsets[r] = n_out
-        count = 0
-        row = cover[r]
-        for c in range(row_first[r], row_last[r] + 1):
-            step = row[c]
-            if step == 0:
-                continue
-            if count == 0:
-                out_starts[n_out] = c
-            count += step
-            if count == 0:
-                out_stops[n_out] = c
-                n_out += 1
-    out_offsets[height] = n_out
-    return out_offsets, out_starts[:n_out].copy(), out_stops[:n_out].copy()
+    return cover_runs(cover, row_first, row_last, starts.size * (2 * radius + 1) + 1)
 
 
 @numba.njit(cache=True, nogil=True)

@@ -391,13 +391,10 @@ def clicked_turn_about_long_axis(model, weights, pose: SimilarityTransform, land
         Positive counter-clockwise about the long axis (pointing
         proximally); NaN if an epicondyle was not triangulated.
     """
-    if not isinstance(pose, SimilarityTransform):
-        raise ValueError(f"pose: expected SimilarityTransform, got {type(pose).__name__}")
-    landmarks_3d = as_array("landmarks_3d", landmarks_3d, (len(LANDMARK_NAMES), 3), finite=False)
-    lateral = landmarks_3d[LANDMARK_NAMES.index("lateral_epicondyle")]
-    medial = landmarks_3d[LANDMARK_NAMES.index("medial_epicondyle")]
-    if not (np.all(np.isfinite(lateral)) and np.all(np.isfinite(medial))):
+    clicked = _clicked_epicondyles(pose, landmarks_3d)
+    if clicked is None:
         return float("nan")
+    lateral, medial = clicked
     frame = model_anatomical_frame(model, weights)
     x_axis, long_axis = (pose.rotation * frame.rotation).apply(np.eye(3)[[0, 2]])
     across = medial - lateral if (model.side or "left") == "left" else lateral - medial
@@ -414,29 +411,31 @@ def clicked_origin_offset(model, weights, pose: SimilarityTransform, landmarks_3
 
     Parameters
     ----------
-    model : ShapeModel
-        With the anatomy of :func:`model_anatomical_frame`.
-    weights : (M,) float, mm or None
-    pose : SimilarityTransform
-        Model frame -> world.
-    landmarks_3d : (7, 3) float, mm
-        World landmarks in :data:`LANDMARK_NAMES` order (NaN rows: not
-        triangulated).
+    model, weights, pose, landmarks_3d
+        As :func:`clicked_turn_about_long_axis`'s.
 
     Returns
     -------
     (3,) float, mm
         NaN if an epicondyle was not triangulated.
     """
+    clicked = _clicked_epicondyles(pose, landmarks_3d)
+    if clicked is None:
+        return np.full(3, np.nan)
+    axes = pose * model_anatomical_frame(model, weights)
+    return axes.rotation.inv().apply(0.5 * (clicked[0] + clicked[1]) - axes.translation)
+
+
+def _clicked_epicondyles(pose, landmarks_3d):
+    """``(lateral, medial)`` (3,) mm of clicked world landmarks, ``None`` if either was not triangulated (checked)."""
     if not isinstance(pose, SimilarityTransform):
         raise ValueError(f"pose: expected SimilarityTransform, got {type(pose).__name__}")
     landmarks_3d = as_array("landmarks_3d", landmarks_3d, (len(LANDMARK_NAMES), 3), finite=False)
-    epicondyles = [LANDMARK_NAMES.index("lateral_epicondyle"), LANDMARK_NAMES.index("medial_epicondyle")]
-    clicked = landmarks_3d[epicondyles]
-    if not np.all(np.isfinite(clicked)):
-        return np.full(3, np.nan)
-    axes = pose * model_anatomical_frame(model, weights)
-    return axes.rotation.inv().apply(clicked.mean(axis=0) - axes.translation)
+    lateral = landmarks_3d[LANDMARK_NAMES.index("lateral_epicondyle")]
+    medial = landmarks_3d[LANDMARK_NAMES.index("medial_epicondyle")]
+    if not (np.all(np.isfinite(lateral)) and np.all(np.isfinite(medial))):
+        return None
+    return lateral, medial
 
 
 def measure_shaft_axis(vertices, distal_points=None):
