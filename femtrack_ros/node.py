@@ -60,6 +60,7 @@ from femtrack_ros import topics
 from femtrack_ros.conversions import ConversionError
 from femtrack_ros.parameters import BY_NAME, SPECS, NodeConfig, ParameterError, config_from_values, help_text
 from femtrack_ros.processing import FrameOutputs, FrameProcessor, InputAssembler, PairedFrame
+from femtrack_ros.shutdown import is_shutdown_race
 from femtrack_ros.sync import PublicationGaps
 
 NODE_NAME = topics.NODE_NAME
@@ -484,6 +485,9 @@ def main(args=None) -> int:
         return 1  # the node logged it
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError as error:
+        if not is_shutdown_race(error):
+            raise
     finally:
         if node is not None:
             node.destroy_node()

@@ -21,6 +21,7 @@ from rclpy.executors import SingleThreadedExecutor
 from _ros_env import REPO, domain_for, loopback_environment, loopback_process_environment
 
 from femtrack_ros import topics
+from femtrack_ros.shutdown import is_shutdown_race
 
 DOMAIN = domain_for("test_lifecycle")
 NODE = f"{topics.DEFAULT_NAMESPACE}/{topics.NODE_NAME}"
@@ -112,3 +113,19 @@ def test_parameters_set_from_another_process_are_applied_or_refused(client):
     assert result.successful, result.reason
     result = set_parameter("band_px", type=ParameterType.PARAMETER_DOUBLE, double_value=0.5)
     assert not result.successful and "band_px" in result.reason
+
+
+def test_the_wait_set_error_of_a_signal_shutdown_is_told_from_other_errors():
+    """rclpy's race of a signal's shutdown with the executor's wait set is a shutdown; other errors are not."""
+    with loopback_process_environment(DOMAIN):
+        context = rclpy.Context()
+        rclpy.init(context=context)
+    race = RuntimeError("failed to initialize wait set: the given context is not valid, either rcl_init() was not "
+                        "called or rcl_shutdown() was called., at ./src/rcl/wait.c:130")
+    try:
+        assert not is_shutdown_race(race, context)  # the context is still up: a real error
+    finally:
+        rclpy.shutdown(context=context)
+    assert is_shutdown_race(race, context)
+    assert not is_shutdown_race(RuntimeError("failed to create subscription"), context)
+    assert not is_shutdown_race(ValueError("the given context is not valid"), context)

@@ -52,6 +52,7 @@ from femtrack_ros.bag import (
     reindex_bag,
     subscription_qos_for_publishers,
 )
+from femtrack_ros.shutdown import is_shutdown_race
 
 DISCOVERY_PERIOD_S = 0.1  # rosbag2's default topic polling interval
 DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock default
@@ -302,6 +303,9 @@ def _play(args: argparse.Namespace) -> int:
         node.finish(args.wait_for_all_acked)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except RuntimeError as error:
+        if not is_shutdown_race(error):
+            raise
     finally:
         if node is not None:
             print(f"Published {node.published} messages from {args.bag}")

@@ -32,6 +32,7 @@ from rclpy.node import Node
 from rclpy.topic_or_service_is_hidden import topic_or_service_is_hidden
 
 from femtrack_ros.bag import BagError, message_class, subscription_qos_for_publishers
+from femtrack_ros.shutdown import is_shutdown_race
 
 DISCOVERY_TIME_S = 1.0  # `list` and `info` let discovery run at least this long
 SETTLE_INTERVAL_S = 0.5  # ... and then until the topics are unchanged over SETTLE_INTERVALS intervals
@@ -346,6 +347,10 @@ def main(argv: list[str]) -> int:
         print(f"femtrack topic {args.command}: error: {error}", file=sys.stderr)
         return 1
     except (KeyboardInterrupt, ExternalShutdownException):
+        return 0
+    except RuntimeError as error:
+        if not is_shutdown_race(error):
+            raise
         return 0
     finally:
         if node is not None:
