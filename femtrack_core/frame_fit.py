@@ -391,8 +391,9 @@ class FrameFitting:
         if not np.isfinite(turn):
             return "", (f"{NOT_VERIFIED}: the shape was fitted without {source} (not both "
                         f"clicked in both views); {trade}")
+        # Both readings come from the same clicked epicondyles: the offset is finite with the turn.
         reach = self._config.ok_max_error_mm - CLICKED_ORIGIN_MARGIN_MM
-        if np.all(np.isfinite(offset)) and np.abs(offset).max() > reach:
+        if np.abs(offset).max() > reach:
             axis = "XYZ"[int(np.argmax(np.abs(offset)))]
             return (f"frame 0's fit, with the shape, disagrees with {source}: their midpoint (the anatomical origin) "
                     f"lies {np.abs(offset).max():.1f} mm from the fit's along {axis} (ok_max_error_mm "
