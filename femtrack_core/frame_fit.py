@@ -51,8 +51,14 @@ CLICKED_TURN_MARGIN_DEG = 1.0
 #: within 0.45 mm of minus the fit's true error.
 CLICKED_ORIGIN_MARGIN_MM = 0.5
 
-__all__ = ["CLICKED_ORIGIN_MARGIN_MM", "CLICKED_TURN_MARGIN_DEG", "NOT_VERIFIED", "FrameFitting", "pose_step",
-           "support_rank"]
+#: How far paper mode's local judging fit may itself be off (deg, mm): a GA pose farther than
+#: ``ok_max_error_deg`` / ``ok_max_error_mm`` less these from that fit's optimum is not trusted
+#: (``FrameFitting._judge_paper_pose``).
+LOCAL_OPTIMUM_MARGIN_DEG = 1.0
+LOCAL_OPTIMUM_MARGIN_MM = 1.0
+
+__all__ = ["CLICKED_ORIGIN_MARGIN_MM", "CLICKED_TURN_MARGIN_DEG", "LOCAL_OPTIMUM_MARGIN_DEG", "LOCAL_OPTIMUM_MARGIN_MM",
+           "NOT_VERIFIED", "FrameFitting", "pose_step", "support_rank"]
 
 
 class FrameFitting:
@@ -90,18 +96,20 @@ class FrameFitting:
             outer = near[self._topology.edges].any(axis=1)
         return outer
 
-    def _edges(self, views, images, prepared, *, band_px: float | None = None, pose=None) -> tuple:
+    def _edges(self, views, images, prepared, *, band_px: float | None = None, pose=None,
+               polarity: bool | None = None) -> tuple:
         """Each view's edge pixels ``(u, v)`` (Z order) and their unit gradients, in a band around the prediction.
 
         Canny edges (:func:`femtrack_core.contours.band_edges`) of the
         bone-bright reading of each image inside its field of view, within
-        ``band_px`` of the outline of the current pose (or ``pose``); in default mode only
-        those whose gradient agrees with the outline's (bright inside). The
+        ``band_px`` of the outline of the current pose (or ``pose``); in default mode (or with
+        ``polarity``) only those whose gradient agrees with the outline's (bright inside). The
         two views run in two threads (the edge kernel releases the GIL).
         """
         config = self._config
         band_px = config.band_px if band_px is None else band_px
-        test_polarity = config.mode == "default" and config.edge_polarity_min_cosine is not None
+        polarity = config.mode == "default" if polarity is None else polarity
+        test_polarity = polarity and config.edge_polarity_min_cosine is not None
         world = (self._pose if pose is None else pose).apply(self._vertices)
 
         def edges(index):
@@ -178,6 +186,53 @@ class FrameFitting:
                            elapsed := time.perf_counter() - started,
                            {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
                            check.support, check.region_agreement, determinacy=self._determinacy(refinement))
+
+    def _judge_paper_pose(self, views, result: FrameResult, images=None, prepared=None) -> FrameResult:
+        """Paper mode's GA pose judged by the default mode's fit from it (the published pose stays the GA's).
+
+        The GA stops after its generations wherever it is, and its edges (no
+        polarity test, the wide band only) let clutter hold it: nothing says
+        how far its pose is from what the images support, nor how well the
+        views determine it (measured on the squat sequences of S12 and S20: a
+        pose 3.1 deg off with every image test passed, and a local fit of the
+        GA's own edges from it moved only 1.4 deg). The default mode's fit from
+        it measures both: the local fit on the edges of the model's polarity
+        in the band around it, then on those of the fine band around that
+        (without ``images``: on the frame's contours, all the evidence there
+        is). A GA pose farther than
+        ``ok_max_error_deg`` less :data:`LOCAL_OPTIMUM_MARGIN_DEG` (or
+        ``ok_max_error_mm`` less :data:`LOCAL_OPTIMUM_MARGIN_MM`) from that
+        fit is LOST (the image tests passed); the determinacy is the fit's.
+        The judging work is not the GA's (not in the frame's generations and
+        evaluations); its time is in the frame's.
+        """
+        config = self._config
+        started = time.perf_counter()
+        pose, refinement = result.pose, None
+        for band_px in (config.band_px, config.fine_band_px):
+            observations = [ContourObservation(view, contour) for view, contour in zip(views, result.contours)] if (
+                images is None) else [ContourObservation(view, contour) for view, (contour, _) in zip(
+                    views, self._edges(views, images, prepared, band_px=band_px, pose=pose, polarity=True))]
+            few = [(name, len(o.contour)) for name, o in zip("ab", observations)
+                   if len(o.contour) < config.min_contour_pixels]
+            if few:
+                return dataclasses.replace(result, passed_image_tests=True, lost_reason=(
+                    f"the GA's pose is not judged: view {few[0][0]}: only {few[0][1]} edge pixels of the model's "
+                    f"polarity within {band_px:g} px of the outline (min_contour_pixels "
+                    f"{config.min_contour_pixels})"), elapsed=result.elapsed + time.perf_counter() - started)
+            refinement = self._refine(observations, pose, WorkCounter(), fit_scale=True)
+            pose = refinement.pose
+        turned, moved = pose_step(result.pose, pose, self._vertices)
+        judged = dataclasses.replace(result, determinacy=self._determinacy(refinement),
+                                     elapsed=result.elapsed + time.perf_counter() - started)
+        if turned <= config.ok_max_error_deg - LOCAL_OPTIMUM_MARGIN_DEG and (
+                moved <= config.ok_max_error_mm - LOCAL_OPTIMUM_MARGIN_MM):
+            return judged
+        return dataclasses.replace(judged, passed_image_tests=True, lost_reason=(
+            f"the GA's pose is not settled: the default mode's fit from it turned it {turned:.1f} deg and moved it "
+            f"{moved:.1f} mm (ok_max_error_deg {config.ok_max_error_deg:g} / ok_max_error_mm "
+            f"{config.ok_max_error_mm:g}, less {LOCAL_OPTIMUM_MARGIN_DEG:g} / {LOCAL_OPTIMUM_MARGIN_MM:g} for that "
+            f"fit's own error)"))
 
     def _refine_in_fine_band(self, views, images, prepared, result: FrameResult) -> FrameResult:
         """The default mode's last step: the pose refined on the edges within ``fine_band_px`` of itself.

@@ -62,12 +62,13 @@ class FrameResult:
         itself (:meth:`~femtrack_core.tracker.FemurTracker.track_images`; ``""`` on every other frame), e.g.
         ``"global search: 2000 orientations, 3 candidates fitted, 6.1 s; left knee"``.
     determinacy : Determinacy
-        Default mode: how well the two views determine the pose
-        (:func:`~femtrack_core.loss_detection.pose_determinacy`; not measured in paper mode).
+        How well the two views determine the pose
+        (:func:`~femtrack_core.loss_detection.pose_determinacy`; paper mode: at the fit that judges the GA's pose).
     passed_image_tests : bool
         Lost by a test of the track, not of this frame's images: the views do
         not determine the pose (:func:`~femtrack_core.loss_detection.check_determinacy`),
-        or the shape was fitted at a frame 0 that was lost. The pose passed
+        the shape was fitted at a frame 0 that was lost, or (paper mode) the
+        default mode's fit from the GA's pose moved it away. The pose passed
         the image tests, and the next frame starts from it.
     clicked_turn_deg : float, deg
         Frame 0 of clicks: how far the clicked epicondyles turn the fit's

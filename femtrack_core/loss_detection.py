@@ -106,7 +106,7 @@ class Determinacy:
     axis: np.ndarray
 
 
-#: A pose whose determinacy was not measured (paper mode, contours without a local fit).
+#: A pose whose determinacy was not measured (no local fit: a frame lost before it, or paper mode's GA pose unjudged).
 NOT_MEASURED = Determinacy(float("nan"), "", np.full(3, np.nan))
 
 
