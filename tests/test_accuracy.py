@@ -100,6 +100,8 @@ def test_the_moving_femur_has_no_false_ok_in_l0_f(nominal_runs):
     from femtrack_core.validation.report import status_summary
     summary = status_summary([nominal_runs["L0-F"]])
     assert summary["false_ok"] == 0 and summary["true_ok_rate"] == 1.0, nominal_runs["L0-F"]["reasons"]
+    # The clicks started it and it never lost the femur: the tracker did not search for it.
+    assert nominal_runs["L0-F"]["initialisation"] == [""] * len(nominal_runs["L0-F"]["status"])
 
 
 def test_the_moving_femur_has_no_false_ok_in_l0_l10(nominal_runs):
@@ -220,17 +222,20 @@ def test_a_run_without_clicks_is_reported_beside_the_same_sequence_with_clicks(t
                "mode": "default", "status": ["INITIALISING", "OK"], "errors": [[0.1] * 6, [0.2] * 6],
                "cpu_s": [7.0, 0.1], "end_to_end_s": [5.0, 0.1], "reasons": ["", ""], "revision": "abc"}
     near = dict(clicked, clicks=False, errors=[[1.6, 0.1, 0.1, 0.1, 2.0, 0.1], [0.2] * 6],
-                end_to_end_s=[9.0, 0.1], cpu_s=[12.0, 0.1])
+                end_to_end_s=[9.0, 0.1], cpu_s=[12.0, 0.1], initialisation=["global search: ...", ""])
     slow = dict(near, end_to_end_s=[12.0, 0.1])
     lost = dict(near, status=["LOST", "INITIALISING"], reasons=["automatic initialisation: no candidate", ""],
-                errors=[[90.0] * 6, [0.2] * 6])
-    # LOST only because the SSM shape fitted without clicks is not verified: the search found the pose.
-    unverified = dict(near, status=["LOST", "LOST"], reasons=["not verified about the long axis: ...", ""])
+                errors=[[90.0] * 6, [0.2] * 6], initialisation=["", "global search: ..."])
+    # LOST only because the SSM shape fitted without clicks is not verified: the search found the pose, and
+    # found it again at frame 1 (a re-acquisition too, though not published).
+    unverified = dict(near, status=["LOST", "LOST"], reasons=["not verified about the long axis: ...", ""],
+                      initialisation=["global search: ...", "global search: ..."])
     rows = automatic_rows([near, slow, lost, unverified], [clicked])
     assert [row["agrees"] for row in rows] == [True, False, False, True]
     assert rows[0]["difference"] == pytest.approx((1.5, 1.9))
     assert rows[2]["frame0"] == {"status": "LOST", "reason": "automatic initialisation: no candidate"}
     assert rows[2]["reacquired"] == 1 and rows[2]["status"]["false_ok"] == 0
+    assert [row["reacquired"] for row in rows] == [0, 0, 1, 1]
     readme = write_report([clicked, near], tmp_path, "command", {})
     text = readme.read_text()
     assert "## Automatic initialisation" in text and "Good sequences: 1 of 1 agree" in text

@@ -276,7 +276,7 @@ def automatic_rows(automatic: list, clicked: list) -> list:
         (frame 0 found within :data:`AUTO_AGREEMENT` of the clicks' pose
         in at most :data:`AUTO_MAX_S`: published, or LOST only because its
         fitted shape is not verified about the long axis), ``reacquired`` (later frames
-        initialised again), ``status`` (:func:`status_summary` of the
+        where the tracker found the femur itself again, trusted or not), ``status`` (:func:`status_summary` of the
         automatic run).
     """
     by_key = {_sequence_key(run): run for run in clicked}
@@ -299,7 +299,7 @@ def automatic_rows(automatic: list, clicked: list) -> list:
                      "difference": difference,
                      "agrees": bool(found and difference is not None and difference[0] <= AUTO_AGREEMENT[0]
                                     and difference[1] <= AUTO_AGREEMENT[1] and times[0] <= AUTO_MAX_S),
-                     "reacquired": sum(status == "INITIALISING" for status in run["status"][1:]),
+                     "reacquired": sum(bool(found) for found in run["initialisation"][1:]),
                      "status": status_summary([run])})
     return rows
 
@@ -313,8 +313,8 @@ def _automatic_lines(rows: list) -> list:
              f"*Agrees*: frame 0 found within {AUTO_AGREEMENT[0]:g} deg / {AUTO_AGREEMENT[1]:g} mm of the clicks' "
              f"pose in <= {AUTO_MAX_S:g} s (wall clock, the tracker on both cores): published, or `LOST` only because "
              f"an SSM shape fitted without clicks is not verified about the long axis (then no frame is published). "
-             "*Re-acquired*: later frames "
-             "initialised from the images again.",
+             "*Re-acquired*: later frames where the tracker found the femur in the images again (published "
+             "or not).",
              "", "| condition | sequence | frame 0 | apart (deg / mm) | frame 0 s: auto (CPU) / clicks | agrees | "
              "re-acquired | not published | false OK | true OK |", "|---" * 10 + "|"]
     for row in rows:

@@ -73,7 +73,9 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: boo
         message), ``support`` and ``region_agreement`` per view, ``determinacy_mm``
         (:attr:`~femtrack_core.loss_detection.Determinacy.rise_mm`), ``mean_distance_mm``, ``scale``,
         ``predicted_sd`` (mm, mm, mm, deg, deg, deg; 0 where not estimated),
-        ``pose`` (the tracked ``[s R | t]``, (3, 4) row by row, mm), each
+        ``pose`` (the tracked ``[s R | t]``, (3, 4) row by row, mm),
+        ``initialisation`` (:attr:`~femtrack_core.frame_result.FrameResult.initialisation`:
+        how the tracker found the femur itself in this frame, ``""`` if it did not), each
         ``None`` on a frame that was not tracked (``BAD_INPUT``,
         ``WAITING_FOR_LANDMARKS``: refused clicks); and ``initial_error``
         (6,) of the landmark initialisation and ``surface``
@@ -91,7 +93,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: boo
            "lost": [], "status": [], "reasons": [], "support": [], "region_agreement": [], "determinacy_mm": [],
            "mean_distance_mm": [],
            "scale": [], "predicted_sd": [],
-           "pose": [], "initial_error": None, "surface": None}
+           "pose": [], "initialisation": [], "initial_error": None, "surface": None}
     calibrated = [None, None]  # projection matrix of each view's last calibration message
     for frame in sequence.frames:
         stamp = ns_to_stamp(_FIRST_STAMP_NS + int(round(frame.stamp * 1e9)))
@@ -127,7 +129,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: boo
             # Not tracked (the clicks refused, BAD_INPUT, or still waiting for valid ones): no pose to judge.
             run["reasons"].append(outputs.state.message)
             for key in ("elapsed_s", "errors", "lost", "support", "region_agreement", "determinacy_mm",
-                        "mean_distance_mm", "scale", "pose", "predicted_sd"):
+                        "mean_distance_mm", "scale", "pose", "predicted_sd", "initialisation"):
                 run[key].append(None)
             for stage in STAGES:
                 run["stages"][stage].append(None)
@@ -166,6 +168,7 @@ def run_sequence(sequence, model: ShapeModel, config: NodeConfig, *, clicks: boo
         run["mean_distance_mm"].append(float(result.mean_distance))
         run["scale"].append(float(result.pose.scale))
         run["pose"].append(result.pose.as_matrix()[:3].ravel().tolist())
+        run["initialisation"].append(result.initialisation)
         sd = np.sqrt(np.clip(np.diag(result.covariance), 0.0, None))
         run["predicted_sd"].append(np.concatenate([sd[:3], np.degrees(sd[3:])]).tolist())
         if progress is not None:
