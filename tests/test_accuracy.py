@@ -214,6 +214,22 @@ def test_runs_name_their_revision_and_configuration_and_a_report_is_of_one_revis
         write_report([run, dict(run, revision="def")], tmp_path, "command", {})
 
 
+def test_each_mode_gets_its_own_condition_table(tmp_path):
+    from femtrack_core.validation.report import condition_rows, write_report
+    good = {"patient": PATIENT, "variant": "squat", "condition": "bone_dark", "setup": "L0-F", "shape": "CT",
+            "mode": "default", "status": ["INITIALISING", "OK"], "errors": [[0.1] * 6, [0.2] * 6],
+            "cpu_s": [1.0, 0.1], "end_to_end_s": [1.0, 0.1], "reasons": ["", ""], "revision": "abc"}
+    runs = [good, dict(good, condition="rig_combined"), dict(good, mode="paper"),
+            dict(good, mode="paper", condition="rig_combined", errors=[[0.1] * 6, [3.5] + [0.2] * 5])]
+    rows = condition_rows(runs)
+    assert [(row["mode"], row["condition"]) for row in rows] == [
+        ("default", "bone_dark"), ("default", "rig_combined"), ("paper", "bone_dark"), ("paper", "rig_combined")]
+    assert [row["status"]["false_ok"] for row in rows] == [0, 0, 0, 1]
+    text = write_report(runs, tmp_path, "command", {}).read_text()
+    assert "## Conditions (good sequences): squat variant, default mode" in text
+    assert "## Conditions (good sequences): squat variant, paper mode" in text
+
+
 def test_a_run_without_clicks_is_reported_beside_the_same_sequence_with_clicks(tmp_path):
     import json
 

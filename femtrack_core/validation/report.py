@@ -26,6 +26,7 @@ neither.
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -237,22 +238,25 @@ def _status_cells(status: dict) -> str:
 
 
 def condition_rows(runs: list) -> list:
-    """One row per condition (default mode; all set-ups and shapes pooled), in run order; ``[]`` for nominal runs only.
+    """One row per mode and condition (all set-ups and shapes pooled), in run order; ``[]`` for nominal runs only.
 
-    The conditions' variant is the one whose runs have conditions other than nominal.
+    The conditions' variant is the one whose runs have conditions other than
+    nominal; a mode appears if it has runs of such a condition.
     """
     variants = {r["variant"] for r in runs if r.get("condition", "nominal") != "nominal"}
     if len(variants) != 1:
         return []
     variant = variants.pop()
-    selected = [r for r in runs if r["variant"] == variant and r["mode"] == "default"]
-    names = list(dict.fromkeys(r.get("condition", "nominal") for r in selected))
     rows = []
-    for name in names:
-        group = [r for r in selected if r.get("condition", "nominal") == name]
-        rows.append({"condition": name, "variant": variant, "negative": bool(group[0].get("negative", False)),
-                     "status": status_summary(group),
-                     "per_group": {f"{r['patient']} {r['shape']}({r['setup']})": status_summary([r]) for r in group}})
+    for mode in sorted({r["mode"] for r in runs if r["variant"] == variant
+                        and r.get("condition", "nominal") != "nominal"}):
+        selected = [r for r in runs if r["variant"] == variant and r["mode"] == mode]
+        for name in dict.fromkeys(r.get("condition", "nominal") for r in selected):
+            group = [r for r in selected if r.get("condition", "nominal") == name]
+            rows.append({"condition": name, "variant": variant, "mode": mode,
+                         "negative": bool(group[0].get("negative", False)), "status": status_summary(group),
+                         "per_group": {f"{r['patient']} {r['shape']}({r['setup']})": status_summary([r])
+                                       for r in group}})
     return rows
 
 
@@ -392,11 +396,13 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict, des
                         lines.append(f"| {shape}({setup}) | " + _status_cells(status_summary(group)) + " |")
             lines.append("")
     if conditions:
-        for negative, title in ((False, "Conditions (good sequences)"), (True, "Negative set")):
-            rows = [row for row in conditions if row["negative"] == negative]
+        for (negative, title), mode in itertools.product(((False, "Conditions (good sequences)"),
+                                                          (True, "Negative set")),
+                                                         sorted({row["mode"] for row in conditions})):
+            rows = [row for row in conditions if row["negative"] == negative and row["mode"] == mode]
             if not rows:
                 continue
-            lines += [f"## {title}: {rows[0]['variant']} variant, default mode, set-ups and shapes pooled", "",
+            lines += [f"## {title}: {rows[0]['variant']} variant, {mode} mode, set-ups and shapes pooled", "",
                       "| condition " + _status_header()[0] + " what changes |", "|---" * 12 + "|"]
             for row in rows:
                 lines.append(f"| {row['condition']} | " + _status_cells(row["status"])

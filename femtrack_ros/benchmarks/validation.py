@@ -2,7 +2,7 @@
 
 ``python -m femtrack_ros.benchmarks.validation [--patients S05 S13 S21] [--frames 11]
 [--squat-frames 20] [--modes paper default] [--variants squat static flexion]
-[--conditions nominal bone_dark ...] [--no-clicks] [--image-size 1024] [--resume]
+[--conditions nominal bone_dark ...] [--condition-modes default paper] [--no-clicks] [--image-size 1024] [--resume]
 [--report-only] [--output DIR] [--work DIR]`` (``make benchmark`` runs it all and writes the report to
 ``docs/benchmark``).
 
@@ -12,7 +12,8 @@ squat, a femur moving relative to the rig, is the headline; the static one
 is the published protocol, whose femur does not move) x modes; on the squat
 variant (``--condition-variant``) also every condition of
 :mod:`femtrack_core.validation.conditions` (images, the other knee,
-calibration and click errors, shapes that are not the phantom's mesh, the negative set), in the node's default mode. Each sequence is fed through the node's
+calibration and click errors, shapes that are not the phantom's mesh, the negative set), in the node's default mode
+(or ``--condition-modes``). Each sequence is fed through the node's
 processing path with the node's default parameters plus the condition's
 (:func:`femtrack_ros.benchmarks.driver.run_sequence`), and the report
 (:mod:`femtrack_core.validation.report`) goes to ``--output``.
@@ -71,7 +72,9 @@ def main(argv=None) -> int:
                         "(paper: 11)")
     parser.add_argument("--squat-frames", type=int, default=20, help="time steps of the squat variant")
     parser.add_argument("--modes", nargs="+", default=list(MODES), choices=MODES,
-                        help="modes of the nominal sequences (the conditions run in the default mode)")
+                        help="modes of the nominal sequences")
+    parser.add_argument("--condition-modes", nargs="+", default=["default"], choices=MODES,
+                        help="modes of the conditions' sequences (default: the default mode)")
     parser.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     parser.add_argument("--conditions", nargs="+", default=list(CONDITIONS), choices=list(CONDITIONS),
                         help="conditions measured on --condition-variant (default: all)")
@@ -112,7 +115,7 @@ def main(argv=None) -> int:
             if arguments.no_clicks:
                 conditions = [name for name in conditions if not CONDITIONS[name].only_clicks]
             for condition in conditions:
-                modes = arguments.modes if condition == "nominal" else ["default"]
+                modes = arguments.modes if condition == "nominal" else arguments.condition_modes
                 jobs += [(patient, variant, condition, setup, shape, mode) for setup in arguments.setups
                          for shape in arguments.shapes if shape in CONDITIONS[condition].shapes for mode in modes]
 
