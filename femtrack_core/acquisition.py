@@ -166,8 +166,7 @@ class AutomaticInitialisation:
         """What a fit changes: pose, frame index, shape, trust of the start, model, random state, polarity decisions."""
         return {"pose": self._pose,
                 "frame_index": self._frame_index, "weights": self._weights.copy(), "vertices": self._vertices,
-                "shape_fixed": self._shape_fixed, "untrusted_shape": self._untrusted_shape,
-                "unverified_shape": self._unverified_shape, "refused_by_start": self._refused_by_start,
+                "shape_fixed": self._shape_fixed, "shape_trust": self._shape_trust,
                 "start_untrusted": self._start_untrusted, "side": self._side,
                 "model": self._model,
                 "topology": self._topology, "rng": copy.deepcopy(self._rng.bit_generator.state),
@@ -177,8 +176,7 @@ class AutomaticInitialisation:
         self._pose, self._frame_index = state["pose"], state["frame_index"]
         self._weights, self._vertices, self._shape_fixed = state["weights"].copy(), state["vertices"], \
             state["shape_fixed"]
-        self._untrusted_shape, self._start_untrusted = state["untrusted_shape"], state["start_untrusted"]
-        self._unverified_shape, self._refused_by_start = state["unverified_shape"], state["refused_by_start"]
+        self._shape_trust, self._start_untrusted = state["shape_trust"], state["start_untrusted"]
         self._side, self._model, self._topology = state["side"], state["model"], state["topology"]
         self._rng.bit_generator.state = copy.deepcopy(state["rng"])
         self._imaging = copy.deepcopy(state["imaging"])

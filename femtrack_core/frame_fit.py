@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from dataclasses import dataclass
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -57,8 +58,46 @@ CLICKED_ORIGIN_MARGIN_MM = 0.5
 LOCAL_OPTIMUM_MARGIN_DEG = 1.0
 LOCAL_OPTIMUM_MARGIN_MM = 1.0
 
+#: What frame 0's fit is checked against when the track started from clicks (their triangulated epicondyles).
+CLICKED_EPICONDYLES = "the clicked epicondyles"
+
 __all__ = ["CLICKED_ORIGIN_MARGIN_MM", "CLICKED_TURN_MARGIN_DEG", "LOCAL_OPTIMUM_MARGIN_DEG", "LOCAL_OPTIMUM_MARGIN_MM",
            "NOT_VERIFIED", "FrameFitting", "pose_step", "support_rank"]
+
+
+@dataclass(frozen=True)
+class TrackStart:
+    """What a track started from (the tracker's ``None``: neither, the automatic initialisation).
+
+    Attributes
+    ----------
+    landmarks : (7, 3) float, mm, or None
+        The clicks' triangulated landmarks (world), whose epicondyles check
+        frame 0's fit with its shape; ``None``: an initial pose, which
+        vouches for the turn about the long axis itself.
+    """
+
+    landmarks: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class ShapeTrust:
+    """Why the poses of a shape fitted at frame 0 are not trusted (``""`` each: they are), kept with the shape.
+
+    Attributes
+    ----------
+    frame0_lost : str
+        That frame 0 was lost: its reason.
+    unverified : str
+        Nothing checked the fit's turn about the long axis
+        (:meth:`FrameFitting._check_against_start`).
+    refused_by_start : str
+        The track's start (its clicked epicondyles) refused that fit.
+    """
+
+    frame0_lost: str = ""
+    unverified: str = ""
+    refused_by_start: str = ""
 
 
 class FrameFitting:
@@ -384,25 +423,25 @@ class FrameFitting:
                     f"{spread[:3].max():g} deg, {spread[3:6].max():g} mm): the images and the start disagree and "
                     f"the shape may have absorbed the difference (clicks off?)"))
         measurable = not result.lost and self._frame_index == 0 and has_anatomical_frame(self._model)
-        if measurable and self._start_landmarks is not None and self._start_landmarks[0] is not None:
+        if measurable and self._start is not None and self._start.landmarks is not None:
             # Frame 0 of clicks, any shape: what the silhouettes cannot check, measured once (the node shows it).
-            clicked = self._start_landmarks[0]
+            clicked = self._start.landmarks
             result = dataclasses.replace(
                 result, clicked_turn_deg=clicked_turn_about_long_axis(self._model, self._weights, result.pose, clicked),
                 clicked_origin_mm=clicked_origin_offset(self._model, self._weights, result.pose, clicked))
         if fitted_shape:
-            # All three kept as long as this shape is (until a reset or the next frame 0 fits it again).
-            self._refused_by_start, self._unverified_shape = (
-                self._check_against_start(result.clicked_turn_deg, result.clicked_origin_mm) if measurable
-                else ("", ""))
-            if self._refused_by_start:
-                result = dataclasses.replace(result, passed_image_tests=True, lost_reason=self._refused_by_start)
-            self._untrusted_shape = result.lost_reason
+            # Kept as long as this shape is (until a reset or the next frame 0 fits it again).
+            refused, unverified = (self._check_against_start(result.clicked_turn_deg, result.clicked_origin_mm)
+                                   if measurable else ("", ""))
+            if refused:
+                result = dataclasses.replace(result, passed_image_tests=True, lost_reason=refused)
+            self._shape_trust = ShapeTrust(result.lost_reason, unverified, refused)
         if result.lost:
             return result
         reason = check_determinacy(result.determinacy, views, result.pose.translation, self._config)
-        if not reason and self._untrusted_shape:
-            reason = f"the shape fitted at frame 0 is not trusted: that frame was lost ({self._untrusted_shape})"
+        if not reason and self._shape_trust.frame0_lost:
+            reason = (f"the shape fitted at frame 0 is not trusted: that frame was lost "
+                      f"({self._shape_trust.frame0_lost})")
         return dataclasses.replace(result, lost_reason=reason, passed_image_tests=True) if reason else result
 
     def _check_against_start(self, turn: float, offset) -> tuple[str, str]:
@@ -438,10 +477,10 @@ class FrameFitting:
         trade = (f"the silhouettes can trade a turn of the femur about its long axis for the fitted shape (measured: "
                  f"held-out femurs 6-8 deg off with every image test passed), and nothing checked this fit's turn "
                  f"to within ok_max_error_deg {limit:g}; click both epicondyles in both views, or track a CT shape")
-        if self._start_landmarks is None:
+        if self._start is None:
             return "", f"{NOT_VERIFIED}: the shape was fitted from the images alone; {trade}"
-        landmarks, source = self._start_landmarks
-        if landmarks is None:
+        source = CLICKED_EPICONDYLES
+        if self._start.landmarks is None:
             return "", ""  # an initial pose: it vouches for the turn (only the GA-spread test above checks it)
         if not np.isfinite(turn):
             return "", (f"{NOT_VERIFIED}: the shape was fitted without {source} (not both "

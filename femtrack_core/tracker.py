@@ -52,7 +52,7 @@ import numpy as np
 
 from femtrack_core._checks import as_array
 from femtrack_core.acquisition import AutomaticInitialisation
-from femtrack_core.frame_fit import FrameFitting, pose_step
+from femtrack_core.frame_fit import FrameFitting, ShapeTrust, TrackStart, pose_step
 from femtrack_core.frame_result import FrameResult
 from femtrack_core.geometry import XRayView
 from femtrack_core.imaging import ImagePreparation
@@ -105,14 +105,10 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._imaging = ImagePreparation(config.image_polarity, config.field_of_view)
         self._rng = np.random.default_rng(config.seed)
         self._pose: SimilarityTransform | None = None
-        # What this track started from: ((7, 3) world mm landmarks or None, and what gave them): clicks, whose
-        # triangulated epicondyles check frame 0's fit with its shape, or an initial pose (None: no landmarks);
-        # None: neither (the automatic initialisation). Why that fit was refused ("": it was not).
-        self._start_landmarks = None
-        self._refused_by_start = ""
-        # Why the poses of a shape fitted at frame 0 are not trusted about the long axis ("": they are checked):
-        # no start landmarks verified that fit's epicondyles (see FrameFitting._check_against_start).
-        self._unverified_shape = ""
+        # What this track started from (None: neither clicks nor an initial pose, the automatic initialisation).
+        self._start: TrackStart | None = None
+        # Why the poses of a shape fitted at frame 0 are not trusted (see FrameFitting._judge_track).
+        self._shape_trust = ShapeTrust()
         self._frame_index = 0
         self._executor: ThreadPoolExecutor | None = None
         # Per view, the interior edges the local optimiser fits this frame (None: all).
@@ -122,8 +118,6 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._lost_in_row = 0
         self._started = False
         self._scale = 1.0
-        # Why the frame 0 the shape was fitted at was lost ("": it was not, or no shape was fitted).
-        self._untrusted_shape = ""
         # initialisation "auto": why an earlier fit of this femur is not trusted (its shape implausible, or the
         # clicks disagreeing with it): then not searched again.
         self._distrusted_fit = ""
@@ -181,8 +175,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         (With ``initialisation="auto"`` the next frame of :meth:`track_images` finds the femur itself.)
         """
         self._pose = None
-        self._start_landmarks = None
-        self._refused_by_start = ""
+        self._start = None
+        # A known shape is never fitted, so nothing ever distrusts it; a fitted one belongs to this track.
+        self._shape_trust = ShapeTrust()
         self._frame_index = 0
         self._lost_in_row = 0
         self._started = False
@@ -195,7 +190,6 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             # A shape fitted at frame 0 belongs to that track (the next frame 0 fits it again).
             self._weights, self._shape_fixed = np.zeros(len(self._model.variances)), False
             self._vertices = self._model.instance(self._weights)
-            self._untrusted_shape = self._unverified_shape = ""
 
     def initialise(self, views, landmarks_a, landmarks_b) -> InitialPose:
         """Landmark initialisation (paper Sect. 2.2, Eq. 3--4), from any 4 or more of the model's landmarks.
@@ -238,7 +232,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._use_model(initial.side)
         self.reset()
         self._pose = initial.pose
-        self._start_landmarks = (initial.landmarks_3d, "the clicked epicondyles")
+        self._start = TrackStart(initial.landmarks_3d)
         self._started = True
         return initial
 
@@ -261,7 +255,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._pose = pose
         # The pose vouches for the turn about the long axis, but has no landmarks to measure a refitted shape's by:
         # its model's are the mean shape's (measured: 2-3 deg from a refitted shape's frame on a restart).
-        self._start_landmarks = (None, "an initial pose")
+        self._start = TrackStart(None)
         self._started = True
 
     def track_images(self, views, images, masks=(None, None)) -> FrameResult:
@@ -316,7 +310,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         result = self._track_frame(views, images, masks)
         if not self._config.searches_images:
             return self._verified(result)
-        if self._frame_index == 1 and self._untrusted_shape and not self._shape_known:
+        if self._frame_index == 1 and self._shape_trust.frame0_lost and not self._shape_known:
             # Frame 0 of landmarks or a pose was lost with the shape it fitted (e.g. clicks off by 5 px, the
             # shape absorbing the error): no later frame could be OK with that shape. Start again as without
             # them: the next frame is searched for, the shape fitted again from the mean. Unless the shape
@@ -324,7 +318,8 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             # (measured: a held-out femur fitted implausibly from clicks, then plausibly by the search of
             # frame 1, with every later frame OK 4.4 deg and 4 mm off). Nor if the fit disagreed with the
             # clicked epicondyles: a search, without them, would find the same turned fit and pass it.
-            distrusted = check_shape(self._weights, self._model.variances, self._config) or self._refused_by_start
+            distrusted = check_shape(self._weights, self._model.variances, self._config) or (
+                self._shape_trust.refused_by_start)
             self.reset()
             self._distrusted_fit = distrusted
         elif self._frame_index > 1:
@@ -341,9 +336,9 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         Not a reason to search again: the pose is the images' best, the track
         goes on from it; its rotation about the long axis is what nothing checked.
         """
-        if result.lost or not self._unverified_shape:
+        if result.lost or not self._shape_trust.unverified:
             return result
-        return dataclasses.replace(result, lost_reason=self._unverified_shape, passed_image_tests=True)
+        return dataclasses.replace(result, lost_reason=self._shape_trust.unverified, passed_image_tests=True)
 
     def _search(self, views, images, masks) -> FrameResult:
         """A frame without a pose: :meth:`_acquire`, unless waiting after searches that found nothing."""
