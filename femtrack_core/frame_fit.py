@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import dataclasses
 import time
-from dataclasses import dataclass
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -65,7 +64,7 @@ __all__ = ["CLICKED_ORIGIN_MARGIN_MM", "CLICKED_TURN_MARGIN_DEG", "LOCAL_OPTIMUM
            "NOT_VERIFIED", "FrameFitting", "pose_step", "support_rank"]
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class TrackStart:
     """What a track started from (the tracker's ``None``: neither, the automatic initialisation).
 
@@ -80,7 +79,7 @@ class TrackStart:
     landmarks: np.ndarray | None
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class ShapeTrust:
     """Why the poses of a shape fitted at frame 0 are not trusted (``""`` each: they are), kept with the shape.
 
@@ -255,7 +254,7 @@ class FrameFitting:
             few = [(name, len(o.contour)) for name, o in zip("ab", observations)
                    if len(o.contour) < config.min_contour_pixels]
             if few:
-                return dataclasses.replace(result, passed_image_tests=True, lost_reason=(
+                return dataclasses.replace(result, lost_reason=(
                     f"the GA's pose is not judged: view {few[0][0]}: only {few[0][1]} edge pixels of the model's "
                     f"polarity within {band_px:g} px of the outline (min_contour_pixels "
                     f"{config.min_contour_pixels})"), elapsed=result.elapsed + time.perf_counter() - started)
