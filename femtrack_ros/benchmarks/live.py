@@ -13,7 +13,8 @@ states and diagnostics. It prints one line::
     live: offered N pairs at 30.0 Hz, states S, tracked K (P %), latency p50/p95/p99 X/Y/Z ms, DDS drops D, never paired U
 
 and writes ``live.json`` (every count, the latencies' percentiles, the node's
-memory, the load average before and after, the targets) to ``--output``.
+memory, the load average and CPU probe before and after, the targets, the code revision) to
+``--output``.
 
 * offered: pairs published; states: ``/femtrack/state`` messages received
   (count in = count out when S = N - U); tracked: states with a pose (OK or
@@ -40,7 +41,7 @@ import os
 import sys
 from pathlib import Path
 
-from femtrack_ros.benchmarks.provenance import cpu_probe_ms
+from femtrack_ros.benchmarks.provenance import cpu_probe_ms, revision
 from femtrack_ros.benchmarks.soak import percentiles, run_soak
 
 TARGETS = {"tracked_fraction": 0.90, "p99_ms": 100.0, "rss_mib": 1024.0}
@@ -132,6 +133,7 @@ def main(argv=None) -> int:
                      probe_ms=(probe_before, cpu_probe_ms()),
                      arguments={name: str(value) if isinstance(value, Path) else value
                                 for name, value in vars(arguments).items()})
+    summary["revision"] = revision()
     arguments.output.mkdir(parents=True, exist_ok=True)
     (arguments.output / "live.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
     print(summary["line"], flush=True)

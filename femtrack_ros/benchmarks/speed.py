@@ -46,7 +46,7 @@ from femtrack_core.tracker import MODES
 from femtrack_core.validation.evaluation import AXES, UNITS, precision
 from femtrack_core.validation.protocol import DEFAULT_PATIENTS, SETUPS, ProtocolConfig, benchmark_ssm, load_patient, record
 from femtrack_core.validation.report import SHAPES, tracked_frames
-from femtrack_ros.benchmarks.provenance import cpu_probe_ms
+from femtrack_ros.benchmarks.provenance import cpu_probe_ms, revision
 from femtrack_ros.benchmarks.driver import STAGES, run_sequence
 from femtrack_ros.parameters import default_config
 
@@ -89,7 +89,7 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
     output_dir.mkdir(parents=True, exist_ok=True)
     (output_dir / "speed.json").write_text(json.dumps({"settings": settings, "summary": summary, "runs": runs})
                                            + "\n")
-    lines = ["# Speed benchmark (issue 5)", "", f"Command: `{command}`", "",
+    lines = ["# Speed benchmark (issue 5)", "", f"Command: `{command}` (code revision `{settings['revision']}`)", "",
              f"Machine: {settings['machine']}; {settings['cpus']} CPUs; Python {settings['python']}; "
              f"load average before the run {settings['load_before']}, after {settings['load_after']}; "
              f"CPU probe (`provenance.cpu_probe_ms`: 10^6 float32 square roots, median CPU ms; 0.41 on a fast day, "
@@ -235,7 +235,8 @@ def main(argv=None) -> int:
                                           arguments.modes, arguments.frames, arguments.overlays,
                                           arguments.work).result()
     summary = summarise(runs)
-    settings = {"patients": arguments.patients, "frames": arguments.frames, "overlays": arguments.overlays,
+    settings = {"revision": revision(), "patients": arguments.patients, "frames": arguments.frames,
+                "overlays": arguments.overlays,
                 "machine": platform.machine(), "cpus": os.cpu_count(), "python": platform.python_version(),
                 "load_before": load_before, "load_after": " ".join(f"{v:.2f}" for v in os.getloadavg()),
                 "cpu_probe_ms": (probe_before, cpu_probe_ms()),
