@@ -21,6 +21,7 @@ def test_short_soak_loses_nothing_and_keeps_memory_flat(monkeypatch):
     assert result.frames_answered_once, result.summary()
     # queue_policy latest: a frame that came while the worker was busy is skipped (LOST, answered at once).
     assert result.statuses.get("LOST", 0) == result.skipped, result.summary()
+    assert result.lost_reasons == {}, result.lost_reasons  # only skipped frames are LOST, and they are not counted
     assert result.statuses.get("WAITING_FOR_LANDMARKS", 0) + result.skipped == result.frames_in, result.summary()
     assert result.refused == 0, result.summary()
     # The node's own counts: every pair formed, no image lost by DDS.

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import subprocess
 import sys
 import time
@@ -79,6 +80,8 @@ class SoakResult:
     refused: int = 0
     skipped: int = 0
     statuses: dict = field(default_factory=dict)
+    #: LOST states of frames the tracker worked on, by message with its numbers as ``#`` (why they were lost).
+    lost_reasons: dict = field(default_factory=dict)
     node_latencies: list = field(default_factory=list)
     end_to_end_latencies: list = field(default_factory=list)
     #: End-to-end latencies of the frames the tracker worked on (neither skipped nor refused), s.
@@ -221,6 +224,9 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         not_tracked = state.message.startswith((NOT_PROCESSED, SKIPPED))
         result.refused += state.message.startswith(NOT_PROCESSED)
         result.skipped += state.message.startswith(SKIPPED)
+        if name == "LOST" and not not_tracked:
+            reason = re.sub(r"\d+(\.\d+)?", "#", state.message)[:160]
+            result.lost_reasons[reason] = result.lost_reasons.get(reason, 0) + 1
         if state.frame_index <= last_index[0]:
             result.frame_indices_in_order = False
         last_index[0] = state.frame_index
