@@ -2,7 +2,8 @@
 
 Lifecycle: *configure* loads the SSM and creates the publishers,
 subscriptions, reset service and diagnostics; *activate* starts tracking
-(messages received while inactive are ignored); *deactivate* stops it and
+(images received while inactive are ignored; landmarks and an initial pose
+are kept for their stamp); *deactivate* stops it and
 clears waiting frames; *cleanup* destroys everything configure made. With
 ``autostart`` (default) the node configures and activates itself. A
 ``change_state`` request for a transition the current state does not have
@@ -340,12 +341,23 @@ class FemtrackNode(LifecycleNode):
             self._report_input_error(f"{(topics.CALIBRATION_A, topics.CALIBRATION_B)[view]}: {error}")
 
     def _on_landmarks(self, message: Landmarks) -> None:
-        if self._active:
-            self._work.put(("landmarks", message))
+        self._take_start(("landmarks", message), "landmarks")
 
     def _on_initial_pose(self, message: PoseWithCovarianceStamped) -> None:
-        if self._active:
-            self._work.put(("initial_pose", message))
+        self._take_start(("initial_pose", message), "an initial pose")
+
+    def _take_start(self, item, what: str) -> None:
+        """Landmarks or an initial pose to the worker, also while inactive: they apply at their stamp.
+
+        A script that publishes its clicks as the node comes up can send them
+        between configure and activate (the subscriptions exist from configure
+        on); dropped, they were lost without a word and the track started
+        without them.
+        """
+        if not self._active:
+            self.get_logger().info(f"{what} received while inactive: kept, used from the first frame at or after "
+                                   "their stamp once active")
+        self._work.put(item)
 
     def _on_reset(self, request, response):
         self._work.put(("reset",))

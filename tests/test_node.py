@@ -81,6 +81,31 @@ def test_lifecycle_transitions(context):
         node.destroy_node()
 
 
+def test_landmarks_sent_between_configure_and_activate_are_kept(context):
+    """Clicks published as the node comes up (subscribed, not yet active) start the track once it is active."""
+    from std_msgs.msg import Header
+
+    from femtrack_ros.conversions import arrays_to_landmarks
+    node = FemtrackNode(context=context, parameter_overrides=[rclpy.parameter.Parameter("autostart", value=False)])
+    try:
+        node.trigger_configure()
+        names = node._processor.tracker.model.landmark_names
+        clicks = np.full((len(names), 2), 10.0)
+        message = arrays_to_landmarks(names, clicks, clicks, Header(frame_id="world"))
+        node._on_landmarks(message)  # inactive: kept for its stamp
+        deadline = time.monotonic() + 10.0
+        while node._processor._initialisation is not message and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert node._processor._initialisation is message
+        node.trigger_activate()
+        assert node._state_machine.current_state[0] == State.PRIMARY_STATE_ACTIVE
+        assert node._processor._initialisation is message  # activation keeps them
+        node.trigger_deactivate()
+        node.trigger_cleanup()
+    finally:
+        node.destroy_node()
+
+
 def test_a_bad_parameter_is_refused_when_the_node_is_made(context):
     with pytest.raises(ParameterError, match="parameter 'mode': got 'fast', expected one of 'paper', 'default'"):
         FemtrackNode(context=context, parameter_overrides=[rclpy.parameter.Parameter("mode", value="fast")])
