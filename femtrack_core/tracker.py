@@ -15,7 +15,9 @@ Two modes share every step but the optimiser:
 
 * ``"paper"``: the published method. Silhouette points = vertices of the
   contour edges; each frame a genetic algorithm (40 x 100, initial spread
-  +-10 deg, +-10 mm, +-0.1 scale).
+  +-10 deg, +-10 mm, +-0.1 scale). Its pose is published as the GA leaves
+  it, and trusted only where the default mode's fit from it stays within
+  ``ok_max_error_deg`` / ``ok_max_error_mm`` less 1 deg / 1 mm.
 * ``"default"``: faster and more accurate. Silhouette points sampled every
   0.5 mm along the contour edges (the outline between vertices too); edges
   kept only where their polarity agrees with the predicted outline; each
