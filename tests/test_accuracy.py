@@ -270,3 +270,18 @@ def test_the_pooled_errors_leave_out_frames_where_the_search_found_no_pose():
     errors = aggregate([searched])["squat/default"]["groups"]["SSM(L0-L10)"]["errors"]
     # Frames 0 and 2 only: the refused candidate of frame 1 is not a pose the tracker fitted.
     assert errors["n"] == 2 and errors["median_abs"]["rot_X"] == pytest.approx(0.6)  # frames 0 and 2: the refused candidate is not pooled
+
+
+def test_the_speed_report_gives_each_mode_its_false_ok_count(tmp_path):
+    from femtrack_ros.benchmarks.speed import STAGES, summarise, write_report
+    run = {"patient": PATIENT, "setup": "L0-F", "shape": "CT", "mode": "default",
+           "status": ["INITIALISING", "OK", "OK", "LOST"], "errors": [[0.1] * 6, [0.2] * 6, [3.5] + [0.1] * 5, None],
+           "reasons": ["", "", "", "view a: ..."], "lost": [False, False, False, True],
+           "end_to_end_s": [1.0, 0.03, 0.03, 0.03], "cpu_s": [1.5, 0.04, 0.04, 0.04],
+           "stages": {stage: [0.0] * 4 for stage in STAGES}, "predicted_sd": [[0.1] * 6] * 4}
+    summary = summarise([run])
+    assert (summary["default"]["published"], summary["default"]["false_ok"]) == (3, 1)
+    settings = {"revision": "abc", "machine": "x86_64", "cpus": 2, "python": "3", "load_before": "0",
+                "load_after": "0", "cpu_probe_ms": (0.4, 0.4), "peak_rss_mib": 400.0, "preparation_peak_rss_mib": 300.0}
+    text = write_report([run], summary, tmp_path, "command", settings).read_text()
+    assert "| default | 3 | 30.0 |" in text and "| 1 | 3 | **1** |" in text and "code revision `abc`" in text

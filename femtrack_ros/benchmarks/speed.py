@@ -45,7 +45,7 @@ from femtrack_core.datasets.shared_data import lower_limb_dir
 from femtrack_core.tracker import MODES
 from femtrack_core.validation.evaluation import AXES, UNITS, precision
 from femtrack_core.validation.protocol import DEFAULT_PATIENTS, SETUPS, ProtocolConfig, benchmark_ssm, load_patient, record
-from femtrack_core.validation.report import SHAPES, tracked_frames
+from femtrack_core.validation.report import SHAPES, status_summary, tracked_frames
 from femtrack_ros.benchmarks.provenance import cpu_probe_ms, revision
 from femtrack_ros.benchmarks.driver import STAGES, run_sequence
 from femtrack_ros.parameters import default_config
@@ -80,7 +80,9 @@ def summarise(runs: list) -> dict:
             "fps_mean": float(totals.size / totals.sum()), "frame0_median_s": float(np.median(first)),
             "cpu_median_ms": 1e3 * float(np.median(cpu)),
             "stages_median_ms": {stage: 1e3 * value for stage, value in stages.items()},
-            "lost_frames": int(sum(sum(run["lost"]) for run in mine)), "median_abs_error": errors}
+            "lost_frames": int(sum(sum(run["lost"]) for run in mine)), "median_abs_error": errors,
+            # Every accuracy figure with its false-OK count: published poses off by more than 3 deg or 3 mm.
+            "published": (status := status_summary(mine))["published"], "false_ok": status["false_ok"]}
     return summary
 
 
@@ -98,12 +100,12 @@ def write_report(runs: list, summary: dict, output_dir: Path, command: str, sett
              "End-to-end time per biplane frame (two 1024 x 1024 images in -> pose and outputs serialised), "
              "frames 1..T-1 of every sequence; frame 0 (landmarks, global search, shape fit) separately.", "",
              "| mode | frames | median ms | p95 ms | frames/s (median) | CPU ms per frame (median) | "
-             "frame 0 median s | lost frames |",
-             "|---|---|---|---|---|---|---|---|"]
+             "frame 0 median s | lost frames | published (all frames) | false OK |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for mode, row in summary.items():
         lines.append(f"| {mode} | {row['frames']} | {row['median_ms']:.1f} | {row['p95_ms']:.1f} | "
                      f"{row['fps_median']:.2f} | {row['cpu_median_ms']:.1f} | {row['frame0_median_s']:.2f} | "
-                     f"{row['lost_frames']} |")
+                     f"{row['lost_frames']} | {row['published']} | **{row['false_ok']}** |")
     lines += ["", "CPU ms per frame: CPU time of the process over the frame, all its threads (the tracker uses two); "
                   "unlike the wall-clock times it does not grow with what else the machine runs (see the load "
                   "average above)."]
