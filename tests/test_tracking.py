@@ -126,18 +126,22 @@ def test_paper_mode_trusts_a_ga_pose_only_where_the_default_fit_from_it_stays(mo
     # A GA that cannot move (2 individuals, 1 generation, a spread of 0.01): its pose is the start.
     config = TrackerConfig(mode="paper", seed=3, ga=GAConfig(population_size=2, generations=1, elite_count=1),
                            ga_half_range=(0.01,) * 6 + (1e-4,))
-    tracker = FemurTracker(model, config, shape_weights=sequence.true_weights)
-    tracker.initialise_from_pose(frame.true_pose.perturbed(np.array(offset)))
-    result = tracker.track(frame.views, frame.contours)
-    np.testing.assert_allclose(pose_error(result.pose, frame.true_pose), offset[:6], atol=0.02)
-    assert np.isfinite(result.determinacy.rise_mm)  # measured by the judging fit
-    if settled:
-        assert not result.lost
-    else:
-        # Every axis within 3 deg / 3 mm, but 3.2 deg in all: beyond ok_max_error_deg less the 1 deg margin.
-        assert result.lost and result.passed_image_tests
-        assert re.search(r"the GA's pose is not settled: the default mode's fit from it turned it 3\.\d deg",
-                         result.lost_reason)
+    # From the contours (the judging fit uses them) and from the images (it uses their edges of the
+    # model's polarity, as the default mode does).
+    for evidence in ("contours", "images"):
+        tracker = FemurTracker(model, config, shape_weights=sequence.true_weights)
+        tracker.initialise_from_pose(frame.true_pose.perturbed(np.array(offset)))
+        result = (tracker.track(frame.views, frame.contours) if evidence == "contours"
+                  else tracker.track_images(frame.views, uint8_images(frame)))
+        np.testing.assert_allclose(pose_error(result.pose, frame.true_pose), offset[:6], atol=0.02)
+        assert np.isfinite(result.determinacy.rise_mm), evidence  # measured by the judging fit
+        if settled:
+            assert not result.lost, (evidence, result.lost_reason)
+        else:
+            # Every axis within 3 deg / 3 mm, but 3.2 deg in all: beyond ok_max_error_deg less the 1 deg margin.
+            assert result.lost and result.passed_image_tests, (evidence, result.lost_reason)
+            assert re.search(r"the GA's pose is not settled: the default mode's fit from it turned it 3\.\d deg",
+                             result.lost_reason), (evidence, result.lost_reason)
 
 
 def test_default_mode_tracks_known_shape_accurately(model, sequence):
