@@ -175,7 +175,9 @@ class FrameFitting:
         ``assess=False`` leaves the loss tests to the caller: the result is
         LOST (:data:`_NOT_JUDGED`) until a later step judges a pose.
         ``local=True``: the local fit of a tracked frame even at frame 0 (no
-        GA, no shape fit: :meth:`_fit_to_fixed_point`).
+        GA, no shape fit: :meth:`_fit_to_fixed_point`). In paper mode a pose
+        the loss tests pass is judged by the default mode's fit from it
+        (:meth:`_judge_paper_pose`).
         """
         if self._pose is None:
             raise RuntimeError("track: the tracker is not initialised; call initialise() with landmarks first")
@@ -183,14 +185,14 @@ class FrameFitting:
         evidence = None if images is None else tuple(
             ViewEvidence(image, p.field_of_view.mask, p.window.polarity, directions)
             for image, p, (_, directions) in zip(images, prepared, edges))
-        for name, contour in zip(("a", "b"), contours):
-            if len(contour) < self._config.min_contour_pixels:
-                # Nothing to fit (the bone left the band or the image): report, do not move.
-                hint = polarity_hint(self._pose.apply(self._vertices), self._topology, views, evidence)
-                return FrameResult.unfitted(self._frame_index, self._pose, self._weights,
-                                            f"view {name}: only {len(contour)} contour pixels near the predicted "
-                                            f"silhouette (min_contour_pixels {self._config.min_contour_pixels}){hint}",
-                                            contours=contours)
+        sparse = self._sparse_view(contours)
+        if sparse is not None:
+            # Nothing to fit (the bone left the band or the image): report, do not move.
+            hint = polarity_hint(self._pose.apply(self._vertices), self._topology, views, evidence)
+            return FrameResult.unfitted(self._frame_index, self._pose, self._weights,
+                                        f"view {sparse[0]}: only {sparse[1]} contour pixels near the predicted "
+                                        f"silhouette (min_contour_pixels {self._config.min_contour_pixels}){hint}",
+                                        contours=contours)
         observations = [ContourObservation(view, contour) for view, contour in zip(views, contours)]
         started = time.perf_counter()
         counter = WorkCounter()
@@ -217,13 +219,21 @@ class FrameFitting:
         cost = float(sum(m.distances.sum() for m in matches)) if matches else np.inf
         pixels = sum(len(o.contour) for o in observations)
         median_distance = float(np.median(np.concatenate([m.distances for m in matches]))) if matches else np.inf
-        return FrameResult(self._frame_index, pose, self._weights.copy(), cost, cost / pixels, median_distance,
-                           check.reason, counter.generations, counter.evaluations,
-                           tuple(o.contour for o in observations), tuple(matches or ()),
-                           np.zeros((6, 6)) if refinement is None else refinement.covariance,
-                           elapsed := time.perf_counter() - started,
-                           {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
-                           check.support, check.region_agreement, determinacy=self._determinacy(refinement))
+        result = FrameResult(self._frame_index, pose, self._weights.copy(), cost, cost / pixels, median_distance,
+                             check.reason, counter.generations, counter.evaluations,
+                             tuple(o.contour for o in observations), tuple(matches or ()),
+                             np.zeros((6, 6)) if refinement is None else refinement.covariance,
+                             elapsed := time.perf_counter() - started,
+                             {"matching": counter.matching_s, "optimiser": elapsed - counter.matching_s},
+                             check.support, check.region_agreement, determinacy=self._determinacy(refinement))
+        if config.mode == "paper" and assess and not result.lost:
+            result = self._judge_paper_pose(views, result, images, prepared)
+        return result
+
+    def _sparse_view(self, contours) -> tuple[str, int] | None:
+        """``(view name, pixels)`` of the first view with fewer than ``min_contour_pixels`` contour pixels, or None."""
+        return next(((name, len(contour)) for name, contour in zip("ab", contours)
+                     if len(contour) < self._config.min_contour_pixels), None)
 
     def _judge_paper_pose(self, views, result: FrameResult, images=None, prepared=None) -> FrameResult:
         """Paper mode's GA pose judged by the default mode's fit from it (the published pose stays the GA's).
@@ -247,17 +257,17 @@ class FrameFitting:
         config = self._config
         started = time.perf_counter()
         pose, refinement = result.pose, None
-        for band_px in (config.band_px, config.fine_band_px):
-            observations = [ContourObservation(view, contour) for view, contour in zip(views, result.contours)] if (
-                images is None) else [ContourObservation(view, contour) for view, (contour, _) in zip(
-                    views, self._edges(views, images, prepared, band_px=band_px, pose=pose, polarity=True))]
-            few = [(name, len(o.contour)) for name, o in zip("ab", observations)
-                   if len(o.contour) < config.min_contour_pixels]
-            if few:
+        # Without images one fit of the contours (which _solve checked): they are the same in both bands.
+        for band_px in (config.band_px, config.fine_band_px) if images is not None else (None,):
+            contours = result.contours if band_px is None else [contour for contour, _ in self._edges(
+                views, images, prepared, band_px=band_px, pose=pose, polarity=True)]
+            sparse = self._sparse_view(contours)
+            if sparse is not None:
                 return dataclasses.replace(result, lost_reason=(
-                    f"the GA's pose is not judged: view {few[0][0]}: only {few[0][1]} edge pixels of the model's "
+                    f"the GA's pose is not judged: view {sparse[0]}: only {sparse[1]} edge pixels of the model's "
                     f"polarity within {band_px:g} px of the outline (min_contour_pixels "
                     f"{config.min_contour_pixels})"), elapsed=result.elapsed + time.perf_counter() - started)
+            observations = [ContourObservation(view, contour) for view, contour in zip(views, contours)]
             refinement = self._refine(observations, pose, WorkCounter(), fit_scale=True)
             pose = refinement.pose
         turned, moved = pose_step(result.pose, pose, self._vertices)
@@ -284,12 +294,12 @@ class FrameFitting:
         config = self._config
         started = time.perf_counter()
         edges = self._edges(views, images, prepared, band_px=config.fine_band_px, pose=result.pose)
-        for name, (contour, _) in zip("ab", edges):
-            if len(contour) < config.min_contour_pixels:
-                # The outline has almost no edge near it: no pose to trust (whatever the wide band said).
-                return dataclasses.replace(result, lost_reason=(
-                    f"view {name}: only {len(contour)} contour pixels within fine_band_px {config.fine_band_px:g} "
-                    f"of the fitted outline (min_contour_pixels {config.min_contour_pixels})"))
+        sparse = self._sparse_view([contour for contour, _ in edges])
+        if sparse is not None:
+            # The outline has almost no edge near it: no pose to trust (whatever the wide band said).
+            return dataclasses.replace(result, lost_reason=(
+                f"view {sparse[0]}: only {sparse[1]} contour pixels within fine_band_px {config.fine_band_px:g} "
+                f"of the fitted outline (min_contour_pixels {config.min_contour_pixels})"))
         observations = [ContourObservation(view, contour) for view, (contour, _) in zip(views, edges)]
         counter = WorkCounter()
         extracted = time.perf_counter() - started

@@ -383,8 +383,6 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         # (the loss tests are ~40 % of a frame's time; the wide band's pose is not the one reported).
         fine = self._config.mode == "default" and self._frame_index > 0
         result = self._solve(views, edges, images, prepared, assess=not fine)
-        if self._config.mode == "paper" and not result.lost:
-            result = self._judge_paper_pose(views, result, images, prepared)
         if fine and np.isfinite(result.median_distance):
             result = self._refine_in_fine_band(views, images, prepared, result)
         # Whether the pose must still be shown to be a fixed point of the fit (_fit_to_fixed_point).
@@ -499,8 +497,6 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
             raise ValueError(f"contours: expected one contour per view (2), got {len(contours)}")
         shape_open = not self._shape_fixed  # the shape is fitted in this frame if it gets fixed
         result = self._solve(views, tuple((contour, None) for contour in contours))
-        if self._config.mode == "paper" and not result.lost:
-            result = self._judge_paper_pose(views, result)
         return self._verified(self._commit(self._judge_track(views, result,
                                                              fitted_shape=shape_open and self._shape_fixed)))
 

@@ -26,7 +26,6 @@ neither.
 
 from __future__ import annotations
 
-import itertools
 import json
 from pathlib import Path
 
@@ -396,9 +395,10 @@ def write_report(runs: list, output_dir: Path, command: str, settings: dict, des
                         lines.append(f"| {shape}({setup}) | " + _status_cells(status_summary(group)) + " |")
             lines.append("")
     if conditions:
-        for (negative, title), mode in itertools.product(((False, "Conditions (good sequences)"),
-                                                          (True, "Negative set")),
-                                                         sorted({row["mode"] for row in conditions})):
+        tables = [(negative, title, mode) for negative, title in ((False, "Conditions (good sequences)"),
+                                                                  (True, "Negative set"))
+                  for mode in sorted({row["mode"] for row in conditions})]
+        for negative, title, mode in tables:
             rows = [row for row in conditions if row["negative"] == negative and row["mode"] == mode]
             if not rows:
                 continue

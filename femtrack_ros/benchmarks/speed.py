@@ -74,6 +74,8 @@ def summarise(runs: list) -> dict:
                 tracked = np.concatenate([tracked_frames(run)[0] for run in cell]) if cell else np.empty((0, 6))
                 if len(tracked):
                     errors[f"{shape}({setup})"] = np.median(np.abs(tracked), axis=0).tolist()
+        # Every accuracy figure with its false-OK count: published poses off by more than 3 deg or 3 mm.
+        status = status_summary(mine)
         summary[mode] = {
             "frames": int(totals.size), "median_ms": 1e3 * float(np.median(totals)),
             "p95_ms": 1e3 * float(np.percentile(totals, 95)), "fps_median": float(1.0 / np.median(totals)),
@@ -81,8 +83,7 @@ def summarise(runs: list) -> dict:
             "cpu_median_ms": 1e3 * float(np.median(cpu)),
             "stages_median_ms": {stage: 1e3 * value for stage, value in stages.items()},
             "lost_frames": int(sum(sum(run["lost"]) for run in mine)), "median_abs_error": errors,
-            # Every accuracy figure with its false-OK count: published poses off by more than 3 deg or 3 mm.
-            "published": (status := status_summary(mine))["published"], "false_ok": status["false_ok"]}
+            "published": status["published"], "false_ok": status["false_ok"]}
     return summary
 
 
