@@ -31,7 +31,7 @@ def test_short_soak_loses_nothing_and_keeps_memory_flat(monkeypatch):
     assert result.rss_end_kib - result.rss_start_kib < 50 * 1024, result.summary()
 
 
-def test_the_shipped_image_publisher_profile_sets_a_50_ms_heartbeat_and_a_soak_takes_it(monkeypatch):
+def test_the_shipped_image_publisher_profile_sets_a_50_ms_heartbeat_a_large_segment_and_a_soak_takes_it(monkeypatch):
     import os
     import xml.etree.ElementTree as ElementTree
     from pathlib import Path
@@ -42,6 +42,16 @@ def test_the_shipped_image_publisher_profile_sets_a_50_ms_heartbeat_and_a_soak_t
     namespace = {"dds": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
     period = ElementTree.parse(profile).getroot().find("dds:data_writer/dds:times/dds:heartbeatPeriod", namespace)
     assert (int(period.find("dds:sec", namespace).text), int(period.find("dds:nanosec", namespace).text)) == (0, 50_000_000)
+    # The shared-memory segment holds whole 1024 x 1024 mono16 images (2 MiB; Fast DDS's default is 512 KiB), and
+    # the participant uses it with UDPv4, as Fast DDS's builtin transports but for the segment's size.
+    root = ElementTree.parse(profile).getroot()
+    descriptors = {d.find("dds:transport_id", namespace).text: d
+                   for d in root.findall("dds:transport_descriptors/dds:transport_descriptor", namespace)}
+    used = [t.text for t in root.findall("dds:participant/dds:rtps/dds:userTransports/dds:transport_id", namespace)]
+    assert sorted(descriptors[name].find("dds:type", namespace).text for name in used) == ["SHM", "UDPv4"]
+    segment = next(descriptors[name] for name in used if descriptors[name].find("dds:type", namespace).text == "SHM")
+    assert int(segment.find("dds:segment_size", namespace).text) >= 4 * 2 * 1024 * 1024
+    assert root.find("dds:participant/dds:rtps/dds:useBuiltinTransports", namespace).text == "false"
     monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     monkeypatch.setenv("ROS_DOMAIN_ID", domain_for("test_soak"))
     monkeypatch.delenv("FASTRTPS_DEFAULT_PROFILES_FILE", raising=False)
