@@ -10,6 +10,8 @@ absolute, as everywhere in ROS.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy,
                        qos_profile_sensor_data)
 
@@ -77,6 +79,10 @@ TF_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=100, reliability=Reli
 #: Reliable images with a deep queue: replays and reliable publishers lose nothing.
 RELIABLE_IMAGE_QOS = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=50,
                                 reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.VOLATILE)
+
+#: The Fast DDS profile shipped for a process that publishes images (a 16 MiB shared-memory segment,
+#: a 50 ms heartbeat; why in the file): ``FASTRTPS_DEFAULT_PROFILES_FILE`` of the images' publisher.
+IMAGE_PUBLISHER_FASTDDS_PROFILE = Path(__file__).with_name("fastdds_image_publisher.xml")
 
 #: ``image_qos`` -> the profile the image subscriptions start with (``auto`` falls back to best
 #: effort while a publisher offers only that, see the node).

@@ -4,6 +4,7 @@ Live tests run the commands as subprocesses with DDS on loopback
 (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) in a domain of this test run.
 """
 
+import os
 import shutil
 import signal
 import subprocess
@@ -524,6 +525,24 @@ def test_killed_writer_leaves_a_partial_file_readable_up_to_its_last_chunk(tmp_p
     again = subprocess.run([sys.executable, "-m", "femtrack_ros.tools.bag_commands", "reindex", str(bag)],
                            capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S, cwd=REPO, env=ros_env())
     assert again.returncode == 0 and "was complete" in again.stdout, again.stderr
+
+
+def test_play_takes_the_shipped_fastdds_profile_unless_one_is_named(monkeypatch, tmp_path):
+    from femtrack_ros.topics import IMAGE_PUBLISHER_FASTDDS_PROFILE
+
+    variable = "FASTRTPS_DEFAULT_PROFILES_FILE"
+    monkeypatch.delenv(variable, raising=False)
+    bag_commands._use_fastdds_profile(None)  # nothing named: the shipped one (whole images in shared memory)
+    assert os.environ[variable] == str(IMAGE_PUBLISHER_FASTDDS_PROFILE) and IMAGE_PUBLISHER_FASTDDS_PROFILE.is_file()
+    own = tmp_path / "own.xml"
+    own.write_text("<profiles/>")
+    monkeypatch.setenv(variable, str(own))
+    bag_commands._use_fastdds_profile(None)  # the user's own profile stays
+    assert os.environ[variable] == str(own)
+    bag_commands._use_fastdds_profile("fastdds")  # Fast DDS's defaults
+    assert variable not in os.environ
+    with pytest.raises(BagError, match="--fastdds-profile: expected an existing XML file or 'fastdds', got '.*missing"):
+        bag_commands._use_fastdds_profile(str(tmp_path / "missing.xml"))
 
 
 # --- live: record -> play -> record ----------------------------------------------------

@@ -6,7 +6,10 @@ Bags are rosbag2-layout MCAP directories (see :mod:`femtrack_ros.bag`).
   received), with a QoS every publisher matches; with ``--all`` also topics
   that appear later. Ctrl-C (SIGINT) or SIGTERM finishes the bag.
 * ``play BAG``: publishes each topic with its recorded QoS, keeping the
-  recorded spacing of log times (scaled by ``--rate``), optionally ``/clock``.
+  recorded spacing of log times (scaled by ``--rate``), optionally ``/clock``;
+  with the shipped image publisher's Fast DDS profile
+  (:data:`~femtrack_ros.topics.IMAGE_PUBLISHER_FASTDDS_PROFILE`) unless
+  ``FASTRTPS_DEFAULT_PROFILES_FILE`` or ``--fastdds-profile`` names another.
 * ``info BAG``: what ``ros2 bag info`` shows.
 * ``reindex BAG``: a recording cut by SIGKILL (no MCAP summary or index, no
   ``metadata.yaml``) made complete from its chunks, as ``mcap recover`` does,
@@ -27,6 +30,7 @@ from __future__ import annotations
 import argparse
 import datetime
 import functools
+import os
 import signal
 import sys
 import threading
@@ -53,6 +57,7 @@ from femtrack_ros.bag import (
     subscription_qos_for_publishers,
 )
 from femtrack_ros.shutdown import is_shutdown_race
+from femtrack_ros.topics import IMAGE_PUBLISHER_FASTDDS_PROFILE
 
 DISCOVERY_PERIOD_S = 0.1  # rosbag2's default topic polling interval
 DEFAULT_CLOCK_HZ = 40.0  # ros2 bag play --clock default
@@ -291,6 +296,7 @@ def _play(args: argparse.Namespace) -> int:
     if args.clock is not None and args.clock <= 0:
         raise BagError(f"--clock rate must be > 0 Hz, not {args.clock}")
     reader = BagReader(args.bag)
+    _use_fastdds_profile(args.fastdds_profile)
     rclpy.init()
     node = None
     try:
@@ -312,6 +318,24 @@ def _play(args: argparse.Namespace) -> int:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def _use_fastdds_profile(profile: str | None) -> None:
+    """Give this process's participant a Fast DDS profile (read when rclpy creates it).
+
+    ``None``: ``FASTRTPS_DEFAULT_PROFILES_FILE`` if set, else the shipped image
+    publisher's profile (1 MiB images take ~13 ms from publish to subscriber with
+    Fast DDS's 512 KiB shared-memory segment, ~2 ms with its 16 MiB one);
+    ``"fastdds"``: Fast DDS's own defaults.
+    """
+    if profile is None:
+        profile = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE") or str(IMAGE_PUBLISHER_FASTDDS_PROFILE)
+    if profile == "fastdds":
+        os.environ.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        return
+    if not os.path.isfile(profile):
+        raise BagError(f"--fastdds-profile: expected an existing XML file or 'fastdds', got {profile!r}")
+    os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = os.path.abspath(profile)
 
 
 def _format_size(size: int) -> str:
@@ -412,6 +436,13 @@ def _parser() -> argparse.ArgumentParser:
         metavar="MS",
         help="at the end, wait up to MS ms (0: forever) for reliable subscribers to acknowledge every message "
         f"(default {DEFAULT_ACK_TIMEOUT_MS})",
+    )
+    play.add_argument(
+        "--fastdds-profile",
+        metavar="XML",
+        help="Fast DDS profile of this process (default: $FASTRTPS_DEFAULT_PROFILES_FILE if set, else the shipped "
+        "femtrack_ros/fastdds_image_publisher.xml: a shared-memory segment that holds whole images); "
+        "'fastdds' for Fast DDS's own defaults",
     )
     play.set_defaults(run=_play)
 
