@@ -321,7 +321,7 @@ class FrameFitting:
             median_distance=median_distance, lost_reason=check.reason,
             generations=result.generations + counter.generations, evaluations=result.evaluations + counter.evaluations,
             contours=tuple(o.contour for o in observations), correspondences=tuple(matches),
-            covariance=refinement.covariance, elapsed=result.elapsed + elapsed, timings=timings,
+            covariance=refinement.covariance, elapsed=result.elapsed + elapsed - extracted, timings=timings,
             support=check.support, region_agreement=check.region_agreement, determinacy=self._determinacy(refinement))
 
     def _fit_to_fixed_point(self, views, images, prepared, result: FrameResult, *, band_px: float | None = None,
@@ -345,8 +345,12 @@ class FrameFitting:
         try:
             for _ in range(config.recovery_fits):
                 self._pose = previous
+                extracting = time.perf_counter()
                 edges = self._edges(views, images, prepared, band_px=band_px)
+                extracted = time.perf_counter() - extracting
                 again = self._solve(views, edges, images, prepared, assess=False, local=True)
+                again = dataclasses.replace(again, timings={**again.timings,
+                                                            "contours": again.timings.get("contours", 0.0) + extracted})
                 if np.isfinite(again.median_distance):
                     again = self._refine_in_fine_band(views, images, prepared, again)
                 turned, moved = pose_step(previous, again.pose, self._vertices)

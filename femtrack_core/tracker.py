@@ -423,23 +423,24 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         turned, moved = pose_step(self._pose, result.pose, self._vertices)
         if turned <= config.confirm_step and moved <= config.confirm_step:
             return result
+        # The walk's work counts this frame's fit too (its first attempt).
         walked, _ = self._fit_to_fixed_point(views, images, prepared, result, band_px=config.walk_band_px,
                                              start=self._pose)
         if walked.lost and walked.passed_image_tests:
             # The walk reached a pose the images support but it is still moving, or the views do not
             # determine it: the fixed-point fits and the track's tests that follow decide.
-            return result.with_work_of(walked)
+            return result.with_work_counted_in(walked)
         if walked.lost:
             # Nothing confirms the step: the wide band's fit alone can slide onto a wrong pose that passes
             # the image tests at their margin (measured: 16 deg off about the long axis, support 0.54).
-            return dataclasses.replace(result.with_work_of(walked), lost_reason=(
+            return dataclasses.replace(result.with_work_counted_in(walked), lost_reason=(
                 f"a step not confirmed: the search band's fit turned the pose {turned:.1f} deg and moved it "
                 f"{moved:.1f} mm from the last one (confirm_step {config.confirm_step:g}), and the walk from the "
                 f"last pose is lost ({walked.lost_reason})"))
         apart_turned, apart_moved = pose_step(walked.pose, result.pose, self._vertices)
         if apart_turned <= STEP_AGREEMENT and apart_moved <= STEP_AGREEMENT:
-            return result.with_work_of(walked)
-        return dataclasses.replace(result.with_work_of(walked), lost_reason=(
+            return result.with_work_counted_in(walked)
+        return dataclasses.replace(result.with_work_counted_in(walked), lost_reason=(
             f"two fits of this frame disagree: the search band's turned the pose {turned:.1f} deg and moved it "
             f"{moved:.1f} mm from the last one (confirm_step {config.confirm_step:g}), the walk from the last pose "
             f"ends {apart_turned:.1f} deg / {apart_moved:.1f} mm away; both pass the image tests"))
@@ -470,8 +471,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         confirmed = self._solve(views, edges, images, prepared).with_work_of(walked, retry)
         if not confirmed.lost:
             return self._refine_in_fine_band(views, images, prepared, confirmed), extracted, False
-        return dataclasses.replace(result, **{name: getattr(confirmed, name) for name in (
-            "generations", "evaluations", "elapsed", "timings")}), extracted, False
+        return result.with_work_counted_in(confirmed), extracted, False
 
     def track(self, views, contours) -> FrameResult:
         """Track one frame from its two views' contour pixels (no images: the loss tests use the contours only).

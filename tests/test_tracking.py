@@ -8,6 +8,8 @@ answer is known and the contour has no edge-detection error.
 import dataclasses
 import re
 
+import time
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -342,7 +344,12 @@ def test_after_a_lost_frame_the_pose_is_fitted_until_it_stops_moving(model, sequ
         tracker.initialise_from_pose(first.true_pose.perturbed(np.array([3.0, 0, 0, 0, 2.0, 0, 0])))
         assert not tracker.track_images(first.views, first.images).lost
         assert tracker.track_images(second.views, empty).lost
-        return tracker, tracker.track_images(second.views, second.images)
+        started = time.perf_counter()
+        result = tracker.track_images(second.views, second.images)
+        # Every stage once: the edge extractions (each fit's bands) in "contours", the fits in elapsed.
+        assert result.timings["contours"] > 0 and result.timings["contours"] + result.elapsed <= (
+            time.perf_counter() - started), result.timings
+        return tracker, result
 
     _, result = after_a_lost_frame(TrackerConfig(seed=3))
     assert not result.lost, result.lost_reason
