@@ -19,7 +19,8 @@ frame and after a loss; the candidates it returns are then fitted and checked as
    it, its gradient's side kept) and pairs of long, about antiparallel lines whose gradients both point
    into the bone (or out of it), about the model's shaft width apart: their midline. The two views'
    midlines span two planes through their sources, which meet in the shaft's 3D direction
-   (:func:`~femtrack_core.shaft_axis.shaft_directions`; views less than 15 deg apart about it, as L0-L10, do not measure it). The
+   (:func:`~femtrack_core.shaft_axis.shaft_directions`; views less than 15 deg apart about it, as L0-L10,
+   measure only the plane it lies in: a fan of directions in it, 5 deg apart). The
    model's shaft axis laid along it either way and turned about it every 5 deg fixes the orientation
    but for those 2 x 72 turns: the femur turned 180 deg about its shaft, whose outline is nearly the
    same, is among them and is told apart by the finer scores that follow. Without a shaft (or a model's

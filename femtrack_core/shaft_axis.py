@@ -4,8 +4,8 @@
    the lines along it, its gradient's side kept) and pairs of long, about antiparallel lines whose
    gradients both point into the bone (or out of it), about the model's shaft width apart.
 2. **Direction** (:func:`shaft_directions`): each view's midline and source span a plane; the two
-   planes meet in the shaft's direction (views less than 15 deg apart about it, as L0-L10, do not
-   measure it).
+   planes meet in the shaft's direction. Views less than 15 deg apart about it (as L0-L10) do not
+   measure its tilt towards them: a fan of directions in their planes' mean, 5 deg apart.
 3. **Orientations** (:func:`spin_orientations`): the model's shaft axis laid along it, either way, turned
    about it every 5 deg (the femur turned 180 deg about its shaft, whose outline is nearly the same,
    is among them).
@@ -28,6 +28,9 @@ _SHAFT_PARALLEL_DEG, _SHAFT_WIDTHS = 12.0, (0.5, 1.5)
 _HOUGH_SPREAD_DEG, _HOUGH_PEAKS = 6.0, 24
 #: Shaft stage: views closer than this about the shaft do not measure its tilt towards them (deg).
 _SHAFT_BASELINE_DEG = 15.0
+#: Views closer than that: a fan of directions in the midlines' mean plane, tilted towards the sources by up to
+#: this, this far apart (deg).
+_FAN_TILT_DEG, _FAN_STEP_DEG = 40.0, 5.0
 
 __all__ = ["N_SPIN", "SHAFT_LINES", "ShaftLine", "shaft_directions", "shaft_lines", "shaft_orientations",
            "spin_orientations"]
@@ -164,7 +167,10 @@ def shaft_directions(views, lines_a, lines_b) -> list:
 
     A midline and its view's source span a plane, and the shaft's axis lies in both views' planes: their
     intersection is its direction (one per pair of midlines). Views closer than :data:`_SHAFT_BASELINE_DEG`
-    about the axis (e.g. L0-L10's 10 deg) leave its tilt towards them unmeasured: no direction.
+    about the axis (e.g. L0-L10's 10 deg) leave its tilt towards them unmeasured: if their beams are that
+    close, that pair gives the fan of directions in the two planes' mean, tilted towards the sources by up to :data:`_FAN_TILT_DEG`
+    every :data:`_FAN_STEP_DEG` (measured on S05's L0-L10 squat: with 10 deg steps the nearest missed
+    the femur's basin for the CT shape, with 5 deg the search found it 0.4 deg off).
     """
     planes = []
     for view, lines in zip(views, (lines_a, lines_b)):
@@ -172,13 +178,29 @@ def shaft_directions(views, lines_a, lines_b) -> list:
         for line in lines:
             rays = view.back_project(np.array([line.point - 100.0 * line.direction, line.point + 100.0 * line.direction]))
             planes[-1].append(np.cross(rays.directions[0], rays.directions[1]))
+    # Beams this close are this close about any axis: only then is a pair of nearly equal planes the shaft's
+    # (views farther apart see it so only when it runs nearly along the line between their sources).
+    beams_close = abs(views[0].normal @ views[1].normal) > np.cos(np.radians(_SHAFT_BASELINE_DEG))
     directions = []
     for normal_a in planes[0]:
         for normal_b in planes[1]:
             crossing = np.cross(_unit(normal_a), _unit(normal_b))
             if np.linalg.norm(crossing) >= np.sin(np.radians(_SHAFT_BASELINE_DEG)):
                 directions.append(_unit(crossing))
+            elif beams_close:
+                directions.extend(_fan(views, normal_a, normal_b))
     return directions
+
+
+def _fan(views, normal_a, normal_b) -> list:
+    """Unit directions in the mean of the two midlines' planes, from across the beams to :data:`_FAN_TILT_DEG`
+    towards the sources either way, every :data:`_FAN_STEP_DEG`."""
+    normal = _unit(_unit(normal_a) + np.sign(normal_a @ normal_b) * _unit(normal_b))
+    towards = np.mean([view.normal for view in views], axis=0)
+    tilt = _unit(towards - (towards @ normal) * normal)
+    across = np.cross(normal, tilt)
+    return [np.cos(a) * across + np.sin(a) * tilt
+            for a in np.radians(np.arange(-_FAN_TILT_DEG, _FAN_TILT_DEG + 1e-9, _FAN_STEP_DEG))]
 
 
 def _unit(vector) -> np.ndarray:

@@ -9,6 +9,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 from _sequences import uint8_images
 
 from femtrack_core.global_search import _Outline, edge_field, orientation_grid, outline_scores, unit_edges
@@ -67,6 +68,16 @@ def test_a_shaft_is_the_midline_of_two_facing_edges_and_its_direction_comes_from
         lines.append([ShaftLine(ends[0], along, 100.0, 30.0)])
     (found,) = shaft_directions(views, *lines)
     assert abs(abs(found @ direction) - 1.0) < 1e-9
+    # Views 10 deg apart about the line (as L0-L10) measure only the plane it lies in: a fan of directions in
+    # it, 5 deg apart, tilted towards the sources by up to 40 deg; the line's own is within 3 deg of one.
+    close = (views[0], views[0].transformed(Rotation.from_rotvec(np.radians(10.0) * direction).as_matrix(), point))
+    lines = []
+    for view in close:
+        ends = view.project(np.array([point, point + 50.0 * direction]))
+        lines.append([ShaftLine(ends[0], (ends[1] - ends[0]) / np.linalg.norm(ends[1] - ends[0]), 100.0, 30.0)])
+    fan = np.array(shaft_directions(close, *lines))
+    assert fan.shape == (17, 3) and np.allclose(np.linalg.norm(fan, axis=1), 1.0)
+    assert np.degrees(np.arccos(np.abs(fan @ direction).max())) < 3.0
 
 
 def test_the_skin_inside_an_image_intensifiers_disc_is_not_taken_for_bone():
