@@ -168,9 +168,10 @@ def shaft_directions(views, lines_a, lines_b) -> list:
     A midline and its view's source span a plane, and the shaft's axis lies in both views' planes: their
     intersection is its direction (one per pair of midlines). Views closer than :data:`_SHAFT_BASELINE_DEG`
     about the axis (e.g. L0-L10's 10 deg) leave its tilt towards them unmeasured: if their beams are that
-    close, that pair gives the fan of directions in the two planes' mean, tilted towards the sources by up to :data:`_FAN_TILT_DEG`
-    every :data:`_FAN_STEP_DEG` (measured on S05's L0-L10 squat: with 10 deg steps the nearest missed
-    the femur's basin for the CT shape, with 5 deg the search found it 0.4 deg off).
+    close, that pair gives the fan of directions in the two planes' mean, tilted towards the sources by
+    up to :data:`_FAN_TILT_DEG` every :data:`_FAN_STEP_DEG` (measured on S05's L0-L10 squat: with 10 deg
+    steps the nearest missed the femur's basin for the CT shape, with 5 deg the search found it 0.4 deg
+    off).
     """
     planes = []
     for view, lines in zip(views, (lines_a, lines_b)):
