@@ -12,6 +12,9 @@ Steps of :meth:`AutomaticInitialisation._acquire`:
    stops moving (as a recovered frame: a fit from a candidate can stop
    half-way and pass the tests there); it is kept only if it passes them and
    no distinct candidate is supported nearly as well (``auto_max_ambiguity``).
+   A fit that fails only because the views do not determine its pose (views a
+   few degrees apart) is kept too, still ``LOST``: the track goes on from it,
+   as from clicks, instead of searching every frame.
 
 A shape model's fit that was refused as implausible
 (:func:`~femtrack_core.loss_detection.check_shape`) is not tried again on
@@ -38,7 +41,7 @@ from femtrack_core.cost import ContourObservation
 from femtrack_core.frame_fit import support_rank
 from femtrack_core.frame_result import FrameResult, WorkCounter
 from femtrack_core.global_search import search_poses
-from femtrack_core.loss_detection import PoseCheck, ViewEvidence, check_shape
+from femtrack_core.loss_detection import NOT_DETERMINED, PoseCheck, ViewEvidence, check_shape
 from femtrack_core.transform import SimilarityTransform
 
 #: Two candidates closer than this (RMS over the model's vertices, mm) are the same pose.
@@ -124,7 +127,9 @@ class AutomaticInitialisation:
                                                 "optimiser": result.timings["optimiser"] + elapsed - result.elapsed}}
         note = f"{note}, {elapsed:.1f} s in all" + ("" if side is None else f"; {side} knee")
         reason = ""
-        if result.lost:
+        # A pose lost only because the views do not determine it is found as clicks would start it: the
+        # track goes on from it (every frame is judged again) instead of searching every frame.
+        if result.lost and not result.lost_reason.startswith(NOT_DETERMINED):
             reason = f"automatic initialisation: {result.lost_reason} ({note})"
         elif ambiguous:
             reason = (f"automatic initialisation is ambiguous: another pose fits nearly as well ({side} knee "

@@ -58,6 +58,8 @@ from femtrack_core.silhouette import outer_outline
 
 #: Outline points compared by the region test below which it cannot judge a view (it then passes).
 MIN_REGION_POINTS = 20
+#: How :func:`check_determinacy`'s reason starts: the pose passed every other test.
+NOT_DETERMINED = "pose not determined by the views"
 
 
 @dataclass(frozen=True)
@@ -272,7 +274,7 @@ def check_determinacy(determinacy: Determinacy, views, centre, config) -> str:
         line = "in some direction"
     move = (f"moving it {config.ok_max_error_mm:g} mm" if determinacy.kind == "translation"
             else f"turning it {config.ok_max_error_deg:g} deg")
-    return (f"pose not determined by the views (their beams {apart:.0f} deg apart): {move} {line} changes the "
+    return (f"{NOT_DETERMINED} (their beams {apart:.0f} deg apart): {move} {line} changes the "
             f"model's outline by only {determinacy.rise_mm:.2f} mm RMS (min_determinacy_mm "
             f"{config.min_determinacy_mm:g}), so edge or calibration errors of that size could hide an error that "
             f"large")

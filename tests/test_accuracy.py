@@ -246,12 +246,16 @@ def test_a_run_without_clicks_is_reported_beside_the_same_sequence_with_clicks(t
     # found it again at frame 1 (a re-acquisition too, though not published).
     unverified = dict(near, status=["LOST", "LOST"], reasons=["not verified about the long axis: ...", ""],
                       initialisation=["global search: ...", "global search: ..."])
-    rows = automatic_rows([near, slow, lost, unverified], [clicked])
-    assert [row["agrees"] for row in rows] == [True, False, False, True]
+    # LOST only because the views do not determine the pose (L0-L10): found, as the run with clicks is LOST too.
+    undetermined = dict(near, status=["LOST", "LOST"],
+                        reasons=["pose not determined by the views (their beams 10 deg apart): ...", ""],
+                        initialisation=["global search: ...", ""])
+    rows = automatic_rows([near, slow, lost, unverified, undetermined], [clicked])
+    assert [row["agrees"] for row in rows] == [True, False, False, True, True]
     assert rows[0]["difference"] == pytest.approx((1.5, 1.9))
     assert rows[2]["frame0"] == {"status": "LOST", "reason": "automatic initialisation: no candidate"}
     assert rows[2]["reacquired"] == 1 and rows[2]["status"]["false_ok"] == 0
-    assert [row["reacquired"] for row in rows] == [0, 0, 1, 1]
+    assert [row["reacquired"] for row in rows] == [0, 0, 1, 1, 0]
     readme = write_report([clicked, near], tmp_path, "command", {})
     text = readme.read_text()
     assert "## Automatic initialisation" in text and "Good sequences: 1 of 1 agree" in text

@@ -258,3 +258,24 @@ def test_without_auto_a_tracker_needs_clicks_or_a_pose(model, sequence):
                                                                                             uint8_images(frame))
     with pytest.raises(ValueError, match="initialisation: expected one of"):
         TrackerConfig(initialisation="clicks")
+
+
+def test_views_10_deg_apart_find_the_femur_about_a_fan_of_shaft_directions_and_track_on_from_it(model):
+    """L0-L10: the shaft's plane, not its tilt, is measured; the pose found is not determined, and tracked on."""
+    from femtrack_core.loss_detection import NOT_DETERMINED
+    from femtrack_core.validation.simulate import rig_view
+
+    views = tuple(rig_view(angle, image_size=(512, 512), pixel_spacing_mm=0.6) for angle in (0.0, 10.0))
+    scene = simulate_sequence(model, n_frames=2, flexion_step_deg=4.0, views=views, seed=2)
+    tracker = FemurTracker(model, TrackerConfig(initialisation="auto"), shape_weights=scene.true_weights)
+    first, second = (tracker.track_images(frame.views, uint8_images(frame)) for frame in scene.frames)
+    # Found about the fan (17 directions x 2 ways x 72 turns per knee), lost only because the views do not
+    # determine it: the track starts from it, as from clicks, and the next frame is tracked, not searched.
+    assert first.initialisation.startswith("global search: ") and "about 34 shaft directions" in first.initialisation, \
+        first.initialisation
+    assert first.lost_reason.startswith(NOT_DETERMINED) and first.passed_image_tests, first.lost_reason
+    rotation, translation = np.split(np.abs(pose_error(first.pose, scene.frames[0].true_pose)), 2)
+    assert rotation.max() < 2.0 and translation.max() < 3.0, (rotation, translation)
+    assert second.initialisation == "" and second.lost_reason.startswith(NOT_DETERMINED), second.lost_reason
+    rotation, translation = np.split(np.abs(pose_error(second.pose, scene.frames[1].true_pose)), 2)
+    assert rotation.max() < 2.0 and translation.max() < 3.0, (rotation, translation)

@@ -32,6 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from femtrack_core.frame_fit import NOT_VERIFIED
+from femtrack_core.loss_detection import NOT_DETERMINED
 from femtrack_core.validation.evaluation import AXES, UNITS, kruskal_between, remeaned, summarise_errors
 from femtrack_core.validation.protocol import SETUPS
 from femtrack_core.tracker_config import TrackerConfig
@@ -278,7 +279,7 @@ def automatic_rows(automatic: list, clicked: list) -> list:
         are apart; ``None`` if either run has no frame-0 pose), ``agrees``
         (frame 0 found within :data:`AUTO_AGREEMENT` of the clicks' pose
         in at most :data:`AUTO_MAX_S`: published, or LOST only because its
-        fitted shape is not verified about the long axis), ``reacquired`` (later frames
+        fitted shape is not verified about the long axis or the views do not determine its pose), ``reacquired`` (later frames
         where the tracker found the femur itself again, trusted or not), ``status`` (:func:`status_summary` of the
         automatic run).
     """
@@ -293,8 +294,9 @@ def automatic_rows(automatic: list, clicked: list) -> list:
         times = (run["end_to_end_s"][0], run["cpu_s"][0], partner["end_to_end_s"][0] if partner is not None else None)
         published = run["status"][0] in PUBLISHED
         reason = "" if published else (run["reasons"][0] or "")
-        # Found: published, or LOST only because nothing verified its fitted shape (the pose the images support).
-        found = published or reason.startswith(NOT_VERIFIED)
+        # Found: published, or LOST only because nothing verified its fitted shape or the views do not determine
+        # the pose (the pose the images support; the run with clicks is LOST for the same reasons).
+        found = published or reason.startswith((NOT_VERIFIED, NOT_DETERMINED))
         variant = "" if run["variant"] == "squat" else f", {run['variant']}"
         rows.append({"sequence": f"{run['patient']} {run['shape']}({run['setup']}){variant}",
                      "condition": run.get("condition", "nominal"), "negative": bool(run.get("negative", False)),
@@ -315,7 +317,8 @@ def _automatic_lines(rows: list) -> list:
              "with clicks' (deg about, mm along an anatomical axis: how far the two frame-0 poses are apart). "
              f"*Agrees*: frame 0 found within {AUTO_AGREEMENT[0]:g} deg / {AUTO_AGREEMENT[1]:g} mm of the clicks' "
              f"pose in <= {AUTO_MAX_S:g} s (wall clock, the tracker on both cores): published, or `LOST` only because "
-             f"an SSM shape fitted without clicks is not verified about the long axis (then no frame is published). "
+             f"an SSM shape fitted without clicks is not verified about the long axis (then no frame is published) "
+             f"or because the views do not determine the pose (as with clicks: L0-L10). "
              "*Re-acquired*: later frames where the tracker found the femur in the images again (published "
              "or not).",
              "", "| condition | sequence | frame 0 | apart (deg / mm) | frame 0 s: auto (CPU) / clicks | agrees | "
