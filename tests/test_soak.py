@@ -62,3 +62,23 @@ def test_the_shipped_image_publisher_profile_sets_a_50_ms_heartbeat_a_large_segm
     assert "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ
     with pytest.raises(ValueError, match="image_publisher_profile: expected an existing XML file"):
         run_soak(1.0, image_publisher_profile=profile.with_name("missing.xml"))
+
+
+def test_the_transport_probe_times_every_image_from_publish_to_a_subscriber_process(monkeypatch):
+    import os
+
+    from femtrack_ros.benchmarks.transport import line, run_probe
+
+    monkeypatch.setenv("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    monkeypatch.setenv("ROS_DOMAIN_ID", domain_for("test_soak"))
+    monkeypatch.delenv("FASTRTPS_DEFAULT_PROFILES_FILE", raising=False)
+    result = run_probe(size=64, rate_hz=20.0, seconds=1.0)
+    # Every image after the warm-up arrives (reliable, loopback), each within a second of its publish().
+    assert result["received"] == result["published"] >= 15, result
+    assert all(0.0 < latency < 1.0 for latency in result["latencies_s"])
+    assert line(result, 64, 20.0).startswith("transport: 64 x 64 mono8 (4 KiB) at 20.0 Hz, received ")
+    assert "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ  # this process's environment restored
+    with pytest.raises(ValueError, match=r"size: expected an integer in \[1, 8192\] px, got 0"):
+        run_probe(size=0)
+    with pytest.raises(ValueError, match="publisher_profile: expected an existing XML file, got 'missing.xml'"):
+        run_probe(publisher_profile="missing.xml")
