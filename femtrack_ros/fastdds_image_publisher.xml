@@ -8,8 +8,8 @@
 
   Shared memory. On one machine Fast DDS sends through a shared-memory segment of
   its writer's process, 512 KiB by default. A 1024 x 1024 mono8 image (1 MiB) does not
-  fit: measured on loopback (1 MiB images at 5 to 60 Hz, a bare subscriber:
-  `python -m femtrack_ros.benchmarks.transport --no-publisher-profile`), each image
+  fit: measured on loopback (1 MiB images at 5 to 60 Hz, a bare subscriber: the
+  transport probe, femtrack_ros.benchmarks.transport, without this profile), each image
   then arrived 13 ms after it was published, a 512 x 512 one 1 ms. With the segment
   below (16 MiB: eight 1024 x 1024 mono16 images) a 1 MiB image arrives in 1.3-2.7 ms.
   The transports are otherwise Fast DDS's builtin ones (shared memory and UDPv4,
