@@ -348,9 +348,8 @@ class FrameFitting:
                 extracting = time.perf_counter()
                 edges = self._edges(views, images, prepared, band_px=band_px)
                 extracted = time.perf_counter() - extracting
-                again = self._solve(views, edges, images, prepared, assess=False, local=True)
-                again = dataclasses.replace(again, timings={**again.timings,
-                                                            "contours": again.timings.get("contours", 0.0) + extracted})
+                again = self._solve(views, edges, images, prepared, assess=False, local=True).with_contour_time(
+                    extracted)
                 if np.isfinite(again.median_distance):
                     again = self._refine_in_fine_band(views, images, prepared, again)
                 turned, moved = pose_step(previous, again.pose, self._vertices)

@@ -121,6 +121,10 @@ class FrameResult:
                        evaluations=sum(a.evaluations for a in attempts), elapsed=sum(a.elapsed for a in attempts),
                        timings={stage: sum(a.timings.get(stage, 0.0) for a in attempts) for stage in self.timings})
 
+    def with_contour_time(self, seconds: float) -> "FrameResult":
+        """This result with ``seconds`` more of edge extraction in its ``"contours"`` stage."""
+        return replace(self, timings={**self.timings, "contours": self.timings.get("contours", 0.0) + seconds})
+
     def with_work_counted_in(self, later: "FrameResult") -> "FrameResult":
         """This attempt at a frame, with the work of ``later``, an attempt whose count already includes this one's."""
         return replace(self, generations=later.generations, evaluations=later.evaluations, elapsed=later.elapsed,

@@ -412,8 +412,7 @@ class FemurTracker(FrameFitting, AutomaticInitialisation):
         self._start_untrusted = (result.lost and not result.passed_image_tests) or not converged
         notes = tuple(f"polarity {p.polarity_note}; field of view: {p.field_of_view.description}; "
                       f"window {p.window.low:g}-{p.window.high:g}" for p in prepared)
-        timings = {**result.timings, "contours": extracted + result.timings.get("contours", 0.0)}
-        return dataclasses.replace(result, timings=timings, image_notes=notes)
+        return dataclasses.replace(result.with_contour_time(extracted), image_notes=notes)
 
     def _confirm_large_step(self, views, images, prepared, result: FrameResult) -> FrameResult:
         """A frame that passed but moved more than ``confirm_step``: LOST if the walk from the last pose disagrees."""

@@ -28,6 +28,7 @@ domain is ``ROS_DOMAIN_ID`` if set, else one picked from the process id.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import re
 import subprocess
@@ -42,6 +43,42 @@ NOT_PROCESSED = "frame not processed"
 SKIPPED = "skipped: tracker busy"  # femtrack_ros.node.SKIPPED (not imported: the node imports rclpy at load)
 #: Statuses of a frame the tracker gave a pose.
 TRACKED = ("OK", "INITIALISING")
+
+
+@contextlib.contextmanager
+def publisher_environment(profile, *, argument: str = "image_publisher_profile"):
+    """This process and a child process on loopback in one DDS domain, ``profile`` for this process only.
+
+    Yields the child's environment: ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST``
+    and this process's ``ROS_DOMAIN_ID`` (one of its own if unset), both set
+    here too. ``profile``, a Fast DDS XML file, becomes this process's
+    ``FASTRTPS_DEFAULT_PROFILES_FILE`` and not the child's (Fast DDS reads it
+    when rclpy creates the process's first participant); ``None`` leaves that
+    variable as it is for both. This process's variables are restored on exit.
+
+    Raises
+    ------
+    ValueError
+        If ``profile`` is not an existing file (the message names ``argument``).
+    """
+    if profile is not None and not Path(profile).is_file():
+        raise ValueError(f"{argument}: expected an existing XML file, got {str(profile)!r}")
+    names = ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "FASTRTPS_DEFAULT_PROFILES_FILE")
+    before = {name: os.environ.get(name) for name in names}
+    child = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
+    child.setdefault("ROS_DOMAIN_ID", str(1 + (os.getpid() + 37) % 99))
+    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=child["ROS_DOMAIN_ID"])
+    if profile is not None:
+        child.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
+        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(Path(profile).resolve())
+    try:
+        yield child
+    finally:
+        for name, value in before.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
 
 
 def rss_kib(pid: int) -> int | None:
@@ -182,170 +219,156 @@ def run_soak(duration_s: float, *, rate_hz: float = 30.0, landmarks: bool = True
         view_to_calibration
     from femtrack_ros.tools.sequence_bag import START_NS
 
-    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    environment.setdefault("ROS_DOMAIN_ID", str(1 + (os.getpid() + 37) % 99))
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=environment["ROS_DOMAIN_ID"])
-    model = default_model()
-    sequence = simulate_sequence(model, n_frames=n_frames, flexion_step_deg=flexion_step_deg, image_size=image_size,
-                                 pixel_spacing_mm=2.4 * 128 / image_size[0], seed=3)
-    # The messages are made once; only their stamps change (the publisher's own cost stays small).
-    messages = [tuple(array_to_image((image * 255).astype(np.uint8), "mono8", Header(frame_id=name))
-                      for image, name in zip(frame.images, ("view_a", "view_b"))) for frame in sequence.frames]
-    period_ns = int(round(1e9 / rate_hz))
+    with publisher_environment(image_publisher_profile) as environment:
+        model = default_model()
+        sequence = simulate_sequence(model, n_frames=n_frames, flexion_step_deg=flexion_step_deg, image_size=image_size,
+                                     pixel_spacing_mm=2.4 * 128 / image_size[0], seed=3)
+        # The messages are made once; only their stamps change (the publisher's own cost stays small).
+        messages = [tuple(array_to_image((image * 255).astype(np.uint8), "mono8", Header(frame_id=name))
+                          for image, name in zip(frame.images, ("view_a", "view_b"))) for frame in sequence.frames]
+        period_ns = int(round(1e9 / rate_hz))
 
-    arguments = [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", "publish_overlays:=false"]
-    if not landmarks:
-        # Without clicks the node waits for them (initialisation "auto" would search every frame).
-        arguments += ["-p", "initialisation:=landmarks"]
-    for parameter in node_parameters:
-        arguments += ["-p", parameter]
-    profile_before = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
-    if image_publisher_profile is not None:
-        profile = Path(image_publisher_profile)
-        if not profile.is_file():
-            raise ValueError(f"image_publisher_profile: expected an existing XML file, got {str(profile)!r}")
-        # For this process's participant only (Fast DDS reads it when rclpy creates one), not the node's.
-        environment.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile.resolve())
-    node_process = subprocess.Popen(arguments, env=environment, stdout=subprocess.DEVNULL)
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    result = SoakResult()
-    published_at: dict[int, float] = {}
-    last_index = [-1]
-    answered: set[int] = set()
+        arguments = [sys.executable, "-m", "femtrack_ros.node", "--ros-args", "-p", "publish_overlays:=false"]
+        if not landmarks:
+            # Without clicks the node waits for them (initialisation "auto" would search every frame).
+            arguments += ["-p", "initialisation:=landmarks"]
+        for parameter in node_parameters:
+            arguments += ["-p", parameter]
+        node_process = subprocess.Popen(arguments, env=environment, stdout=subprocess.DEVNULL)
+        context = rclpy.Context()
+        rclpy.init(context=context)
+        result = SoakResult()
+        published_at: dict[int, float] = {}
+        last_index = [-1]
+        answered: set[int] = set()
 
-    names = {getattr(TrackerState, n): n[len("STATUS_"):] for n in dir(TrackerState) if n.startswith("STATUS_")}
+        names = {getattr(TrackerState, n): n[len("STATUS_"):] for n in dir(TrackerState) if n.startswith("STATUS_")}
 
-    def on_state(state):
-        result.frames_out += 1
-        name = names.get(state.status, str(state.status))
-        result.statuses[name] = result.statuses.get(name, 0) + 1
-        not_tracked = state.message.startswith((NOT_PROCESSED, SKIPPED))
-        result.refused += state.message.startswith(NOT_PROCESSED)
-        result.skipped += state.message.startswith(SKIPPED)
-        if name == "LOST" and not not_tracked:
-            reason = re.sub(r"\d+(\.\d+)?", "#", state.message)[:160]
-            result.lost_reasons[reason] = result.lost_reasons.get(reason, 0) + 1
-        if state.frame_index <= last_index[0]:
-            result.frame_indices_in_order = False
-        last_index[0] = state.frame_index
-        if state.frame_index in answered:
-            result.frames_answered_once = False
-        answered.add(state.frame_index)
-        result.node_latencies.append(state.latency)
-        sent = published_at.pop(stamp_to_ns(state.header.stamp), None)
-        if sent is not None:
-            result.end_to_end_latencies.append(time.monotonic() - sent)
-            if not not_tracked:
-                result.processed_latencies.append(result.end_to_end_latencies[-1])
+        def on_state(state):
+            result.frames_out += 1
+            name = names.get(state.status, str(state.status))
+            result.statuses[name] = result.statuses.get(name, 0) + 1
+            not_tracked = state.message.startswith((NOT_PROCESSED, SKIPPED))
+            result.refused += state.message.startswith(NOT_PROCESSED)
+            result.skipped += state.message.startswith(SKIPPED)
+            if name == "LOST" and not not_tracked:
+                reason = re.sub(r"\d+(\.\d+)?", "#", state.message)[:160]
+                result.lost_reasons[reason] = result.lost_reasons.get(reason, 0) + 1
+            if state.frame_index <= last_index[0]:
+                result.frame_indices_in_order = False
+            last_index[0] = state.frame_index
+            if state.frame_index in answered:
+                result.frames_answered_once = False
+            answered.add(state.frame_index)
+            result.node_latencies.append(state.latency)
+            sent = published_at.pop(stamp_to_ns(state.header.stamp), None)
+            if sent is not None:
+                result.end_to_end_latencies.append(time.monotonic() - sent)
+                if not not_tracked:
+                    result.processed_latencies.append(result.end_to_end_latencies[-1])
 
-    diagnosed = [0.0]  # when the last diagnostics arrived (monotonic)
+        diagnosed = [0.0]  # when the last diagnostics arrived (monotonic)
 
-    def on_diagnostics(array):
-        for status in array.status:
-            if status.name.endswith(": tracker"):
-                values = {value.key: value.value for value in status.values}
-                result.dds_lost = tuple(int(v) for v in values["images lost by DDS (view a, view b)"].split(","))
-                result.not_paired = tuple(int(v) for v in values["images not paired (view a, view b)"].split(","))
-                result.node_paired = int(values["frames paired"])
-                diagnosed[0] = time.monotonic()
+        def on_diagnostics(array):
+            for status in array.status:
+                if status.name.endswith(": tracker"):
+                    values = {value.key: value.value for value in status.values}
+                    result.dds_lost = tuple(int(v) for v in values["images lost by DDS (view a, view b)"].split(","))
+                    result.not_paired = tuple(int(v) for v in values["images not paired (view a, view b)"].split(","))
+                    result.node_paired = int(values["frames paired"])
+                    diagnosed[0] = time.monotonic()
 
-    # In the node's namespace: the relative topic names resolve as the node's do.
-    node = rclpy.create_node("femtrack_soak", namespace=topics.DEFAULT_NAMESPACE, context=context)
-    executor = SingleThreadedExecutor(context=context)
-    executor.add_node(node)
-    try:
-        node.create_subscription(TrackerState, topics.STATE, on_state, topics.OUTPUT_QOS)
-        node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics, 10)
-        latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
-                             durability=DurabilityPolicy.TRANSIENT_LOCAL)
-        calibrations = [node.create_publisher(XRayCalibration, name, latched)
-                        for name in (topics.CALIBRATION_A, topics.CALIBRATION_B)]
-        images = [node.create_publisher(Image, name, topics.RELIABLE_IMAGE_QOS)
-                  for name in (topics.IMAGE_A, topics.IMAGE_B)]
-        landmark_publisher = node.create_publisher(Landmarks, topics.LANDMARKS, topics.RELIABLE_INPUT_QOS)
-
-        def spin_for(seconds):
-            deadline = time.monotonic() + seconds
-            while True:
-                executor.spin_once(timeout_sec=max(0.0, min(0.01, deadline - time.monotonic())))
-                if time.monotonic() >= deadline:
-                    return
-
-        deadline = time.monotonic() + startup_timeout_s
-        while not all(p.get_subscription_count() for p in (*images, *calibrations, landmark_publisher)) \
-                or node.count_publishers(topics.STATE) == 0:
-            if time.monotonic() > deadline or node_process.poll() is not None:
-                raise RuntimeError("the node did not come up")
-            spin_for(0.1)
-        spin_for(1.0)  # let the node finish activating
-        world = Header(stamp=ns_to_stamp(START_NS - period_ns), frame_id="world")
-        for publisher, view in zip(calibrations, sequence.frames[0].views):
-            publisher.publish(view_to_calibration(view, world))
-        if landmarks:
-            landmark_publisher.publish(arrays_to_landmarks(model.landmark_names, sequence.landmarks_a,
-                                                           sequence.landmarks_b, world))
-        spin_for(0.5)
-        result.rss_start_kib = rss_kib(node_process.pid)
-        result.sample_rss(node_process.pid)
-        node_cpu, own_cpu = cpu_seconds(node_process.pid), time.process_time()
-        start = time.monotonic()
-        next_sample = start + 1.0
-        next_report = start + report_every_s if report_every_s else None
-        since = (0, 0)  # progress lines: latency percentiles over the last interval only
-        frame = 0
-        while time.monotonic() - start < duration_s:
-            stamp = START_NS + frame * period_ns
-            header_stamp = ns_to_stamp(stamp)
-            for publisher, message in zip(images, messages[_ping_pong(frame, len(messages))]):
-                message.header.stamp = header_stamp
-                publisher.publish(message)
-            published_at[stamp] = time.monotonic()
-            result.frames_in += 1
-            frame += 1
-            target = start + frame / rate_hz
-            spin_for(max(0.0, target - time.monotonic()))
-            if time.monotonic() >= next_sample:
-                result.sample_rss(node_process.pid)
-                next_sample += 1.0
-            if next_report is not None and time.monotonic() >= next_report:
-                result.duration_s = time.monotonic() - start
-                print(result.summary(since), file=out or sys.stdout, flush=True)
-                since = (len(result.node_latencies), len(result.end_to_end_latencies))
-                next_report += report_every_s
-        result.duration_s = time.monotonic() - start
-        # Drain: wait while states still come (an overloaded node works through its queue), at most drain_s.
-        deadline = time.monotonic() + drain_s
-        last_count, last_change = result.frames_out, time.monotonic()
-        while result.frames_out < result.frames_in and time.monotonic() < deadline:
-            spin_for(0.1)
-            if result.frames_out != last_count:
-                last_count, last_change = result.frames_out, time.monotonic()
-            elif time.monotonic() - last_change > stall_s:
-                break
-        spin_for(0.5)  # nothing more should arrive: count in = count out
-        drained = time.monotonic()
-        while diagnosed[0] < drained and time.monotonic() < drained + 3.0:  # the node's counts after the drain
-            spin_for(0.1)
-        result.sample_rss(node_process.pid)
-        result.node_cpu_s = cpu_seconds(node_process.pid) - node_cpu
-        result.publisher_cpu_s = time.process_time() - own_cpu
-    finally:
-        executor.shutdown()
-        node.destroy_node()
-        rclpy.shutdown(context=context)
-        node_process.terminate()
+        # In the node's namespace: the relative topic names resolve as the node's do.
+        node = rclpy.create_node("femtrack_soak", namespace=topics.DEFAULT_NAMESPACE, context=context)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
         try:
-            node_process.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            node_process.kill()
-            node_process.wait()
-        if profile_before is None:
-            os.environ.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-        else:
-            os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = profile_before
-    return result
+            node.create_subscription(TrackerState, topics.STATE, on_state, topics.OUTPUT_QOS)
+            node.create_subscription(DiagnosticArray, topics.DIAGNOSTICS, on_diagnostics, 10)
+            latched = QoSProfile(depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                                 durability=DurabilityPolicy.TRANSIENT_LOCAL)
+            calibrations = [node.create_publisher(XRayCalibration, name, latched)
+                            for name in (topics.CALIBRATION_A, topics.CALIBRATION_B)]
+            images = [node.create_publisher(Image, name, topics.RELIABLE_IMAGE_QOS)
+                      for name in (topics.IMAGE_A, topics.IMAGE_B)]
+            landmark_publisher = node.create_publisher(Landmarks, topics.LANDMARKS, topics.RELIABLE_INPUT_QOS)
+
+            def spin_for(seconds):
+                deadline = time.monotonic() + seconds
+                while True:
+                    executor.spin_once(timeout_sec=max(0.0, min(0.01, deadline - time.monotonic())))
+                    if time.monotonic() >= deadline:
+                        return
+
+            deadline = time.monotonic() + startup_timeout_s
+            while not all(p.get_subscription_count() for p in (*images, *calibrations, landmark_publisher)) \
+                    or node.count_publishers(topics.STATE) == 0:
+                if time.monotonic() > deadline or node_process.poll() is not None:
+                    raise RuntimeError("the node did not come up")
+                spin_for(0.1)
+            spin_for(1.0)  # let the node finish activating
+            world = Header(stamp=ns_to_stamp(START_NS - period_ns), frame_id="world")
+            for publisher, view in zip(calibrations, sequence.frames[0].views):
+                publisher.publish(view_to_calibration(view, world))
+            if landmarks:
+                landmark_publisher.publish(arrays_to_landmarks(model.landmark_names, sequence.landmarks_a,
+                                                               sequence.landmarks_b, world))
+            spin_for(0.5)
+            result.rss_start_kib = rss_kib(node_process.pid)
+            result.sample_rss(node_process.pid)
+            node_cpu, own_cpu = cpu_seconds(node_process.pid), time.process_time()
+            start = time.monotonic()
+            next_sample = start + 1.0
+            next_report = start + report_every_s if report_every_s else None
+            since = (0, 0)  # progress lines: latency percentiles over the last interval only
+            frame = 0
+            while time.monotonic() - start < duration_s:
+                stamp = START_NS + frame * period_ns
+                header_stamp = ns_to_stamp(stamp)
+                for publisher, message in zip(images, messages[_ping_pong(frame, len(messages))]):
+                    message.header.stamp = header_stamp
+                    publisher.publish(message)
+                published_at[stamp] = time.monotonic()
+                result.frames_in += 1
+                frame += 1
+                target = start + frame / rate_hz
+                spin_for(max(0.0, target - time.monotonic()))
+                if time.monotonic() >= next_sample:
+                    result.sample_rss(node_process.pid)
+                    next_sample += 1.0
+                if next_report is not None and time.monotonic() >= next_report:
+                    result.duration_s = time.monotonic() - start
+                    print(result.summary(since), file=out or sys.stdout, flush=True)
+                    since = (len(result.node_latencies), len(result.end_to_end_latencies))
+                    next_report += report_every_s
+            result.duration_s = time.monotonic() - start
+            # Drain: wait while states still come (an overloaded node works through its queue), at most drain_s.
+            deadline = time.monotonic() + drain_s
+            last_count, last_change = result.frames_out, time.monotonic()
+            while result.frames_out < result.frames_in and time.monotonic() < deadline:
+                spin_for(0.1)
+                if result.frames_out != last_count:
+                    last_count, last_change = result.frames_out, time.monotonic()
+                elif time.monotonic() - last_change > stall_s:
+                    break
+            spin_for(0.5)  # nothing more should arrive: count in = count out
+            drained = time.monotonic()
+            while diagnosed[0] < drained and time.monotonic() < drained + 3.0:  # the node's counts after the drain
+                spin_for(0.1)
+            result.sample_rss(node_process.pid)
+            result.node_cpu_s = cpu_seconds(node_process.pid) - node_cpu
+            result.publisher_cpu_s = time.process_time() - own_cpu
+        finally:
+            executor.shutdown()
+            node.destroy_node()
+            rclpy.shutdown(context=context)
+            node_process.terminate()
+            try:
+                node_process.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                node_process.kill()
+                node_process.wait()
+        return result
 
 
 def main(argv=None) -> int:

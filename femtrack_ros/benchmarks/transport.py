@@ -21,21 +21,16 @@ The first second's images are not counted (discovery, first allocations).
 from __future__ import annotations
 
 import argparse
-import os
 import subprocess
 import sys
 import time
 from pathlib import Path
 
-from femtrack_ros.benchmarks.soak import percentiles
+from femtrack_ros.benchmarks.soak import percentiles, publisher_environment
 
 #: Images published before the latencies count (discovery, the first allocations).
 WARM_UP_S = 1.0
 TOPIC = "/femtrack_transport_probe/image"
-
-
-def _stamp_seconds(stamp) -> float:
-    return stamp.sec + stamp.nanosec * 1e-9
 
 
 #: The subscriber stops this long after the last image (it ran out of them), or at its time limit.
@@ -44,18 +39,19 @@ IDLE_S = 2.0
 
 def subscribe(seconds: float) -> None:
     """The subscriber process: receive until :data:`IDLE_S` without an image after the first (at most
-    ``seconds``), then print ``count stamp,latency ... cpu_s`` (one line, s)."""
+    ``seconds``), then print ``count stamp,latency ... cpu_s`` (one line; ns, ns ... s)."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image
 
     from femtrack_ros import topics
+    from femtrack_ros.conversions import stamp_to_ns
 
     rclpy.init()
     node = rclpy.create_node("femtrack_transport_probe_subscriber")
     latencies = []
     node.create_subscription(Image, TOPIC, lambda message: latencies.append(
-        (_stamp_seconds(message.header.stamp), time.monotonic() - _stamp_seconds(message.header.stamp))),
+        (stamp_to_ns(message.header.stamp), time.monotonic_ns() - stamp_to_ns(message.header.stamp))),
         topics.RELIABLE_IMAGE_QOS)
     executor = SingleThreadedExecutor()
     executor.add_node(node)
@@ -68,7 +64,7 @@ def subscribe(seconds: float) -> None:
             last[0] = time.monotonic()
         elif last[0] is not None and time.monotonic() - last[0] > IDLE_S:
             break
-    print(len(latencies), " ".join(f"{stamp:.6f},{latency:.6f}" for stamp, latency in latencies),
+    print(len(latencies), " ".join(f"{stamp},{latency}" for stamp, latency in latencies),
           time.process_time() - started_cpu, flush=True)
     node.destroy_node()
     rclpy.try_shutdown()
@@ -78,10 +74,10 @@ def run_probe(size: int = 1024, rate_hz: float = 30.0, seconds: float = 10.0, pu
               startup_timeout_s: float = 30.0) -> dict:
     """Publish for ``seconds`` into a subscriber process; returns the counts and latencies (s).
 
-    ``publisher_profile``: a Fast DDS XML profile for this process's participant (``None``: Fast DDS's
-    defaults), set before rclpy creates it (Fast DDS reads it with the process's first participant: give it
-    to the first probe of a process); the subscriber's process gets none. Both processes talk on loopback
-    only, in this process's ``ROS_DOMAIN_ID`` (one of its own if unset); the environment is restored after.
+    ``publisher_profile``: a Fast DDS XML profile for this process's participant and not the subscriber's
+    (``None``: Fast DDS's defaults, or whatever ``FASTRTPS_DEFAULT_PROFILES_FILE`` already says for both);
+    Fast DDS reads it with the process's first participant: give it to the first probe of a process. Both
+    processes talk on loopback only (:func:`~femtrack_ros.benchmarks.soak.publisher_environment`).
 
     Returns
     -------
@@ -100,26 +96,8 @@ def run_probe(size: int = 1024, rate_hz: float = 30.0, seconds: float = 10.0, pu
         raise ValueError(f"size: expected an integer in [1, 8192] px, got {size!r}")
     if not rate_hz > 0 or not seconds > 0:
         raise ValueError(f"rate_hz, seconds: expected positive numbers, got {rate_hz!r}, {seconds!r}")
-    environment = dict(os.environ, ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST")
-    environment.setdefault("ROS_DOMAIN_ID", str(1 + (os.getpid() + 53) % 99))
-    environment.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-    if publisher_profile is not None and not Path(publisher_profile).is_file():
-        raise ValueError(f"publisher_profile: expected an existing XML file, got {str(publisher_profile)!r}")
-    before = {name: os.environ.get(name) for name in
-              ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID", "FASTRTPS_DEFAULT_PROFILES_FILE")}
-    os.environ.update(ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", ROS_DOMAIN_ID=environment["ROS_DOMAIN_ID"])
-    if publisher_profile is not None:
-        os.environ["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(Path(publisher_profile).resolve())
-    else:
-        os.environ.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-    try:
+    with publisher_environment(publisher_profile, argument="publisher_profile") as environment:
         return _publish(environment, size, rate_hz, seconds, startup_timeout_s)
-    finally:
-        for name, value in before.items():  # this process's environment as it was
-            if value is None:
-                os.environ.pop(name, None)
-            else:
-                os.environ[name] = value
 
 
 def _publish(environment, size, rate_hz, seconds, startup_timeout_s) -> dict:
@@ -130,7 +108,7 @@ def _publish(environment, size, rate_hz, seconds, startup_timeout_s) -> dict:
     from std_msgs.msg import Header
 
     from femtrack_ros import topics
-    from femtrack_ros.conversions import array_to_image
+    from femtrack_ros.conversions import array_to_image, ns_to_stamp
 
     limit_s = startup_timeout_s + WARM_UP_S + seconds + 2 * IDLE_S
     subscriber = subprocess.Popen([sys.executable, "-m", "femtrack_ros.benchmarks.transport", "--subscriber",
@@ -149,14 +127,15 @@ def _publish(environment, size, rate_hz, seconds, startup_timeout_s) -> dict:
             if time.monotonic() > deadline or subscriber.poll() is not None:
                 raise RuntimeError("transport probe: the subscriber did not come up")
             executor.spin_once(timeout_sec=0.1)
-        started, published, counted = time.monotonic(), 0, 0
-        while time.monotonic() - started < WARM_UP_S + seconds:
-            now = time.monotonic()
-            message.header.stamp.sec, message.header.stamp.nanosec = int(now), int((now - int(now)) * 1e9)
+        started, published, counted = time.monotonic_ns(), 0, 0
+        counted_from = started + int(WARM_UP_S * 1e9)
+        while time.monotonic_ns() < counted_from + int(seconds * 1e9):
+            now = time.monotonic_ns()
+            message.header.stamp = ns_to_stamp(now)  # CLOCK_MONOTONIC, which the subscriber's process shares
             publisher.publish(message)
             published += 1
-            counted += now - started >= WARM_UP_S
-            executor.spin_once(timeout_sec=max(0.0, started + published / rate_hz - time.monotonic()))
+            counted += now >= counted_from
+            executor.spin_once(timeout_sec=max(0.0, (started - time.monotonic_ns()) * 1e-9 + published / rate_hz))
         node.destroy_node()
         output, _ = subscriber.communicate(timeout=limit_s)
     finally:
@@ -168,8 +147,8 @@ def _publish(environment, size, rate_hz, seconds, startup_timeout_s) -> dict:
     if subscriber.returncode != 0 or not fields:
         raise RuntimeError(f"transport probe: the subscriber failed (exit {subscriber.returncode})")
     count = int(fields[0])
-    pairs = [tuple(float(value) for value in pair.split(",")) for pair in fields[1:1 + count]]
-    latencies = [latency for stamp, latency in pairs if stamp >= started + WARM_UP_S]
+    pairs = [tuple(int(value) for value in pair.split(",")) for pair in fields[1:1 + count]]
+    latencies = [latency * 1e-9 for stamp, latency in pairs if stamp >= counted_from]
     return {"published": counted, "received": len(latencies), "latencies_s": latencies,
             "subscriber_cpu_s": float(fields[1 + count]), "received_all": count}
 
@@ -194,7 +173,7 @@ def main(argv=None) -> int:
     profile = parser.add_mutually_exclusive_group()
     profile.add_argument("--publisher-profile", type=Path, default=IMAGE_PUBLISHER_FASTDDS_PROFILE, metavar="XML",
                          help="Fast DDS profile of the publisher (default: the shipped image publisher's)")
-    profile.add_argument("--no-publisher-profile", action="store_true", help="the publisher with Fast DDS's defaults")
+    profile.add_argument("--no-publisher-profile", action="store_true", help="the publisher with Fast DDS's defaults (or $FASTRTPS_DEFAULT_PROFILES_FILE's)")
     parser.add_argument("--subscriber", type=float, default=None, metavar="S", help=argparse.SUPPRESS)
     arguments = parser.parse_args(argv)
     if arguments.subscriber is not None:
